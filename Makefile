@@ -1,0 +1,34 @@
+# slam_py: the two commands that do everything on a fresh machine are `make demo` and
+# `make test`; both set up .venv first when needed (tools/setup_env.sh, idempotent).
+SHELL := /bin/bash
+VENV := .venv
+PY := $(VENV)/bin/python
+ISOLATED := tools/isolated.sh
+export NUMBA_CACHE_DIR := $(CURDIR)/.cache/numba
+
+.PHONY: setup demo test lint unit bench lock clean
+
+setup:
+	@bash tools/setup_env.sh
+
+demo: setup
+	$(ISOLATED) $(VENV)/bin/slam_py demo
+
+# Lint (ament's flake8 and pep257) and every test, inside a loopback-only network namespace.
+test: setup
+	$(ISOLATED) $(PY) -m pytest -q test
+
+lint: setup
+	$(PY) -m pytest -q test/test_flake8.py test/test_pep257.py
+
+bench: setup
+	$(PY) bench/matcher.py
+
+# Re-pin the transitive set after changing requirements.txt.
+lock: setup
+	@{ head -n 2 constraints.txt; $(PY) -m pip freeze --exclude-editable | \
+	  grep -E '^[A-Za-z0-9.-]+==' | grep -E -v -f tools/not_on_pypi.txt; } > constraints.txt.new
+	@mv constraints.txt.new constraints.txt
+
+clean:
+	rm -rf $(VENV) .cache build install log slam_py_demo

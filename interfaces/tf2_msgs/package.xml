@@ -1,0 +1,24 @@
+<?xml version="1.0"?>
+<?xml-model href="http://download.ros.org/schema/package_format3.xsd" schematypens="http://www.w3.org/2001/XMLSchema"?>
+<package format="3">
+  <name>tf2_msgs</name>
+  <version>0.36.0</version>
+  <description>
+    The tf2_msgs interfaces (TFMessage, TF2Error, FrameGraph), rebuilt from their public
+    definitions for machines that have ROS 2 Jazzy Python wheels but no tf2_msgs wheel.
+    Only used by slam_py's development set-up; a robot with ROS 2 uses its own tf2_msgs.
+  </description>
+  <maintainer email="slam_py@example.com">slam_py developers</maintainer>
+  <license>BSD-3-Clause</license>
+
+  <buildtool_depend>ament_cmake</buildtool_depend>
+  <buildtool_depend>rosidl_default_generators</buildtool_depend>
+  <depend>builtin_interfaces</depend>
+  <depend>geometry_msgs</depend>
+  <exec_depend>rosidl_default_runtime</exec_depend>
+  <member_of_group>rosidl_interface_packages</member_of_group>
+
+  <export>
+    <build_type>ament_cmake</build_type>
+  </export>
+</package>

@@ -1,0 +1,1 @@
+"""The pure SLAM core: numpy and numba only, no rclpy, no message types."""

@@ -1,0 +1,483 @@
+"""
+The parameter contract: slam_toolbox's parameters, one declaration each.
+
+Every parameter of slam_toolbox's online_async YAML (and the few its node reads besides) is a
+field of :class:`SlamParams` with its exact name, type, default, allowed range and a one-line
+meaning. The YAML loader here and the rclpy declarations in ``slam_py.ros`` are both made from
+these fields, so a slam_toolbox YAML file means the same thing to both. Pure Python: no rclpy.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+import logging
+import math
+import os
+import re
+from typing import Any, Iterable, Mapping
+
+import yaml
+
+_LOG = logging.getLogger(__name__)
+
+# Groups, in the order the README and the config files list them.
+NODE = 'node and TF'
+FILTER = 'scan filter'
+MATCHER = 'sequential matcher'
+LOOP = 'loop closure'
+MAP = 'map'
+SOLVER = 'solver'
+LIFELONG = 'lifelong'
+EXTENSION = 'slam_py extensions'
+GROUPS = (NODE, FILTER, MATCHER, LOOP, MAP, SOLVER, LIFELONG, EXTENSION)
+
+DEFAULT_NODE_NAME = 'slam_toolbox'
+
+# ROS-level parameters every node has; accepted in a file without a warning.
+ROS_STANDARD_KEYS = frozenset({'use_sim_time', 'start_type_description_service'})
+
+_LOSS_TO_KERNEL = {'None': None, 'HuberLoss': 'huber', 'CauchyLoss': 'cauchy'}
+
+
+class ParameterError(ValueError):
+    """A parameter file or value that slam_py refuses to start with."""
+
+
+@dataclass(frozen=True)
+class ParamSpec:
+    """What one parameter is: name, default, allowed values and meaning."""
+
+    name: str
+    default: Any
+    group: str
+    doc: str
+    low: float | None = None
+    high: float | None = None
+    choices: tuple[str, ...] | None = None
+    cpp_only: bool = False
+    length: int | None = None
+
+    @property
+    def kind(self) -> type:
+        """Return the Python type of the value: bool, int, float, str or tuple (of floats)."""
+        return type(self.default)
+
+    def allowed(self) -> str:
+        """Describe the allowed values, for error messages and descriptors."""
+        if self.choices is not None:
+            return 'one of ' + ', '.join(repr(c) for c in self.choices)
+        if self.kind is tuple:
+            return f'a list of {self.length} numbers'
+        if self.low is not None and self.high is not None:
+            return f'[{self.low:g}, {self.high:g}]'
+        if self.kind is bool:
+            return 'true or false'
+        if self.kind is str:
+            return 'a string'
+        return 'any ' + self.kind.__name__
+
+    def coerce(self, value: Any) -> Any:
+        """
+        Return the value converted to this parameter's type, or raise ParameterError.
+
+        Integers are accepted for floating-point parameters (YAML ``30`` for ``30.0``);
+        nothing else is converted.
+        """
+        kind = self.kind
+        if kind is bool:
+            ok = isinstance(value, bool)
+        elif kind is int:
+            ok = isinstance(value, int) and not isinstance(value, bool)
+        elif kind is float:
+            ok = isinstance(value, (int, float)) and not isinstance(value, bool)
+            value = float(value) if ok else value
+        elif kind is str:
+            ok = isinstance(value, str)
+        else:
+            ok = (isinstance(value, (list, tuple)) and len(value) == self.length and all(
+                isinstance(v, (int, float)) and not isinstance(v, bool) for v in value))
+            value = tuple(float(v) for v in value) if ok else value
+        if not ok:
+            msg = (f"parameter '{self.name}': value {value!r} has the wrong type;"
+                   f' expected {self._type_name()}, allowed {self.allowed()}')
+            raise ParameterError(msg)
+        self._check_allowed(value)
+        return value
+
+    def _type_name(self) -> str:
+        return {bool: 'bool', int: 'integer', float: 'double', str: 'string',
+                tuple: 'double array'}[self.kind]
+
+    def _check_allowed(self, value: Any) -> None:
+        bad = False
+        if self.choices is not None:
+            bad = value not in self.choices
+        elif self.low is not None and self.high is not None:
+            bad = not (math.isfinite(value) and self.low <= value <= self.high)
+        elif self.kind is tuple:
+            bad = not all(math.isfinite(v) for v in value)
+        if bad:
+            msg = (f"parameter '{self.name}': value {value!r} is not allowed;"
+                   f' allowed {self.allowed()}')
+            raise ParameterError(msg)
+
+
+def _param(default: Any, group: str, doc: str, low: float | None = None,
+           high: float | None = None, *, choices: tuple[str, ...] | None = None,
+           cpp_only: bool = False, length: int | None = None) -> Any:
+    """Declare one parameter as a dataclass field carrying its ParamSpec."""
+    spec = {'default': default, 'group': group, 'doc': doc, 'low': low, 'high': high,
+            'choices': choices, 'cpp_only': cpp_only, 'length': length}
+    return field(default=default, metadata={'spec': spec})
+
+
+_PI = 3.1416
+_TWO_PI = 6.2832
+
+
+@dataclass(frozen=True)
+class SlamParams:
+    """
+    Validated parameter values; defaults are slam_toolbox's online_async YAML.
+
+    Build it with :func:`make_params` or :func:`load_params`, which check types and ranges.
+    """
+
+    # -- node and TF -------------------------------------------------------------------------
+    odom_frame: str = _param('odom', NODE, 'Frame of the odometry (odom -> base_frame on /tf)')
+    map_frame: str = _param('map', NODE, 'Frame of the map; slam_py publishes map -> odom')
+    base_frame: str = _param('base_footprint', NODE, 'Frame of the robot base')
+    scan_topic: str = _param('/scan', NODE, 'LaserScan topic to subscribe to')
+    scan_queue_size: int = _param(1, NODE, 'Scans kept waiting for their transform', 1, 10000)
+    map_name: str = _param('/map', NODE, 'OccupancyGrid topic; metadata on <map_name>_metadata')
+    use_map_saver: bool = _param(True, NODE, 'Offer the save_map service (map_saver format)')
+    mode: str = _param('mapping', NODE, 'mapping builds a map; localization uses a saved one',
+                       choices=('mapping', 'localization'))
+    debug_logging: bool = _param(False, NODE, 'Log at debug level')
+    throttle_scans: int = _param(1, NODE, 'Use every Nth scan', 1, 1000)
+    transform_publish_period: float = _param(
+        0.02, NODE, 'Period of the map -> odom publication in s; 0 never publishes', 0.0, 100.0)
+    map_update_interval: float = _param(
+        5.0, NODE, 'Period of the occupancy-grid rebuild and publication in s', 0.001, 86400.0)
+    min_laser_range: float = _param(
+        0.0, NODE, 'Beams shorter than this (m) are ignored', 0.0, 1000.0)
+    max_laser_range: float = _param(
+        20.0, NODE, 'Beams are used up to this range in m (clipped to range_max)', 0.01, 1000.0)
+    minimum_time_interval: float = _param(
+        0.5, NODE, 'Minimum time between processed scans in s', 0.0, 3600.0)
+    transform_timeout: float = _param(
+        0.2, NODE, 'TF wait in s; map -> odom is stamped scan stamp + this', 0.0, 60.0)
+    tf_buffer_duration: float = _param(
+        30.0, NODE, 'Seconds of odometry TF history kept', 0.1, 1.0e6)
+    stack_size_to_use: int = _param(
+        40000000, NODE, 'Thread stack size of slam_toolbox (C++ only; no effect here)',
+        0, 2**31 - 1, cpp_only=True)
+    enable_interactive_mode: bool = _param(
+        True, NODE, 'RViz plugin interactive markers (C++ only; no effect here)', cpp_only=True)
+    position_covariance_scale: float = _param(
+        1.0, NODE, 'Scale of the published pose position covariance', 0.0, 1.0e6)
+    yaw_covariance_scale: float = _param(
+        1.0, NODE, 'Scale of the published pose yaw covariance', 0.0, 1.0e6)
+    map_file_name: str = _param('', NODE, 'Serialized map to continue from at start ("": none)')
+    map_start_pose: tuple = _param(
+        (0.0, 0.0, 0.0), NODE, 'Pose [x, y, theta] at which to continue map_file_name',
+        length=3)
+    map_start_at_dock: bool = _param(
+        False, NODE, 'Continue map_file_name at its first node (the dock)')
+
+    # -- scan filter and running chain ----------------------------------------------------------
+    use_scan_matching: bool = _param(True, FILTER, 'Correct odometry by scan matching')
+    use_scan_barycenter: bool = _param(
+        True, FILTER, 'Measure travel between scan barycentres rather than poses')
+    minimum_travel_distance: float = _param(
+        0.5, FILTER, 'Travel in m after which a scan is processed', 0.0, 1000.0)
+    minimum_travel_heading: float = _param(
+        0.5, FILTER, 'Rotation in rad after which a scan is processed (honoured here)',
+        0.0, _TWO_PI)
+    scan_buffer_size: int = _param(
+        10, FILTER, 'Scans in the running chain matched against', 1, 10000)
+    scan_buffer_maximum_scan_distance: float = _param(
+        10.0, FILTER, 'Largest distance in m between first and last scan of the chain',
+        0.0, 1000.0)
+    link_match_minimum_response_fine: float = _param(
+        0.1, FILTER, 'Minimum response to link a scan to a near chain', 0.0, 1.0)
+    link_scan_maximum_distance: float = _param(
+        1.5, FILTER, 'Largest distance in m to a near chain that is linked', 0.0, 1000.0)
+
+    # -- sequential matcher (Olson 2009 correlation grid, Karto's coarse-to-fine) -----------
+    correlation_search_space_dimension: float = _param(
+        0.5, MATCHER, 'Side in m of the sequential search window', 0.01, 100.0)
+    correlation_search_space_resolution: float = _param(
+        0.01, MATCHER, 'Fine x/y step in m; the coarse pass uses twice it', 0.001, 1.0)
+    correlation_search_space_smear_deviation: float = _param(
+        0.1, MATCHER, 'Gaussian smear of the lookup grid in m', 0.001, 10.0)
+    coarse_search_angle_offset: float = _param(
+        0.349, MATCHER, 'Half range in rad of the coarse angle search', 0.0, _PI)
+    coarse_angle_resolution: float = _param(
+        0.0349, MATCHER, 'Coarse angle step in rad', 0.0001, _PI)
+    fine_search_angle_offset: float = _param(
+        0.00349, MATCHER, 'Fine angle step in rad (over +-half a coarse step)', 0.0001, _PI)
+    use_response_expansion: bool = _param(
+        True, MATCHER, 'On a zero response widen the angle range (up to 3 times)')
+    distance_variance_penalty: float = _param(
+        0.5, MATCHER, 'Penalty on distance from odometry (squared, as slam_toolbox does)',
+        0.0001, 1000.0)
+    angle_variance_penalty: float = _param(
+        1.0, MATCHER, 'Penalty on angle from odometry (squared, as slam_toolbox does)',
+        0.0001, 1000.0)
+    minimum_distance_penalty: float = _param(
+        0.5, MATCHER, 'Floor of the distance penalty factor', 0.0, 1.0)
+    minimum_angle_penalty: float = _param(
+        0.9, MATCHER, 'Floor of the angle penalty factor', 0.0, 1.0)
+
+    # -- loop closure ---------------------------------------------------------------------------
+    do_loop_closing: bool = _param(True, LOOP, 'Search for loop closures')
+    loop_search_maximum_distance: float = _param(
+        3.0, LOOP, 'Candidates lie within this distance in m of the current pose', 0.0, 1000.0)
+    loop_match_minimum_chain_size: int = _param(
+        10, LOOP, 'Fewest scans in a candidate chain', 1, 10000)
+    loop_match_minimum_response_coarse: float = _param(
+        0.35, LOOP, 'Minimum coarse response of a loop match', 0.0, 1.0)
+    loop_match_maximum_variance_coarse: float = _param(
+        3.0, LOOP, 'Largest coarse variance of a loop match (squared, as slam_toolbox does)',
+        0.0, 1000.0)
+    loop_match_minimum_response_fine: float = _param(
+        0.45, LOOP, 'Minimum fine response of a loop match', 0.0, 1.0)
+    loop_search_space_dimension: float = _param(
+        8.0, LOOP, 'Side in m of the loop search window', 0.1, 1000.0)
+    loop_search_space_resolution: float = _param(
+        0.05, LOOP, 'x/y step in m of the loop search', 0.001, 10.0)
+    loop_search_space_smear_deviation: float = _param(
+        0.03, LOOP, 'Gaussian smear of the loop lookup grid in m', 0.001, 10.0)
+
+    # -- map --------------------------------------------------------------------------------------
+    resolution: float = _param(0.05, MAP, 'Occupancy-grid cell size in m', 0.001, 10.0)
+    min_pass_through: int = _param(
+        2, MAP, 'A cell needs more beam passes than this to be decided', 0, 100000)
+    occupancy_threshold: float = _param(
+        0.1, MAP, 'Hit/pass ratio above which a cell is occupied', 0.0, 1.0)
+
+    # -- solver (slam_toolbox's Ceres options; slam_py solves with GTSAM) --------------------
+    solver_plugin: str = _param(
+        'solver_plugins::CeresSolver', SOLVER, 'Solver plugin (C++ only; GTSAM is used here)',
+        cpp_only=True)
+    ceres_linear_solver: str = _param(
+        'SPARSE_NORMAL_CHOLESKY', SOLVER, 'Ceres linear solver (C++ only)', cpp_only=True)
+    ceres_preconditioner: str = _param(
+        'SCHUR_JACOBI', SOLVER, 'Ceres preconditioner (C++ only)', cpp_only=True)
+    ceres_trust_strategy: str = _param(
+        'LEVENBERG_MARQUARDT', SOLVER, 'Ceres trust-region strategy (C++ only)', cpp_only=True)
+    ceres_dogleg_type: str = _param(
+        'TRADITIONAL_DOGLEG', SOLVER, 'Ceres dogleg type (C++ only)', cpp_only=True)
+    ceres_loss_function: str = _param(
+        'None', SOLVER, 'Robust loss on loop edges: a GTSAM Huber or Cauchy kernel',
+        choices=tuple(_LOSS_TO_KERNEL))
+
+    # -- lifelong (experimental in slam_toolbox) ------------------------------------------------
+    lifelong_search_use_tree: bool = _param(
+        False, LIFELONG, 'Search lifelong candidates with a tree')
+    lifelong_minimum_score: float = _param(
+        0.1, LIFELONG, 'Nodes scoring below this are removed', 0.0, 1.0)
+    lifelong_iou_match: float = _param(
+        0.85, LIFELONG, 'Scan overlap (IoU) above which scans are candidates', 0.0, 1.0)
+    lifelong_node_removal_score: float = _param(
+        0.04, LIFELONG, 'Score below which a node is removed', 0.0, 1.0)
+    lifelong_overlap_score_scale: float = _param(
+        0.06, LIFELONG, 'Weight of overlap in the node score', 0.0, 100.0)
+    lifelong_constraint_multiplier: float = _param(
+        0.08, LIFELONG, 'Weight of constraint count in the node score', 0.0, 100.0)
+    lifelong_nearby_penalty: float = _param(
+        0.001, LIFELONG, 'Penalty per nearby node in the node score', 0.0, 100.0)
+    lifelong_candidates_scale: float = _param(
+        0.03, LIFELONG, 'Weight of candidate count in the node score', 0.0, 100.0)
+
+    # -- slam_py extensions (not in slam_toolbox) -------------------------------------------
+    use_odometry: bool = _param(
+        True, EXTENSION, 'Read odom -> base_frame; false: predict with constant velocity')
+
+    # Karto's variances. slam_toolbox hands Karto the square of these YAML values, so the
+    # "same" YAML means the same search; this is the only place the squaring happens.
+    @property
+    def distance_variance(self) -> float:
+        """Karto's distance variance: distance_variance_penalty squared."""
+        return _karto_variance(self.distance_variance_penalty)
+
+    @property
+    def angle_variance(self) -> float:
+        """Karto's angle variance: angle_variance_penalty squared."""
+        return _karto_variance(self.angle_variance_penalty)
+
+    @property
+    def loop_maximum_variance_coarse(self) -> float:
+        """Karto's loop coarse variance gate: loop_match_maximum_variance_coarse squared."""
+        return _karto_variance(self.loop_match_maximum_variance_coarse)
+
+    @property
+    def loop_robust_kernel(self) -> str | None:
+        """GTSAM robust kernel for loop edges from ceres_loss_function: huber, cauchy or None."""
+        return _LOSS_TO_KERNEL[self.ceres_loss_function]
+
+    def replace(self, **changes: Any) -> SlamParams:
+        """Return a copy with some values changed, validated like a file."""
+        values = self.as_dict()
+        values.update(changes)
+        return make_params(values)
+
+    def as_dict(self) -> dict[str, Any]:
+        """Return every parameter's value by name."""
+        return {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+
+
+def _karto_variance(yaml_penalty: float) -> float:
+    return yaml_penalty * yaml_penalty
+
+
+SPECS: tuple[ParamSpec, ...] = tuple(
+    ParamSpec(name=f.name, **f.metadata['spec']) for f in dataclasses.fields(SlamParams))
+SPEC_BY_NAME: dict[str, ParamSpec] = {s.name: s for s in SPECS}
+
+
+def make_params(values: Mapping[str, Any], *, source: str = 'parameters') -> SlamParams:
+    """
+    Validate parameter values and return them as SlamParams.
+
+    Unknown names give one warning naming them; slam_toolbox's C++-only options give one info
+    line; a wrong type or a value out of range raises ParameterError naming the parameter,
+    the value and the allowed range (every such problem at once).
+
+    :param values: parameter name to value; names missing keep their defaults.
+    :param source: what the values came from, for messages (a file name).
+    """
+    unknown = sorted(k for k in values if k not in SPEC_BY_NAME and k not in ROS_STANDARD_KEYS)
+    if unknown:
+        _LOG.warning('%s: unknown parameters ignored: %s', source, ', '.join(unknown))
+    cpp_only = sorted(k for k in values if k in SPEC_BY_NAME and SPEC_BY_NAME[k].cpp_only)
+    if cpp_only:
+        _LOG.info('%s: slam_toolbox C++ options accepted with no effect in slam_py: %s',
+                  source, ', '.join(cpp_only))
+    checked: dict[str, Any] = {}
+    errors: list[str] = []
+    for name, value in values.items():
+        if name in SPEC_BY_NAME:
+            try:
+                checked[name] = SPEC_BY_NAME[name].coerce(value)
+            except ParameterError as err:
+                errors.append(str(err))
+    params = SlamParams(**checked)
+    errors.extend(_cross_check(params))
+    if errors:
+        msg = f'{source}: ' + '; '.join(errors)
+        raise ParameterError(msg)
+    return params
+
+
+def _cross_check(params: SlamParams) -> Iterable[str]:
+    """Yield problems that involve two parameters together."""
+    if params.min_laser_range >= params.max_laser_range:
+        yield (f"parameter 'min_laser_range': value {params.min_laser_range!r} must be below "
+               f'max_laser_range ({params.max_laser_range!r})')
+    for window in ('correlation_search_space', 'loop_search_space'):
+        step = getattr(params, f'{window}_resolution')
+        side = getattr(params, f'{window}_dimension')
+        if step * 2 > side:
+            yield (f"parameter '{window}_resolution': value {step!r} must be at most half of "
+                   f'{window}_dimension ({side!r})')
+
+
+def parse_parameter_document(document: Any, *, node_name: str = DEFAULT_NODE_NAME,
+                             source: str = 'parameters') -> dict[str, Any]:
+    """
+    Extract a node's parameter values from a parsed ROS 2 parameter YAML document.
+
+    Sections apply as rcl applies them: ``/**`` and other wildcards first, then the node's
+    own name (``slam_toolbox``, ``/slam_toolbox`` or ``/ns/slam_toolbox``); nested mappings
+    under ``ros__parameters`` become dotted names.
+
+    :param document: the YAML document as loaded.
+    :param node_name: the node's name or fully qualified name.
+    :param source: what the document came from, for messages.
+    """
+    if not isinstance(document, dict) or not document:
+        msg = f'{source}: not a ROS 2 parameter file (expected "<node>: ros__parameters: ...")'
+        raise ParameterError(msg)
+    fqn = node_name if node_name.startswith('/') else '/' + node_name
+    matched: list[tuple[int, dict[str, Any]]] = []
+    for key, section in document.items():
+        if not isinstance(section, dict) or 'ros__parameters' not in section:
+            msg = f'{source}: section {key!r} has no ros__parameters mapping'
+            raise ParameterError(msg)
+        if _node_pattern_matches(str(key), fqn):
+            params = section['ros__parameters'] or {}
+            if not isinstance(params, dict):
+                msg = f'{source}: {key}.ros__parameters is not a mapping'
+                raise ParameterError(msg)
+            exact = '*' not in str(key)
+            matched.append((int(exact), _flatten(params)))
+    if not matched:
+        _LOG.warning('%s: no section applies to node %s (sections: %s)', source, fqn,
+                     ', '.join(str(k) for k in document))
+    values: dict[str, Any] = {}
+    for _, params in sorted(matched, key=lambda item: item[0]):
+        values.update(params)
+    return values
+
+
+def _node_pattern_matches(pattern: str, fqn: str) -> bool:
+    """Match a parameter-file section key against a node's fully qualified name."""
+    pattern = pattern if pattern.startswith('/') else '/' + pattern
+    regex = re.escape(pattern).replace(r'\*\*', '.*').replace(r'\*', '[^/]*')
+    if re.fullmatch(regex, fqn):
+        return True
+    # A bare node name applies to that node in any namespace, as ROS users expect.
+    return '/' not in pattern[1:] and '*' not in pattern and fqn.rsplit('/', 1)[-1] == pattern[1:]
+
+
+def _flatten(params: Mapping[str, Any], prefix: str = '') -> dict[str, Any]:
+    flat: dict[str, Any] = {}
+    for key, value in params.items():
+        name = f'{prefix}{key}'
+        if isinstance(value, dict):
+            flat.update(_flatten(value, name + '.'))
+        else:
+            flat[name] = value
+    return flat
+
+
+def load_parameter_file(path: str | os.PathLike[str], *,
+                        node_name: str = DEFAULT_NODE_NAME) -> dict[str, Any]:
+    """Read a ROS 2 parameter YAML file (slam_toolbox's own files unchanged) into values."""
+    source = os.fspath(path)
+    try:
+        with open(path, encoding='utf-8') as stream:
+            document = yaml.safe_load(stream)
+    except OSError as err:
+        msg = f'{source}: cannot read parameter file: {err.strerror}'
+        raise ParameterError(msg) from err
+    except yaml.YAMLError as err:
+        msg = f'{source}: not valid YAML: {err}'
+        raise ParameterError(msg) from err
+    return parse_parameter_document(document, node_name=node_name, source=source)
+
+
+def load_params(path: str | os.PathLike[str] | None = None, *,
+                node_name: str = DEFAULT_NODE_NAME,
+                overrides: Mapping[str, Any] | None = None) -> SlamParams:
+    """
+    Load, validate and return parameters from a YAML file plus explicit overrides.
+
+    :param path: a ROS 2 parameter file, or None for the defaults.
+    :param node_name: which node's section to read.
+    :param overrides: values that win over the file's.
+    """
+    values = load_parameter_file(path, node_name=node_name) if path is not None else {}
+    values.update(overrides or {})
+    return make_params(values, source=os.fspath(path) if path is not None else 'parameters')
+
+
+def specs_by_group() -> dict[str, list[ParamSpec]]:
+    """Return the parameter declarations grouped, in GROUPS order."""
+    grouped: dict[str, list[ParamSpec]] = {g: [] for g in GROUPS}
+    for spec in SPECS:
+        grouped[spec.group].append(spec)
+    return grouped

@@ -1,0 +1,1 @@
+"""The ROS 2 layer: the only part of slam_py that imports rclpy and message types."""

@@ -1,0 +1,12 @@
+"""Lint: docstrings with ament_pep257, as ament_python packages run it."""
+
+from ament_pep257.main import main
+import pytest
+
+
+@pytest.mark.linter
+@pytest.mark.pep257
+def test_pep257():
+    """The package, tests and benchmarks pass ament_pep257."""
+    rc = main(argv=['slam_py', 'test', 'bench'])
+    assert rc == 0, 'Found code style errors / warnings'
