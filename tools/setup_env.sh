@@ -47,6 +47,7 @@ fi
 echo "setup: preparing $venv" >&2
 rm -f "$stamp"
 [[ -x "$venv/bin/python" ]] || "$python" -m venv "$venv"
+touch "$venv/COLCON_IGNORE"  # colcon must not mistake the venv's ament share/ for packages
 pip_log="$venv/pip.log"
 pip_install() {
   # The machine's pip configuration may name extra local indexes that do not exist; pip's
