@@ -1,0 +1,132 @@
+"""
+The occupancy grid, with slam_toolbox's (Karto's) semantics.
+
+Each cell counts the beams that passed through it and the beams that ended in it. A cell is
+unknown (-1) until it has more than min_pass_through passes; then it is occupied (100) when
+hits / passes exceeds occupancy_threshold, else free (0). The grid grows with the map; it
+is updated incrementally per accepted scan, and rebuilt from all scans at their corrected
+poses after a loop closure.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+import math
+
+import numpy as np
+
+from slam_py.core.kernels import occupancy_values, trace_rays, trace_rays_parallel
+from slam_py.core.scan import ScanPoints
+from slam_py.core.se2 import transform_points
+
+GROW_MARGIN_M = 5.0  # the grid grows by at least this much on a side that needs it
+
+
+def karto_round(values):
+    """Round half up, as Karto's math::Round (numpy rounds half to even)."""
+    return np.floor(np.asarray(values) + 0.5).astype(np.int64)
+
+
+@dataclass(frozen=True)
+class GridMap:
+    """A finished map: int8 cells (-1/0/100), row 0 at the bottom, and where it lies."""
+
+    data: np.ndarray
+    resolution: float
+    origin: np.ndarray  # world position of the lower-left corner of cell (0, 0)
+
+
+class OccupancyGrid:
+    """Pass and hit counts over a growing grid; see the module docstring."""
+
+    def __init__(self, resolution: float = 0.05, min_pass_through: int = 2,
+                 occupancy_threshold: float = 0.1) -> None:
+        self.resolution = resolution
+        self.min_pass_through = min_pass_through
+        self.occupancy_threshold = occupancy_threshold
+        self.clear()
+
+    @classmethod
+    def from_params(cls, params) -> OccupancyGrid:
+        """Build the grid from SlamParams."""
+        return cls(params.resolution, params.min_pass_through, params.occupancy_threshold)
+
+    def clear(self) -> None:
+        """Forget every scan."""
+        self.origin = np.zeros(2)  # world position of cell (0, 0)'s centre
+        self.pass_count = np.zeros((0, 0), dtype=np.int32)
+        self.hit_count = np.zeros((0, 0), dtype=np.int32)
+
+    def _rays(self, poses, scans):
+        """Return per-scan origins and all ray ends in world coordinates, and is_hit."""
+        origins, ends, is_hit, counts = [], [], [], []
+        for pose, scan in zip(poses, scans):
+            origins.append(transform_points(pose, scan.origin[None, :])[0])
+            ends.append(transform_points(pose, scan.hits))
+            ends.append(transform_points(pose, scan.free_ends))
+            is_hit.append(np.ones(len(scan.hits), dtype=np.bool_))
+            is_hit.append(np.zeros(len(scan.free_ends), dtype=np.bool_))
+            counts.append(len(scan.hits) + len(scan.free_ends))
+        starts = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+        return (np.array(origins).reshape(-1, 2), np.vstack(ends) if ends else np.zeros((0, 2)),
+                np.concatenate(is_hit) if is_hit else np.zeros(0, np.bool_), starts)
+
+    def _ensure_covers(self, low_xy: np.ndarray, high_xy: np.ndarray) -> None:
+        """Grow the grid (keeping its counts) so it covers a world rectangle."""
+        res = self.resolution
+        height, width = self.pass_count.shape
+        if height == 0:
+            margin = GROW_MARGIN_M
+            self.origin = karto_round((low_xy - margin) / res) * res
+            shape = karto_round((high_xy - low_xy + 2 * margin) / res) + 1
+            self.pass_count = np.zeros((shape[1], shape[0]), dtype=np.int32)
+            self.hit_count = np.zeros_like(self.pass_count)
+            return
+        low = karto_round((low_xy - self.origin) / res)
+        high = karto_round((high_xy - self.origin) / res)
+        grow = int(math.ceil(GROW_MARGIN_M / res))
+        pad_lo = [grow if low[i] < 0 else 0 for i in range(2)]
+        pad_lo = [max(p, -int(low[i])) for i, p in enumerate(pad_lo)]
+        pad_hi = [max(grow, int(high[i]) - (width, height)[i] + 1)
+                  if high[i] >= (width, height)[i] else 0 for i in range(2)]
+        if any(pad_lo) or any(pad_hi):
+            pads = ((pad_lo[1], pad_hi[1]), (pad_lo[0], pad_hi[0]))
+            self.pass_count = np.pad(self.pass_count, pads)
+            self.hit_count = np.pad(self.hit_count, pads)
+            self.origin = self.origin - np.array(pad_lo) * res
+
+    def _cells(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        cells = karto_round((xy - self.origin) / self.resolution)
+        return cells[:, 1], cells[:, 0]
+
+    def add_scan(self, pose: np.ndarray, scan: ScanPoints) -> None:
+        """Add one scan's rays at its pose (the incremental update)."""
+        origins, ends, is_hit, starts = self._rays([pose], [scan])
+        everything = np.vstack([origins, ends])
+        self._ensure_covers(everything.min(axis=0), everything.max(axis=0))
+        o_rows, o_cols = self._cells(origins)
+        e_rows, e_cols = self._cells(ends)
+        trace_rays(self.pass_count, self.hit_count, o_rows, o_cols, starts, e_rows, e_cols,
+                   is_hit)
+
+    def rebuild(self, poses, scans, *, threads: int = 2) -> None:
+        """Clear and add all scans at (corrected) poses, in parallel over scan groups."""
+        self.clear()
+        if len(scans) == 0:
+            return
+        origins, ends, is_hit, starts = self._rays(poses, scans)
+        everything = np.vstack([origins, ends])
+        self._ensure_covers(everything.min(axis=0), everything.max(axis=0))
+        o_rows, o_cols = self._cells(origins)
+        e_rows, e_cols = self._cells(ends)
+        height, width = self.pass_count.shape
+        chunks = max(1, min(threads, len(scans)))
+        self.pass_count, self.hit_count = trace_rays_parallel(
+            height, width, chunks, o_rows, o_cols, starts, e_rows, e_cols, is_hit)
+
+    def to_map(self) -> GridMap:
+        """Return the map as int8 cells (-1 unknown, 0 free, 100 occupied)."""
+        data = occupancy_values(self.pass_count, self.hit_count, self.min_pass_through,
+                                self.occupancy_threshold)
+        corner = self.origin - 0.5 * self.resolution
+        return GridMap(data, self.resolution, corner)

@@ -1,0 +1,220 @@
+"""
+Every numba kernel of the core, each with a plain-numpy twin in test/test_kernels.py.
+
+Grids are row-major [row = y cell, col = x cell]. Kernels take only arrays and scalars.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+# numba caches compiled kernels beside this file; in a read-only install (a colcon install
+# space, a system site-packages) point it at the user's cache instead, before numba loads.
+if 'NUMBA_CACHE_DIR' not in os.environ and not os.access(Path(__file__).parent, os.W_OK):
+    os.environ['NUMBA_CACHE_DIR'] = str(Path.home() / '.cache' / 'slam_py' / 'numba')
+
+import numba  # noqa: E402
+import numpy as np  # noqa: E402
+
+OCCUPIED = 100  # Karto's GridStates_Occupied: the top value of the lookup grid
+
+
+@numba.njit(cache=True)
+def facing_points_mask(points, viewpoint_x, viewpoint_y):
+    """
+    Mark the points of one scan (in beam order) that face the viewpoint.
+
+    Karto's ScanMatcher::FindValidPoints: walking the scan, a stretch of points more than
+    0.1 m from the last kept reference point is kept when it turns counterclockwise as seen
+    from the viewpoint (the surface faces it), and dropped otherwise.
+    """
+    n = points.shape[0]
+    keep = np.zeros(n, dtype=np.bool_)
+    if n == 0:
+        return keep
+    min_sq = 0.1 * 0.1
+    first_x = points[0, 0]
+    first_y = points[0, 1]
+    trailing = 0
+    for i in range(n):
+        cx = points[i, 0]
+        cy = points[i, 1]
+        dx = first_x - cx
+        dy = first_y - cy
+        if dx * dx + dy * dy > min_sq:
+            a = viewpoint_y - first_y
+            b = first_x - viewpoint_x
+            c = first_y * viewpoint_x - first_x * viewpoint_y
+            side = cx * a + cy * b + c
+            first_x = cx
+            first_y = cy
+            if side < 0.0:
+                trailing = i
+            else:
+                for j in range(trailing, i):
+                    keep[j] = True
+                trailing = i
+    return keep
+
+
+@numba.njit(cache=True)
+def smear_points(grid, rows, cols, kernel):
+    """
+    Stamp a smear kernel (max-composited) at each cell (rows[i], cols[i]) of a uint8 grid.
+
+    Karto's CorrelationGrid::SmearPoint: each cell keeps the largest kernel value that
+    reaches it; cells outside the grid are skipped.
+    """
+    height, width = grid.shape
+    half = kernel.shape[0] // 2
+    for i in range(rows.shape[0]):
+        r0 = rows[i]
+        c0 = cols[i]
+        if r0 < 0 or r0 >= height or c0 < 0 or c0 >= width:
+            continue
+        if grid[r0, c0] == OCCUPIED:
+            continue  # an identical kernel is already there
+        c_lo = max(c0 - half, 0)
+        c_hi = min(c0 + half + 1, width)
+        k_lo = c_lo - c0 + half
+        k_hi = c_hi - c0 + half
+        for kr in range(-half, half + 1):
+            r = r0 + kr
+            if r < 0 or r >= height:
+                continue
+            # a whole-row ufunc on slices: no per-cell index checks, so it vectorises
+            row = grid[r, c_lo:c_hi]
+            np.maximum(row, kernel[kr + half, k_lo:k_hi], row)
+
+
+@numba.njit(cache=True, parallel=True)
+def correlate(grid, offset_rows, offset_cols, row0, col0, step, ny, nx):
+    """
+    Sum the grid under each angle's point set for every position of a window.
+
+    Olson 2009 / Karto's ScanMatcher::GetResponse, for all poses at once: for angle a and
+    position (row0 + step * y, col0 + step * x) the sum over points i of
+    grid[row + offset_rows[a, i], col + offset_cols[a, i]]; points that fall off the grid add
+    nothing. Parallel over angles.
+
+    :returns: (angles, ny, nx) int32 sums.
+    """
+    height, width = grid.shape
+    n_angles, n_points = offset_rows.shape
+    out = np.zeros((n_angles, ny, nx), dtype=np.int32)
+    span = step * (nx - 1) + 1
+    flat = grid.ravel()
+    row_step = np.uintp(step * width)
+    col_step = np.uintp(step)
+    for a in numba.prange(n_angles):
+        acc = np.zeros((ny, nx), dtype=np.int32)
+        for i in range(n_points):
+            r_first = row0 + offset_rows[a, i]
+            c_first = col0 + offset_cols[a, i]
+            r_last = r_first + step * (ny - 1)
+            if r_first >= 0 and r_last < height and c_first >= 0 and c_first + span <= width:
+                # unsigned flat indices: no negative-index handling, a tight loop
+                base = np.uintp(r_first * width + c_first)
+                for y in range(ny):
+                    index = base + np.uintp(y) * row_step
+                    for x in range(nx):
+                        acc[y, x] += flat[index + np.uintp(x) * col_step]
+            else:
+                for y in range(ny):
+                    r = r_first + step * y
+                    if r < 0 or r >= height:
+                        continue
+                    for x in range(nx):
+                        c = c_first + step * x
+                        if 0 <= c < width:
+                            acc[y, x] += grid[r, c]
+        out[a] = acc
+    return out
+
+
+@numba.njit(cache=True)
+def trace_rays(pass_count, hit_count, origin_rows, origin_cols, starts, end_rows, end_cols,
+               is_hit):
+    """
+    Count beam passes and hits along every ray of a batch of scans (Bresenham), as Karto.
+
+    Scan s casts rays from (origin_rows[s], origin_cols[s]) to the ends starts[s] to
+    starts[s + 1]. Every cell of a ray up to, not including, its end gets one pass; the end
+    cell of a hit gets a pass and a hit; the end of a free ray (a beam beyond
+    max_laser_range) gets nothing. Cells off the grid are skipped.
+    """
+    height, width = pass_count.shape
+    for s in range(origin_rows.shape[0]):
+        r0 = origin_rows[s]
+        c0 = origin_cols[s]
+        for k in range(starts[s], starts[s + 1]):
+            r = r0
+            c = c0
+            r1 = end_rows[k]
+            c1 = end_cols[k]
+            dr = abs(r1 - r)
+            dc = abs(c1 - c)
+            sr = 1 if r1 > r else -1
+            sc = 1 if c1 > c else -1
+            err = dc - dr
+            while r != r1 or c != c1:
+                if 0 <= r < height and 0 <= c < width:
+                    pass_count[r, c] += 1
+                e2 = 2 * err
+                if e2 > -dr:
+                    err -= dr
+                    c += sc
+                if e2 < dc:
+                    err += dc
+                    r += sr
+            if is_hit[k] and 0 <= r1 < height and 0 <= c1 < width:
+                pass_count[r1, c1] += 1
+                hit_count[r1, c1] += 1
+
+
+@numba.njit(cache=True, parallel=True)
+def trace_rays_parallel(height, width, n_chunks, origin_rows, origin_cols, starts, end_rows,
+                        end_cols, is_hit):
+    """
+    Run trace_rays over n_chunks groups of scans in parallel and add up their counts.
+
+    :returns: (pass_count, hit_count) int32 grids of the given shape.
+    """
+    n_scans = origin_rows.shape[0]
+    passes = np.zeros((n_chunks, height, width), dtype=np.int32)
+    hits = np.zeros((n_chunks, height, width), dtype=np.int32)
+    for chunk in numba.prange(n_chunks):
+        lo = chunk * n_scans // n_chunks
+        hi = (chunk + 1) * n_scans // n_chunks
+        trace_rays(passes[chunk], hits[chunk], origin_rows[lo:hi], origin_cols[lo:hi],
+                   starts[lo:hi + 1], end_rows, end_cols, is_hit)
+    pass_count = passes[0].copy()
+    hit_count = hits[0].copy()
+    for chunk in range(1, n_chunks):
+        pass_count += passes[chunk]
+        hit_count += hits[chunk]
+    return pass_count, hit_count
+
+
+@numba.njit(cache=True, parallel=True)
+def occupancy_values(pass_count, hit_count, min_pass_through, occupancy_threshold):
+    """
+    Turn pass and hit counts into -1 unknown, 0 free, 100 occupied (Karto's UpdateCell).
+
+    A cell is decided once it has more than min_pass_through passes; it is occupied when
+    hits / passes exceeds occupancy_threshold.
+    """
+    height, width = pass_count.shape
+    out = np.empty((height, width), dtype=np.int8)
+    for r in numba.prange(height):
+        for c in range(width):
+            passes = pass_count[r, c]
+            if passes > min_pass_through:
+                if hit_count[r, c] / passes > occupancy_threshold:
+                    out[r, c] = 100
+                else:
+                    out[r, c] = 0
+            else:
+                out[r, c] = -1
+    return out

@@ -1,0 +1,301 @@
+"""
+The correlative scan matcher, with Karto's semantics as slam_toolbox configures it.
+
+Olson 2009 (real-time correlative scan matching): the reference scans are rasterised into
+a lookup grid smeared by a Gaussian; every candidate pose (x, y, theta) of a window is
+scored by summing the grid under the scan's points; the best score wins and the spread
+of good scores gives the covariance. Karto's coarse-to-fine variant, reproduced here:
+
+1. coarse pass: positions over +-half the window at twice the grid resolution, angles
+   over +-coarse_search_angle_offset at coarse_angle_resolution;
+2. the motion penalties: response * max(min_penalty, 1 - 0.2 d^2 / variance) for distance
+   and angle from the prediction (the variances are slam_toolbox's squared YAML values);
+3. response expansion: if no pose scores, widen the angle range by 20 degrees, up to 3x;
+4. fine pass around the coarse optimum: +-1 cell at the grid resolution, and
+   +-half a coarse angle step at fine_search_angle_offset;
+5. covariance: positional from the coarse response surface, angular from the fine one.
+
+Where Karto is slow this is not: the lookup grid only covers the cells the scan can reach
+from the window instead of a fixed 2451 x 2451 grid, the rotated point sets are computed once
+per angle, and the correlation runs in parallel over angles (numba).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+import math
+
+import numpy as np
+
+from slam_py.core.kernels import correlate, OCCUPIED, smear_points
+
+MAX_VARIANCE = 500.0  # Karto's variance for a dimension the match says nothing about
+DISTANCE_PENALTY_GAIN = 0.2
+ANGLE_PENALTY_GAIN = 0.2
+TOLERANCE = 1e-6  # Karto's KT_TOLERANCE, for "equal" responses
+EXPANSION_STEP = math.radians(20.0)
+EXPANSION_TRIES = 3
+
+
+@dataclass(frozen=True)
+class MatcherConfig:
+    """
+    One search window's settings (Karto's ScanMatcher and Mapper parameters).
+
+    distance_variance and angle_variance are the variances Karto uses, i.e. the squares of
+    slam_toolbox's YAML penalties (SlamParams.distance_variance and angle_variance).
+    """
+
+    search_size: float = 0.5
+    resolution: float = 0.01
+    smear_deviation: float = 0.1
+    range_threshold: float = 20.0
+    distance_variance: float = 0.25
+    angle_variance: float = 1.0
+    minimum_distance_penalty: float = 0.5
+    minimum_angle_penalty: float = 0.9
+    coarse_search_angle_offset: float = 0.349
+    coarse_angle_resolution: float = 0.0349
+    fine_search_angle_resolution: float = 0.00349
+    use_response_expansion: bool = True
+
+    @classmethod
+    def sequential(cls, params, range_threshold: float | None = None) -> MatcherConfig:
+        """Return the sequential matcher's settings from SlamParams."""
+        return cls._from(params, params.correlation_search_space_dimension,
+                         params.correlation_search_space_resolution,
+                         params.correlation_search_space_smear_deviation, range_threshold)
+
+    @classmethod
+    def loop(cls, params, range_threshold: float | None = None) -> MatcherConfig:
+        """Return the loop matcher's settings from SlamParams."""
+        return cls._from(params, params.loop_search_space_dimension,
+                         params.loop_search_space_resolution,
+                         params.loop_search_space_smear_deviation, range_threshold)
+
+    @classmethod
+    def _from(cls, params, size, resolution, smear, range_threshold) -> MatcherConfig:
+        return cls(
+            search_size=size, resolution=resolution, smear_deviation=smear,
+            range_threshold=params.max_laser_range if range_threshold is None
+            else range_threshold,
+            distance_variance=params.distance_variance, angle_variance=params.angle_variance,
+            minimum_distance_penalty=params.minimum_distance_penalty,
+            minimum_angle_penalty=params.minimum_angle_penalty,
+            coarse_search_angle_offset=params.coarse_search_angle_offset,
+            coarse_angle_resolution=params.coarse_angle_resolution,
+            fine_search_angle_resolution=params.fine_search_angle_offset,
+            use_response_expansion=params.use_response_expansion)
+
+
+@dataclass(frozen=True)
+class MatchResult:
+    """The matched pose, its covariance (x, y, theta) and the responses in [0, 1]."""
+
+    pose: np.ndarray
+    covariance: np.ndarray
+    response: float
+    coarse_response: float
+
+
+def karto_round(values):
+    """Round half up, as Karto's math::Round (numpy rounds half to even)."""
+    return np.floor(np.asarray(values) + 0.5).astype(np.int64)
+
+
+def smear_kernel(smear_deviation: float, resolution: float) -> np.ndarray:
+    """Karto's CorrelationGrid kernel: a Gaussian out to 2 deviations, scaled to 0..100."""
+    half = int(karto_round(2.0 * smear_deviation / resolution))
+    steps = np.arange(-half, half + 1) * resolution
+    dist2 = steps[None, :] ** 2 + steps[:, None] ** 2
+    z = np.exp(-0.5 * dist2 / smear_deviation ** 2)
+    return karto_round(z * OCCUPIED).astype(np.uint8)
+
+
+def symmetric_steps(offset: float, resolution: float) -> np.ndarray:
+    """Return the steps -offset..+offset at a resolution, as Karto counts them."""
+    n = int(karto_round(offset * 2.0 / resolution)) + 1
+    return -offset + resolution * np.arange(n)
+
+
+def penalties(dx, dy, dtheta, config: MatcherConfig):
+    """Return Karto's motion penalty factor for offsets from the search centre."""
+    distance = 1.0 - DISTANCE_PENALTY_GAIN * (dx * dx + dy * dy) / config.distance_variance
+    angle = 1.0 - ANGLE_PENALTY_GAIN * dtheta * dtheta / config.angle_variance
+    return (np.maximum(distance, config.minimum_distance_penalty)
+            * np.maximum(angle, config.minimum_angle_penalty))
+
+
+class LookupGrid:
+    """
+    The smeared lookup grid of the reference points around one search centre.
+
+    It covers the cells from low to high (row, col offsets from the centre's cell) plus the
+    kernel's reach. Cell (row, col) has its centre at origin + (col, row) * resolution; the
+    search centre lies exactly on a cell centre, so window offsets are whole cells.
+    """
+
+    def __init__(self, reference: np.ndarray, centre_xy: np.ndarray, low: tuple[int, int],
+                 high: tuple[int, int], config: MatcherConfig, kernel: np.ndarray) -> None:
+        res = config.resolution
+        half_kernel = kernel.shape[0] // 2
+        # Only reference points within the range threshold of the centre (Karto's grid ROI).
+        near = np.all(np.abs(reference - centre_xy) <= config.range_threshold, axis=1)
+        reference = reference[near]
+        self.centre_cell = (half_kernel - low[0], half_kernel - low[1])
+        self.origin = centre_xy - np.array([self.centre_cell[1], self.centre_cell[0]]) * res
+        self.resolution = res
+        shape = (high[0] - low[0] + 2 * half_kernel + 1, high[1] - low[1] + 2 * half_kernel + 1)
+        self.grid = np.zeros(shape, dtype=np.uint8)
+        cells = karto_round((reference - self.origin) / res)
+        smear_points(self.grid, cells[:, 1], cells[:, 0], kernel)
+
+    def cell_of(self, xy: np.ndarray) -> np.ndarray:
+        """Return the (row, col) cell of world positions (..., 2)."""
+        cells = karto_round((np.asarray(xy) - self.origin) / self.resolution)
+        return cells[..., ::-1]
+
+
+class CorrelativeScanMatcher:
+    """Match a scan against reference points; see the module docstring for the search."""
+
+    def __init__(self, config: MatcherConfig) -> None:
+        self.config = config
+        self._kernel = smear_kernel(config.smear_deviation, config.resolution)
+        side = int(karto_round(config.search_size / config.resolution)) + 1
+        self._window_offset = 0.5 * (side - 1) * config.resolution
+
+    def match(self, hits: np.ndarray, predicted_pose: np.ndarray, reference: np.ndarray, *,
+              penalize: bool = True, refine: bool = True) -> MatchResult:
+        """
+        Find the pose of a scan against reference points.
+
+        :param hits: (N, 2) scan points in the scan's own (base) frame.
+        :param predicted_pose: [x, y, theta], the search centre (from odometry).
+        :param reference: (M, 2) reference points in the map frame.
+        :param penalize: apply the motion penalties (Karto's doPenalize).
+        :param refine: run the fine pass (Karto's doRefineMatch).
+        """
+        cfg = self.config
+        centre = np.asarray(predicted_pose, dtype=float)
+        if len(hits) == 0 or len(reference) == 0:
+            cov = np.diag([MAX_VARIANCE, MAX_VARIANCE, 4.0 * cfg.coarse_angle_resolution ** 2])
+            return MatchResult(centre.copy(), cov, 0.0, 0.0)
+        hits = np.asarray(hits, dtype=float)
+        angle_offset = cfg.coarse_search_angle_offset
+        tries = EXPANSION_TRIES if cfg.use_response_expansion else 0
+        for attempt in range(tries + 1):
+            dth = symmetric_steps(angle_offset, cfg.coarse_angle_resolution)
+            rows, cols = self._offsets(hits, centre[2] + dth, cfg.resolution)
+            lookup = self._lookup(reference, centre, rows, cols)
+            coarse = self._coarse(lookup, rows, cols, centre, dth, penalize)
+            if coarse[2] > TOLERANCE or attempt == tries:
+                break
+            angle_offset += EXPANSION_STEP
+        mean, covariance, response = coarse
+        coarse_response = response
+        if refine:
+            mean, angular_variance, response = self._fine(lookup, hits, mean, penalize)
+            covariance[2, 2] = angular_variance
+        return MatchResult(mean, covariance, min(response, 1.0), min(coarse_response, 1.0))
+
+    def _lookup(self, reference, centre, rows, cols) -> LookupGrid:
+        """Build the grid over every cell the rotated scan can reach from the window."""
+        # The window, the fine pass's +-1 cell, and 2 cells for the arc between angle steps.
+        pad = int(karto_round(self._window_offset / self.config.resolution)) + 3
+        low = (int(rows.min()) - pad, int(cols.min()) - pad)
+        high = (int(rows.max()) + pad, int(cols.max()) + pad)
+        return LookupGrid(reference, centre[:2], low, high, self.config, self._kernel)
+
+    def _offsets(self, hits, angles, resolution):
+        """Return (angles, points) row and column cell offsets of the rotated scan."""
+        c = np.cos(angles)[:, None]
+        s = np.sin(angles)[:, None]
+        x = c * hits[None, :, 0] - s * hits[None, :, 1]
+        y = s * hits[None, :, 0] + c * hits[None, :, 1]
+        return karto_round(y / resolution), karto_round(x / resolution)
+
+    def _coarse(self, lookup, rows, cols, centre, dth, penalize):
+        """Coarse pass: the best mean pose, positional covariance and response."""
+        cfg = self.config
+        step = 2 * cfg.resolution
+        dxy = symmetric_steps(self._window_offset, step)
+        row0, col0 = lookup.centre_cell
+        first = int(karto_round(dxy[0] / cfg.resolution))
+        sums = correlate(lookup.grid, rows, cols, row0 + first, col0 + first, 2, len(dxy),
+                         len(dxy))
+        response = sums / (rows.shape[1] * float(OCCUPIED))
+        if penalize:
+            response = response * penalties(dxy[None, None, :], dxy[None, :, None],
+                                            dth[:, None, None], cfg)
+        mean, best = _mean_of_best(response, centre[0] + dxy, centre[1] + dxy, centre[2] + dth)
+        covariance = self._positional_covariance(response.max(axis=0), best, mean, centre, dxy,
+                                                 step)
+        return mean, covariance, best
+
+    def _positional_covariance(self, surface, best, mean, centre, dxy, step):
+        """Karto's ComputePositionalCovariance over the coarse response surface."""
+        cfg = self.config
+        covariance = np.eye(3)
+        covariance[2, 2] = 4.0 * cfg.coarse_angle_resolution ** 2
+        if best < TOLERANCE:
+            covariance[0, 0] = covariance[1, 1] = MAX_VARIANCE
+            return covariance
+        good = surface >= best - 0.1
+        weights = np.where(good, surface, 0.0)
+        norm = weights.sum()
+        ox = dxy[None, :] - (mean[0] - centre[0])
+        oy = dxy[:, None] - (mean[1] - centre[1])
+        if norm > TOLERANCE:
+            min_variance = 0.1 * step * step
+            var_xx = max((weights * ox * ox).sum() / norm, min_variance)
+            var_yy = max((weights * oy * oy).sum() / norm, min_variance)
+            var_xy = (weights * ox * oy).sum() / norm
+            multiplier = 1.0 / best
+            covariance[:2, :2] = np.array([[var_xx, var_xy], [var_xy, var_yy]]) * multiplier
+        for i in range(2):
+            if abs(covariance[i, i]) < TOLERANCE:
+                covariance[i, i] = MAX_VARIANCE
+        return covariance
+
+    def _fine(self, lookup, hits, centre, penalize):
+        """Fine pass around the coarse mean: best mean pose, angular variance, response."""
+        cfg = self.config
+        res = cfg.resolution
+        dxy = symmetric_steps(0.5 * 2 * res, res)
+        dth = symmetric_steps(0.5 * cfg.coarse_angle_resolution, cfg.fine_search_angle_resolution)
+        angles = centre[2] + dth
+        rows, cols = self._offsets(hits, angles, res)
+        row0, col0 = lookup.cell_of(centre[:2] + dxy[0])
+        raw = correlate(lookup.grid, rows, cols, row0, col0, 1, len(dxy), len(dxy)) / (
+            len(hits) * float(OCCUPIED))
+        response = raw
+        if penalize:
+            response = raw * penalties(dxy[None, None, :], dxy[None, :, None],
+                                       dth[:, None, None], cfg)
+        mean, best = _mean_of_best(response, centre[0] + dxy, centre[1] + dxy, angles)
+        # Karto's ComputeAngularCovariance: unpenalised responses at the best cell.
+        row, col = lookup.cell_of(mean[:2])
+        at_best = correlate(lookup.grid, rows, cols, row, col, 1, 1, 1)[:, 0, 0]
+        at_best = at_best / (len(hits) * float(OCCUPIED))
+        good = at_best >= best - 0.1
+        norm = at_best[good].sum()
+        if norm > TOLERANCE:
+            # Karto compares absolute angles with a normalised difference here, a bug that
+            # inflates the variance away from heading 0; this uses the heading itself.
+            spread = (at_best[good] * (angles[good] - mean[2]) ** 2).sum()
+            if spread < TOLERANCE:
+                spread = cfg.fine_search_angle_resolution ** 2
+            variance = spread / norm
+        else:
+            variance = 1000.0 * cfg.fine_search_angle_resolution ** 2
+        return mean, variance, best
+
+
+def _mean_of_best(response: np.ndarray, xs: np.ndarray, ys: np.ndarray, angles: np.ndarray):
+    """Average the poses whose response equals the best (Karto), headings on the circle."""
+    best = float(response.max())
+    a_idx, y_idx, x_idx = np.nonzero(np.abs(response - best) < TOLERANCE)
+    heading = math.atan2(np.sin(angles[a_idx]).mean(), np.cos(angles[a_idx]).mean())
+    mean = np.array([xs[x_idx].mean(), ys[y_idx].mean(), heading])
+    return mean, best

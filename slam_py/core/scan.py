@@ -1,0 +1,158 @@
+"""
+Laser scans: ranges to points in the base frame, with every invalid beam counted.
+
+A beam is invalid when its range is NaN, +-inf, zero or negative, below the sensor's
+range_min (or min_laser_range), or at or beyond range_max (no return). A valid beam beyond
+max_laser_range is not a hit: like Karto's occupancy grid, it only clears free space up to
+max_laser_range. A scan with no valid beam, a zero or non-finite angle_increment, or a beam
+count that disagrees with its angles is rejected with its reason.
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+from dataclasses import dataclass, field
+import math
+
+import numpy as np
+
+# Reasons a whole scan is rejected (ScanRejected.reason), as counted in reports.
+REJECT_BAD_INCREMENT = 'bad_angle_increment'
+REJECT_BEAM_COUNT = 'beam_count_mismatch'
+REJECT_NO_VALID_BEAM = 'no_valid_beam'
+REJECT_BAD_LIMITS = 'bad_range_limits'
+
+# Reasons a single beam is invalid, as counted in ScanPoints.invalid.
+BEAM_NAN = 'nan'
+BEAM_INF = 'inf'
+BEAM_NONPOSITIVE = 'nonpositive'
+BEAM_TOO_SHORT = 'below_range_min'
+BEAM_NO_RETURN = 'at_or_beyond_range_max'
+
+
+class ScanRejected(ValueError):
+    """A scan that cannot be used at all; ``reason`` is one of the REJECT_* names."""
+
+    def __init__(self, reason: str, detail: str) -> None:
+        super().__init__(f'{reason}: {detail}')
+        self.reason = reason
+
+
+@dataclass(frozen=True)
+class LaserMount:
+    """Pose of the laser in the base frame; upside_down for a lidar mounted rolled by pi."""
+
+    x: float = 0.0
+    y: float = 0.0
+    yaw: float = 0.0
+    upside_down: bool = False
+
+
+@dataclass(frozen=True)
+class ScanGeometry:
+    """The LaserScan fields that say where each beam points and what its limits are."""
+
+    angle_min: float
+    angle_increment: float
+    range_min: float
+    range_max: float
+    angle_max: float | None = None
+
+    def beam_angles(self, n_beams: int) -> np.ndarray:
+        """Return the angle of each beam in the laser frame."""
+        return self.angle_min + self.angle_increment * np.arange(n_beams)
+
+    def check(self, n_beams: int) -> None:
+        """Raise ScanRejected if the geometry cannot describe n_beams beams."""
+        inc = self.angle_increment
+        if not math.isfinite(inc) or inc == 0.0:
+            raise ScanRejected(REJECT_BAD_INCREMENT, f'angle_increment is {inc!r}')
+        if not (math.isfinite(self.range_max) and self.range_max > 0.0
+                and math.isfinite(self.range_min) and self.range_min < self.range_max):
+            raise ScanRejected(REJECT_BAD_LIMITS,
+                               f'range_min {self.range_min!r}, range_max {self.range_max!r}')
+        if self.angle_max is not None:
+            expected = (self.angle_max - self.angle_min) / inc + 1.0
+            # Drivers differ by one on whether angle_max is the last beam or one past it.
+            if not math.isfinite(expected) or abs(expected - n_beams) > 1.0 + 1e-6:
+                raise ScanRejected(
+                    REJECT_BEAM_COUNT,
+                    f'{n_beams} ranges but angle_min {self.angle_min:.6g}, angle_max '
+                    f'{self.angle_max:.6g}, angle_increment {inc:.6g} give {expected:.1f}')
+
+
+@dataclass(frozen=True)
+class ScanPoints:
+    """
+    One scan converted for SLAM.
+
+    :param hits: (N, 2) endpoints of the valid beams within max_laser_range, base frame,
+        in beam order.
+    :param free_ends: (M, 2) points at max_laser_range along valid beams that reach beyond
+        it; they clear free space and mark nothing occupied.
+    :param origin: (2,) laser position in the base frame (where rays start).
+    :param invalid: invalid beams by reason.
+    :param n_beams: beams in the message.
+    """
+
+    hits: np.ndarray
+    free_ends: np.ndarray
+    origin: np.ndarray
+    invalid: Counter = field(default_factory=Counter)
+    n_beams: int = 0
+
+    @property
+    def n_invalid(self) -> int:
+        """Return the number of invalid beams."""
+        return sum(self.invalid.values())
+
+
+def _classify(ranges: np.ndarray, low: float, range_max: float) -> tuple[np.ndarray, Counter]:
+    """Return the mask of valid ranges and the invalid ones counted by reason."""
+    nan = np.isnan(ranges)
+    inf = np.isinf(ranges)
+    finite = ~(nan | inf)
+    with np.errstate(invalid='ignore'):
+        nonpositive = finite & (ranges <= 0.0)
+        short = finite & ~nonpositive & (ranges < low)
+        no_return = finite & (ranges >= range_max)
+    invalid = Counter({BEAM_NAN: int(nan.sum()), BEAM_INF: int(inf.sum()),
+                       BEAM_NONPOSITIVE: int(nonpositive.sum()), BEAM_TOO_SHORT: int(short.sum()),
+                       BEAM_NO_RETURN: int(no_return.sum())})
+    invalid = +invalid  # drop zero counts
+    valid = finite & ~nonpositive & ~short & ~no_return
+    return valid, invalid
+
+
+def scan_to_points(ranges, geometry: ScanGeometry, *, mount: LaserMount = LaserMount(),
+                   min_laser_range: float = 0.0, max_laser_range: float = 20.0) -> ScanPoints:
+    """
+    Convert one scan's ranges into base-frame points, or raise ScanRejected.
+
+    :param ranges: the ranges in m, one per beam.
+    :param geometry: the beam angles and the sensor's limits.
+    :param mount: the laser's pose in the base frame.
+    :param min_laser_range: beams shorter than this are invalid (slam_toolbox parameter).
+    :param max_laser_range: beams beyond this only clear free space (slam_toolbox parameter).
+    """
+    ranges = np.asarray(ranges, dtype=np.float64).ravel()
+    geometry.check(ranges.size)
+    valid, invalid = _classify(ranges, max(geometry.range_min, min_laser_range),
+                               geometry.range_max)
+    if not valid.any():
+        raise ScanRejected(REJECT_NO_VALID_BEAM,
+                           f'none of {ranges.size} beams is valid ({dict(invalid)})')
+    use_range = min(max_laser_range, geometry.range_max)
+    angles = geometry.beam_angles(ranges.size)
+    if mount.upside_down:
+        angles = -angles  # rolled by pi: the beam sweep is mirrored in the base frame
+    angles = angles + mount.yaw
+    reach = np.minimum(ranges, use_range)
+    x = mount.x + reach * np.cos(angles)
+    y = mount.y + reach * np.sin(angles)
+    points = np.stack([x, y], axis=1)
+    beyond = valid & (ranges > use_range)
+    hits = points[valid & ~beyond]
+    return ScanPoints(hits=np.ascontiguousarray(hits), free_ends=points[beyond],
+                      origin=np.array([mount.x, mount.y]), invalid=invalid,
+                      n_beams=int(ranges.size))

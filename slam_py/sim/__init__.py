@@ -1,0 +1,1 @@
+"""Synthetic worlds, a lidar, robot paths and odometry with ground truth (numpy only)."""
