@@ -21,8 +21,11 @@ test: setup
 lint: setup
 	$(PY) -m pytest -q test/test_flake8.py test/test_pep257.py
 
+# Benchmarks print tables against the peers (installed here only, never for the tests).
 bench: setup
+	$(PY) -m pip install -q -r bench/requirements.txt 2>/dev/null
 	$(PY) bench/matcher.py
+	$(PY) bench/grid.py
 
 # Re-pin the transitive set after changing requirements.txt.
 lock: setup

@@ -134,40 +134,59 @@ def correlate(grid, offset_rows, offset_cols, row0, col0, step, ny, nx):
 
 
 @numba.njit(cache=True)
+def _trace_line(pass_count, r0, c0, r1, c1):
+    """
+    Add one pass to every cell of a line, both ends included (Karto's Grid::TraceLine).
+
+    Karto's Bresenham: step along the longer axis from the lower end, cells off the grid
+    skipped. The cells chosen depend on that orientation, so it is kept as Karto has it.
+    """
+    height, width = pass_count.shape
+    x0, y0, x1, y1 = c0, r0, c1, r1
+    steep = abs(y1 - y0) > abs(x1 - x0)
+    if steep:
+        x0, y0 = y0, x0
+        x1, y1 = y1, x1
+    if x0 > x1:
+        x0, x1 = x1, x0
+        y0, y1 = y1, y0
+    delta_x = x1 - x0
+    delta_y = abs(y1 - y0)
+    error = 0
+    y_step = 1 if y0 < y1 else -1
+    y = y0
+    for x in range(x0, x1 + 1):
+        if steep:
+            col, row = y, x
+        else:
+            col, row = x, y
+        error += delta_y
+        if 2 * error >= delta_x:
+            y += y_step
+            error -= delta_x
+        if 0 <= row < height and 0 <= col < width:
+            pass_count[row, col] += 1
+
+
+@numba.njit(cache=True)
 def trace_rays(pass_count, hit_count, origin_rows, origin_cols, starts, end_rows, end_cols,
                is_hit):
     """
-    Count beam passes and hits along every ray of a batch of scans (Bresenham), as Karto.
+    Count beam passes and hits along every ray of a batch of scans, as Karto's OccupancyGrid.
 
     Scan s casts rays from (origin_rows[s], origin_cols[s]) to the ends starts[s] to
-    starts[s + 1]. Every cell of a ray up to, not including, its end gets one pass; the end
-    cell of a hit gets a pass and a hit; the end of a free ray (a beam beyond
-    max_laser_range) gets nothing. Cells off the grid are skipped.
+    starts[s + 1]. Every cell of a ray, both ends included, gets one pass (TraceLine); the
+    end cell of a hit then gets one more pass and a hit (Karto's RayTrace for a valid end
+    point); a free ray (a beam beyond max_laser_range) gets nothing more.
     """
     height, width = pass_count.shape
     for s in range(origin_rows.shape[0]):
         r0 = origin_rows[s]
         c0 = origin_cols[s]
         for k in range(starts[s], starts[s + 1]):
-            r = r0
-            c = c0
             r1 = end_rows[k]
             c1 = end_cols[k]
-            dr = abs(r1 - r)
-            dc = abs(c1 - c)
-            sr = 1 if r1 > r else -1
-            sc = 1 if c1 > c else -1
-            err = dc - dr
-            while r != r1 or c != c1:
-                if 0 <= r < height and 0 <= c < width:
-                    pass_count[r, c] += 1
-                e2 = 2 * err
-                if e2 > -dr:
-                    err -= dr
-                    c += sc
-                if e2 < dc:
-                    err += dc
-                    r += sr
+            _trace_line(pass_count, r0, c0, r1, c1)
             if is_hit[k] and 0 <= r1 < height and 0 <= c1 < width:
                 pass_count[r1, c1] += 1
                 hit_count[r1, c1] += 1

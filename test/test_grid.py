@@ -1,0 +1,87 @@
+"""The occupancy grid: Karto's pass/hit semantics, growth, incremental equals rebuild."""
+
+import numpy as np
+from slam_py.core.grid import OccupancyGrid
+from slam_py.core.scan import scan_to_points, ScanGeometry
+from slam_py.sim.lidar import cast, LidarModel
+from slam_py.sim.scenarios import geometry_of
+from slam_py.sim.world import room
+
+
+def one_beam_scan(length, range_max=10.0):
+    return scan_to_points([length], ScanGeometry(0.0, 0.1, 0.05, range_max), max_laser_range=5.0)
+
+
+def cell_value(grid_map, x, y):
+    col = int((x - grid_map.origin[0]) / grid_map.resolution)
+    row = int((y - grid_map.origin[1]) / grid_map.resolution)
+    return grid_map.data[row, col]
+
+
+def test_min_pass_through_and_threshold():
+    """Decided after more than min_pass_through passes; a hit end counts twice (Karto)."""
+    grid = OccupancyGrid(0.1, min_pass_through=2, occupancy_threshold=0.1)
+    grid.add_scan(np.zeros(3), one_beam_scan(1.0))
+    assert cell_value(grid.to_map(), 1.0, 0.0) == -1  # 2 passes, 1 hit
+    grid.add_scan(np.zeros(3), one_beam_scan(1.0))
+    grid_map = grid.to_map()
+    assert cell_value(grid_map, 1.0, 0.0) == 100  # 4 passes, 2 hits
+    assert cell_value(grid_map, 0.5, 0.0) == -1  # passed through twice
+    grid.add_scan(np.zeros(3), one_beam_scan(1.0))
+    grid_map = grid.to_map()
+    assert cell_value(grid_map, 0.5, 0.0) == 0  # 3 passes, never hit
+    assert cell_value(grid_map, 1.5, 0.0) == -1  # beyond the hit: never seen
+    # A cell hit in few of its passes is free: the threshold is on hits / passes.
+    strict = OccupancyGrid(0.1, min_pass_through=0, occupancy_threshold=0.6)
+    strict.add_scan(np.zeros(3), one_beam_scan(1.0))
+    assert cell_value(strict.to_map(), 1.0, 0.0) == 0  # 1 hit in 2 passes = 0.5
+
+
+def test_beam_beyond_max_laser_range_only_clears():
+    """A beam longer than max_laser_range clears up to it and marks nothing occupied."""
+    grid = OccupancyGrid(0.1, min_pass_through=0, occupancy_threshold=0.1)
+    grid.add_scan(np.zeros(3), one_beam_scan(8.0))
+    grid_map = grid.to_map()
+    assert cell_value(grid_map, 4.0, 0.0) == 0
+    assert not (grid_map.data == 100).any()
+    assert cell_value(grid_map, 6.0, 0.0) == -1
+
+
+def test_grid_grows_and_incremental_equals_rebuild():
+    """Scans far apart grow the grid; tracing one by one equals the parallel rebuild."""
+    model = LidarModel(180, 2 * np.pi, 0.1, 12.0, 0.0)
+    world = room(8.0, 6.0)
+    far = room(8.0, 6.0).segments + np.array([30.0, 0.0, 30.0, 0.0])
+    world = type(world)(np.vstack([world.segments, far]))
+    poses = np.array([[2.0, 2.0, 0.0], [4.0, 3.0, 1.0], [32.0, 2.0, 0.5], [36.0, 4.0, -2.0]])
+    scans = [scan_to_points(cast(world, p, model), geometry_of(model)) for p in poses]
+    incremental = OccupancyGrid(0.05, min_pass_through=0)
+    for pose, scan in zip(poses, scans):
+        incremental.add_scan(pose, scan)
+    rebuilt = OccupancyGrid(0.05, min_pass_through=0)
+    rebuilt.rebuild(poses, scans)
+    a, b = incremental.to_map(), rebuilt.to_map()
+    # Same world cells whatever the growth history: compare where both grids lie.
+    shift = np.round((b.origin - a.origin) / 0.05).astype(int)  # b's (0, 0) in a's cells
+    lo = np.maximum(shift, 0)
+    hi = np.minimum(shift + b.data.shape[::-1], a.data.shape[::-1])
+    window_a = a.data[lo[1]:hi[1], lo[0]:hi[0]]
+    window_b = b.data[lo[1] - shift[1]:hi[1] - shift[1], lo[0] - shift[0]:hi[0] - shift[0]]
+    assert window_a.size > 0.8 * a.data.size
+    np.testing.assert_array_equal(window_a, window_b)
+    assert ((a.data != -1).sum()) == ((b.data != -1).sum())
+    assert (b.data == 100).sum() > 100 and b.data.shape[1] * 0.05 > 38.0
+
+
+def test_walls_are_occupied_where_the_world_has_them():
+    """A mapped room's walls are occupied cells and its inside is free."""
+    model = LidarModel(360, 2 * np.pi, 0.1, 12.0, 0.0)
+    world = room(8.0, 6.0, clutter=False)
+    poses = np.array([[2.0, 2.0, 0.0], [6.0, 4.0, 0.0], [4.0, 3.0, 0.0]])
+    grid = OccupancyGrid(0.05, min_pass_through=0)
+    grid.rebuild(poses, [scan_to_points(cast(world, p, model), geometry_of(model))
+                         for p in poses])
+    grid_map = grid.to_map()
+    assert cell_value(grid_map, 4.0, 3.0) == 0
+    assert cell_value(grid_map, 4.0, 6.0 - 0.01) == 100 or cell_value(grid_map, 4.0, 6.01) == 100
+    assert cell_value(grid_map, 8.0 + 0.01, 3.0) == 100 or cell_value(grid_map, 7.99, 3.0) == 100

@@ -1,0 +1,153 @@
+"""Every numba kernel agrees with a plain-numpy twin written from its definition."""
+
+import numpy as np
+from slam_py.core import kernels
+
+
+def facing_twin(points, viewpoint):
+    """Karto's FindValidPoints as a plain loop over a Python list."""
+    keep = [False] * len(points)
+    first = points[0]
+    trailing = 0
+    for i, current in enumerate(points):
+        if np.sum((first - current) ** 2) > 0.01:
+            a = viewpoint[1] - first[1]
+            b = first[0] - viewpoint[0]
+            c = first[1] * viewpoint[0] - first[0] * viewpoint[1]
+            side = current[0] * a + current[1] * b + c
+            first = current
+            if side >= 0.0:
+                for j in range(trailing, i):
+                    keep[j] = True
+            trailing = i
+    return np.array(keep)
+
+
+def test_facing_points_mask_matches_twin():
+    """Points facing the viewpoint are kept, the far side of a box is dropped."""
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        points = np.cumsum(rng.normal(0, 0.2, (80, 2)), axis=0)
+        view = rng.normal(0, 2, 2)
+        np.testing.assert_array_equal(kernels.facing_points_mask(points, view[0], view[1]),
+                                      facing_twin(points, view))
+    # A square's walls seen from inside all face the viewpoint; seen from outside, the far
+    # side is dropped.
+    t = np.linspace(0, 1, 50, endpoint=False)
+    square = np.concatenate([np.stack([t, 0 * t], 1), np.stack([1 + 0 * t, t], 1),
+                             np.stack([1 - t, 1 + 0 * t], 1), np.stack([0 * t, 1 - t], 1)])
+    inside = kernels.facing_points_mask(square, 0.5, 0.5)
+    outside = kernels.facing_points_mask(square, 0.5, -3.0)
+    assert inside.sum() > outside.sum() > 0
+
+
+def smear_twin(shape, rows, cols, kernel):
+    grid = np.zeros(shape, dtype=np.uint8)
+    half = kernel.shape[0] // 2
+    padded = np.zeros((shape[0] + 2 * half, shape[1] + 2 * half), dtype=np.uint8)
+    for r, c in zip(rows, cols):
+        if 0 <= r < shape[0] and 0 <= c < shape[1] and padded[r + half, c + half] != 100:
+            window = padded[r:r + 2 * half + 1, c:c + 2 * half + 1]
+            np.maximum(window, kernel, out=window)
+    grid[:] = padded[half:half + shape[0], half:half + shape[1]]
+    return grid
+
+
+def test_smear_points_matches_twin():
+    """Max-composited kernels, clipped at the edges; off-grid or already-full centres skipped."""
+    rng = np.random.default_rng(4)
+    kernel = rng.integers(0, 100, (7, 7)).astype(np.uint8)
+    kernel[2:5, 2:5] = kernels.OCCUPIED  # neighbours at 100 too, as Karto's narrow kernels
+    rows = rng.integers(-3, 43, 200)
+    cols = rng.integers(-3, 33, 200)
+    grid = np.zeros((40, 30), dtype=np.uint8)
+    kernels.smear_points(grid, rows, cols, kernel)
+    np.testing.assert_array_equal(grid, smear_twin((40, 30), rows, cols, kernel))
+
+
+def correlate_twin(grid, offset_rows, offset_cols, row0, col0, step, ny, nx):
+    out = np.zeros((offset_rows.shape[0], ny, nx), dtype=np.int64)
+    for a in range(offset_rows.shape[0]):
+        for y in range(ny):
+            for x in range(nx):
+                r = row0 + step * y + offset_rows[a]
+                c = col0 + step * x + offset_cols[a]
+                ok = (r >= 0) & (r < grid.shape[0]) & (c >= 0) & (c < grid.shape[1])
+                out[a, y, x] = grid[r[ok], c[ok]].astype(np.int64).sum()
+    return out
+
+
+def test_correlate_matches_twin_inside_and_at_edges():
+    """Window sums agree, including points that fall off the grid."""
+    rng = np.random.default_rng(5)
+    grid = rng.integers(0, 101, (60, 70)).astype(np.uint8)
+    offset_rows = rng.integers(-40, 40, (4, 50))
+    offset_cols = rng.integers(-40, 40, (4, 50))
+    for row0, col0, step, ny, nx in ((30, 35, 2, 5, 6), (5, 60, 1, 3, 3), (30, 30, 1, 1, 1)):
+        got = kernels.correlate(grid, offset_rows, offset_cols, row0, col0, step, ny, nx)
+        np.testing.assert_array_equal(
+            got, correlate_twin(grid, offset_rows, offset_cols, row0, col0, step, ny, nx))
+
+
+def karto_line_twin(r0, c0, r1, c1):
+    """Cells of Karto's TraceLine from (r0, c0) to (r1, c1), both ends, as a list."""
+    x0, y0, x1, y1 = c0, r0, c1, r1
+    steep = abs(y1 - y0) > abs(x1 - x0)
+    if steep:
+        x0, y0, x1, y1 = y0, x0, y1, x1
+    if x0 > x1:
+        x0, x1, y0, y1 = x1, x0, y1, y0
+    cells, error, y = [], 0, y0
+    for x in range(x0, x1 + 1):
+        cells.append((x, y) if steep else (y, x))
+        error += abs(y1 - y0)
+        if 2 * error >= x1 - x0:
+            y += 1 if y0 < y1 else -1
+            error -= x1 - x0
+    return cells
+
+
+def test_trace_rays_matches_twin():
+    """A pass on every cell of each ray; one more pass and a hit at a hit's end."""
+    rng = np.random.default_rng(6)
+    shape = (30, 40)
+    origins = rng.integers(0, 30, (3, 2))
+    ends = rng.integers(-5, 45, (30, 2))
+    is_hit = rng.random(30) < 0.6
+    starts = np.array([0, 10, 20, 30])
+    passes = np.zeros(shape, np.int32)
+    hits = np.zeros(shape, np.int32)
+    kernels.trace_rays(passes, hits, origins[:, 0], origins[:, 1], starts, ends[:, 0],
+                       ends[:, 1], is_hit)
+    want_p = np.zeros(shape, np.int64)
+    want_h = np.zeros(shape, np.int64)
+    for s in range(3):
+        for k in range(starts[s], starts[s + 1]):
+            cells = karto_line_twin(*origins[s], *ends[k])
+            assert tuple(cells[0]) in (tuple(origins[s]), tuple(ends[k]))
+            if is_hit[k]:
+                cells = cells + [tuple(ends[k])]
+                r, c = ends[k]
+                if 0 <= r < shape[0] and 0 <= c < shape[1]:
+                    want_h[r, c] += 1
+            for r, c in cells:
+                if 0 <= r < shape[0] and 0 <= c < shape[1]:
+                    want_p[r, c] += 1
+    np.testing.assert_array_equal(passes, want_p)
+    np.testing.assert_array_equal(hits, want_h)
+    par_p, par_h = kernels.trace_rays_parallel(shape[0], shape[1], 2, origins[:, 0],
+                                               origins[:, 1], starts, ends[:, 0], ends[:, 1],
+                                               is_hit)
+    np.testing.assert_array_equal(par_p, want_p)
+    np.testing.assert_array_equal(par_h, want_h)
+
+
+def test_occupancy_values_matches_twin():
+    """Unknown up to min_pass_through passes, then occupied above the hit ratio."""
+    rng = np.random.default_rng(7)
+    passes = rng.integers(0, 6, (20, 20)).astype(np.int32)
+    hits = np.minimum(rng.integers(0, 3, (20, 20)), passes).astype(np.int32)
+    got = kernels.occupancy_values(passes, hits, 2, 0.3)
+    with np.errstate(divide='ignore', invalid='ignore'):
+        want = np.where(passes > 2, np.where(hits / passes > 0.3, 100, 0), -1)
+    np.testing.assert_array_equal(got, want)
