@@ -8,8 +8,11 @@ from slam_py.params import SlamParams
 from slam_py.sim.lidar import SCAN_360
 from slam_py.sim.metrics import ate_rmse
 from slam_py.sim.scenarios import building_loop, geometry_of
-from slam_py.sim.trajectory import simulate
-from slam_py.sim.world import room
+from slam_py.sim.trajectory import OdometryError, simulate
+from slam_py.sim.world import identical_rooms, room
+
+STRONG_DRIFT = OdometryError(scale=0.03, heading_bias=0.02, translation_noise=0.02,
+                             rotation_noise=0.005)
 
 
 def run(mapper, seq):
@@ -67,3 +70,66 @@ def test_rejected_scans_are_counted():
                                    seq.odom_poses[0], 0.0)
     assert not result.accepted and result.reason == REJECT_NO_VALID_BEAM
     assert mapper.stats[f'rejected_{REJECT_NO_VALID_BEAM}'] == 1 and not mapper.nodes
+
+
+@pytest.mark.parametrize('error, seed', [(STRONG_DRIFT, 0), (STRONG_DRIFT, 1)])
+def test_loop_closure_undoes_metres_of_drift(error, seed):
+    """With metres of odometry drift, closing the loop leaves at most 5 cm of error."""
+    seq = building_loop(SCAN_360, error=error, seed=seed)
+    mapper = Mapper(SlamParams())
+    taken = run(mapper, seq)
+    end_drift = np.hypot(*(seq.odom_poses[-1, :2] - seq.true_poses[-1, :2]))
+    assert end_drift > 3.0
+    assert mapper.stats['loop_closures'] >= 1
+    assert ate_rmse(mapper.poses(), seq.true_poses[taken]) <= 0.05
+    accepted = [r for r in mapper.loop_records if r.accepted]
+    assert accepted and all(r.fine_response >= r.min_fine_response for r in accepted)
+    assert mapper.loop_edges()
+
+
+def test_identical_rooms_accept_no_false_loop():
+    """Driving through two identical rooms closes loops only within each room."""
+    world = identical_rooms()
+    waypoints = [(1.0, 2.5), (5.0, 2.5), (5.0, 1.0), (1.0, 1.0), (1.0, 2.5), (17.0, 2.5),
+                 (17.0, 1.0), (13.0, 1.0), (13.0, 2.5), (17.0, 2.5)]
+    seq = simulate(world, waypoints, SCAN_360, error=OdometryError(0.02, 0.01, 0.02, 0.004),
+                   seed=3)
+    mapper = Mapper(SlamParams())
+    taken = np.array(run(mapper, seq))
+    truth = seq.true_poses[taken]
+    for record in (r for r in mapper.loop_records if r.accepted):
+        gaps = np.hypot(*(truth[list(record.chain), :2] - truth[record.node_id, :2]).T)
+        assert gaps.min() < 3.0, f'loop {record.node_id} -> {record.chain} joins two rooms'
+    assert ate_rmse(mapper.poses(), truth) < 0.05
+
+
+def test_every_candidate_says_why_it_was_rejected():
+    """Impossible gates reject every candidate and the record names the gate."""
+    seq = building_loop(SCAN_360)
+    for changes, gate in (({'loop_match_minimum_response_coarse': 1.0}, 'coarse_response'),
+                          ({'loop_match_minimum_response_fine': 1.0}, 'fine_response')):
+        mapper = Mapper(SlamParams().replace(**changes))
+        run(mapper, seq)
+        assert mapper.loop_records and mapper.stats['loop_closures'] == 0
+        for record in mapper.loop_records:
+            assert not record.accepted and record.rejected_by == gate
+            assert record.min_coarse_response == mapper.params.loop_match_minimum_response_coarse
+            assert record.max_coarse_variance == pytest.approx(9.0)
+            assert record.as_dict()['chain'] == list(record.chain)
+
+
+def test_mapping_without_odometry():
+    """With no odometry at all, constant-velocity prediction and matching map the loop."""
+    seq = building_loop(SCAN_360)
+    mapper = Mapper(SlamParams())
+    geometry = geometry_of(seq.model)
+    taken, odometry = [], []
+    for i, (stamp, ranges) in enumerate(zip(seq.stamps, seq.ranges)):
+        result = mapper.process_ranges(ranges, geometry, None, stamp)
+        if result.accepted:
+            taken.append(i)
+            odometry.append(result.odom_pose)
+    assert len(taken) > 80
+    assert ate_rmse(mapper.poses(), seq.true_poses[taken]) < 0.05
+    # The odometry slam_py makes is smooth scan-matched dead reckoning.
+    assert ate_rmse(np.array(odometry), seq.true_poses[taken]) < 0.5

@@ -6,6 +6,7 @@ Grids are row-major [row = y cell, col = x cell]. Kernels take only arrays and s
 
 from __future__ import annotations
 
+import heapq
 import os
 from pathlib import Path
 
@@ -237,3 +238,72 @@ def occupancy_values(pass_count, hit_count, min_pass_through, occupancy_threshol
             else:
                 out[r, c] = -1
     return out
+
+
+@numba.njit(cache=True)
+def _block_sum(level, a, y0, x0, offset_rows, offset_cols, row0, col0, step):
+    """Sum one pooled level under angle a's points placed at window position (y0, x0)."""
+    height, width = level.shape
+    r_base = row0 + step * y0
+    c_base = col0 + step * x0
+    total = 0
+    for i in range(offset_rows.shape[1]):
+        r = r_base + offset_rows[a, i]
+        c = c_base + offset_cols[a, i]
+        if 0 <= r < height and 0 <= c < width:
+            total += level[r, c]
+    return total
+
+
+@numba.njit(cache=True)
+def branch_and_bound(pooled, offset_rows, offset_cols, row0, col0, step, n_pos, band):
+    """
+    Exact search of a window of n_pos x n_pos positions and every angle (Hess et al. 2016).
+
+    pooled[h][r, c] is the maximum of the lookup grid over the 2^h x 2^h window positions
+    starting at cell (r, c) (positions step cells apart), so a node's sum on level h bounds
+    every position below it. Best first: nodes are expanded in order of their bound, so the
+    first position reached is the optimum; the search goes on while bounds reach the best
+    minus band, and returns every position scoring at least best - band, which is all that
+    Karto's tie averaging and covariance use.
+
+    :returns: angle, y, x indices and sums of those positions.
+    """
+    top = pooled.shape[0] - 1
+    n_angles = offset_rows.shape[0]
+    # heap entries: (-bound, level, angle, y, x)
+    heap = [(np.int64(0), np.int64(0), np.int64(0), np.int64(0), np.int64(0))]
+    heap.pop()
+    for a in range(n_angles):
+        bound = _block_sum(pooled[top], a, 0, 0, offset_rows, offset_cols, row0, col0, step)
+        heapq.heappush(heap, (-bound, np.int64(top), np.int64(a), np.int64(0), np.int64(0)))
+    out_a = []
+    out_y = []
+    out_x = []
+    out_s = []
+    best = np.int64(-1)
+    while len(heap) > 0:
+        neg, h, a, y0, x0 = heapq.heappop(heap)
+        bound = -neg
+        if best >= 0 and bound < best - band:
+            break  # every remaining node is bounded lower still
+        if h == 0:
+            out_a.append(a)
+            out_y.append(y0)
+            out_x.append(x0)
+            out_s.append(bound)
+            if bound > best:
+                best = bound
+            continue
+        half = np.int64(1) << (h - 1)
+        for dy in range(2):
+            for dx in range(2):
+                cy = y0 + dy * half
+                cx = x0 + dx * half
+                if cy < n_pos and cx < n_pos:
+                    child = _block_sum(pooled[h - 1], a, cy, cx, offset_rows, offset_cols,
+                                       row0, col0, step)
+                    if best < 0 or child >= best - band:
+                        heapq.heappush(heap, (-child, h - 1, a, cy, cx))
+    return (np.array(out_a, dtype=np.int64), np.array(out_y, dtype=np.int64),
+            np.array(out_x, dtype=np.int64), np.array(out_s, dtype=np.int64))

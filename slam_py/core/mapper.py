@@ -1,16 +1,23 @@
 """
-The Mapper: scan filter -> sequential scan matching against the running chain -> nodes.
+The Mapper: the complete SLAM behind the node, the offline replay, the benchmarks and tests.
 
-One object that the node, the offline replay, the benchmarks and the tests all drive:
-process() takes one scan with its odometry pose and stamp and says whether it became a
-node, where, and what the map -> odom correction is.
+Per scan (Karto's Mapper::Process, as slam_toolbox runs it):
+1. the scan filter decides whether the scan becomes a node;
+2. its pose is predicted from odometry (or, without odometry, from constant velocity);
+3. it is matched against the running chain (correlative scan matching);
+4. it is matched against near chains of older passes and linked to them;
+5. the node and its edges join the GTSAM pose graph (iSAM2, incremental);
+6. loop closures are searched among older chains nearby; each candidate leaves a record;
+   an accepted one adds a loop edge, the graph is solved and every pose is updated.
+The occupancy grid is built on request, off the scan path.
 """
 
 from __future__ import annotations
 
-from collections import Counter
-from dataclasses import dataclass
+from collections import Counter, defaultdict
+from dataclasses import dataclass, field, replace
 import logging
+import time
 
 import numpy as np
 
@@ -18,15 +25,21 @@ from slam_py.core.chain import ChainScan, RunningChain
 from slam_py.core.filter import ScanFilter
 from slam_py.core.grid import GridMap, OccupancyGrid
 from slam_py.core.kernels import facing_points_mask
-from slam_py.core.matcher import CorrelativeScanMatcher, MatcherConfig
+from slam_py.core.loop import (
+    candidate_chains, gate_coarse, LoopRecord, near_chains, REJECT_FINE_RESPONSE,
+    REJECT_TOO_FAR, SpatialIndex)
+from slam_py.core.matcher import CorrelativeScanMatcher, MatcherConfig, MatchResult
 from slam_py.core.scan import (
     LaserMount, scan_to_points, ScanGeometry, ScanPoints, ScanRejected)
 from slam_py.core.se2 import compose, inverse, relative, transform_points
+from slam_py.graph import EDGE_LINK, EDGE_LOOP, EDGE_SEQUENTIAL, PoseGraph
 from slam_py.params import SlamParams
 
 _LOG = logging.getLogger(__name__)
 
 SKIP_NO_HITS = 'no_hits_within_max_laser_range'
+SKIP_NOT_TRACKED = 'too_soon_to_track'
+LINK_TOLERANCE = 1e-6
 
 
 @dataclass(frozen=True)
@@ -40,6 +53,13 @@ class Node:
     scan: ScanPoints
     response: float
     covariance: np.ndarray
+    barycenter: np.ndarray  # mean of the hits, base frame
+
+    def reference_position(self, use_barycenter: bool) -> np.ndarray:
+        """Return where the node is for distance tests: its barycentre or its position."""
+        if use_barycenter:
+            return transform_points(self.pose, self.barycenter[None, :])[0]
+        return self.pose[:2]
 
 
 @dataclass(frozen=True)
@@ -53,31 +73,78 @@ class ProcessResult:
     map_to_odom: np.ndarray
     response: float = 0.0
     covariance: np.ndarray | None = None
+    loop_closures: tuple[LoopRecord, ...] = field(default_factory=tuple)
+    odom_pose: np.ndarray | None = None
+
+
+def weighted_mean(means: list[np.ndarray], covariances: list[np.ndarray]) -> np.ndarray:
+    """Karto's ComputeWeightedMean: information-weighted positions, circular mean heading."""
+    inverses = [np.linalg.inv(c) for c in covariances]
+    total = np.linalg.inv(sum(inverses))
+    pose = sum(total @ w @ m for w, m in zip(inverses, means))
+    angles = np.array([m[2] for m in means])
+    pose[2] = np.arctan2(np.sin(angles).mean(), np.cos(angles).mean())
+    return pose
 
 
 class Mapper:
-    """2D SLAM on slam_toolbox's parameters; see the module docstring."""
+    """
+    2D graph SLAM on slam_toolbox's parameters; see the module docstring.
 
-    def __init__(self, params: SlamParams = SlamParams()) -> None:
+    :param params: the parameter contract's values.
+    :param solver: 'isam2' or 'batch', how loop closures are solved (graph.py).
+    :param branch_and_bound: search the loop window by branch and bound (exact) rather than
+        exhaustively.
+    """
+
+    def __init__(self, params: SlamParams = SlamParams(), *, solver: str = 'isam2',
+                 branch_and_bound: bool = True) -> None:
         self.params = params
+        self.branch_and_bound = branch_and_bound
         self.filter = ScanFilter.from_params(params)
         self.chain = RunningChain(params.scan_buffer_size,
                                   params.scan_buffer_maximum_scan_distance)
-        self._matchers: dict[float, CorrelativeScanMatcher] = {}
+        self.graph = PoseGraph(params.loop_robust_kernel, solver)
         self.grid = OccupancyGrid.from_params(params)
-        self._grid_nodes = 0  # nodes already traced into the grid at their current poses
+        self.index = SpatialIndex(max(params.loop_search_maximum_distance, 1.0))
         self.nodes: list[Node] = []
+        self.adjacency: dict[int, set[int]] = defaultdict(set)
+        self.loop_records: list[LoopRecord] = []
         self.stats: Counter = Counter()
+        self.timing: dict[str, list[float]] = defaultdict(list)
         self.map_to_odom = np.zeros(3)
+        self._matchers: dict[tuple[str, float], CorrelativeScanMatcher] = {}
+        self._grid_nodes = 0  # nodes traced into the grid at their current poses
+        self._tracked: list[tuple[float, np.ndarray]] = []  # odometry-free: recent matches
+        self._positions = np.zeros((64, 2))  # reference positions, grown by doubling
 
-    def sequential_matcher(self, range_threshold: float) -> CorrelativeScanMatcher:
-        """Return the sequential matcher for a laser's range threshold (one per laser)."""
-        if range_threshold not in self._matchers:
-            config = MatcherConfig.sequential(self.params, range_threshold)
-            self._matchers[range_threshold] = CorrelativeScanMatcher(config)
-        return self._matchers[range_threshold]
+    # -- matchers ----------------------------------------------------------------------------
 
-    def process_ranges(self, ranges, geometry: ScanGeometry, odom_pose: np.ndarray,
+    def _matcher(self, kind: str, range_threshold: float) -> CorrelativeScanMatcher:
+        """Return the sequential or loop matcher for a laser's range threshold."""
+        key = (kind, range_threshold)
+        if key not in self._matchers:
+            make = MatcherConfig.sequential if kind == 'sequential' else MatcherConfig.loop
+            self._matchers[key] = CorrelativeScanMatcher(make(self.params, range_threshold))
+        return self._matchers[key]
+
+    def _reference(self, node_ids, viewpoint: np.ndarray) -> np.ndarray:
+        """Return the map-frame hits of nodes that face the viewpoint (FindValidPoints)."""
+        parts = []
+        for node_id in node_ids:
+            node = self.nodes[node_id]
+            world = transform_points(node.pose, node.scan.hits)
+            parts.append(world[facing_points_mask(world, viewpoint[0], viewpoint[1])])
+        return np.vstack(parts) if parts else np.zeros((0, 2))
+
+    def _chain_reference(self, viewpoint: np.ndarray) -> np.ndarray:
+        parts = [s.hits_world[facing_points_mask(s.hits_world, viewpoint[0], viewpoint[1])]
+                 for s in self.chain]
+        return np.vstack(parts) if parts else np.zeros((0, 2))
+
+    # -- the scan path -----------------------------------------------------------------------
+
+    def process_ranges(self, ranges, geometry: ScanGeometry, odom_pose: np.ndarray | None,
                        stamp: float, *, mount: LaserMount = LaserMount()) -> ProcessResult:
         """Convert raw ranges and process them; a rejected scan is counted with its reason."""
         self.stats['scans'] += 1
@@ -93,13 +160,23 @@ class Mapper:
         return self.process(scan, odom_pose, stamp,
                             range_threshold=min(self.params.max_laser_range, geometry.range_max))
 
-    def process(self, scan: ScanPoints, odom_pose: np.ndarray, stamp: float, *,
+    def process(self, scan: ScanPoints, odom_pose: np.ndarray | None, stamp: float, *,
                 range_threshold: float | None = None) -> ProcessResult:
         """
         Process one converted scan taken at odom_pose (odom frame) at stamp (s).
 
+        :param odom_pose: the odometry pose, or None to map without odometry: the pose is
+            then predicted at constant velocity and tracked by scan matching, and the
+            result's odom_pose is the odometry slam_py makes from it.
         :param range_threshold: the laser's usable range; defaults to max_laser_range.
         """
+        threshold = range_threshold or self.params.max_laser_range
+        started = time.perf_counter()
+        matched = None
+        if odom_pose is None:
+            odom_pose, matched = self._track(scan, stamp, threshold)
+            if odom_pose is None:
+                return self._skipped(SKIP_NOT_TRACKED)
         odom_pose = np.asarray(odom_pose, dtype=float)
         reason = self.filter.check(stamp, odom_pose)
         if reason is not None:
@@ -108,31 +185,211 @@ class Mapper:
         if len(scan.hits) == 0:
             self.stats[f'skipped_{SKIP_NO_HITS}'] += 1
             return self._skipped(SKIP_NO_HITS)
-        # 1. Predict: the last node's correction applied to the new odometry (Karto).
-        predicted = compose(self.map_to_odom, odom_pose)
-        response, covariance = 1.0, np.diag([1e-4, 1e-4, 1e-4])
-        # 2. Match against the running chain (Olson 2009 / Karto, see matcher.py).
-        if self.params.use_scan_matching and len(self.chain):
-            threshold = range_threshold or self.params.max_laser_range
-            reference = self._chain_reference(predicted[:2])
-            result = self.sequential_matcher(threshold).match(scan.hits, predicted, reference)
-            pose, response, covariance = result.pose, result.response, result.covariance
-        else:
-            pose = predicted
-        # 3. The node, the chain and the map.
-        node = Node(len(self.nodes), stamp, odom_pose, pose, scan, response, covariance)
-        self.nodes.append(node)
-        self.chain.add(ChainScan(node.node_id, pose, transform_points(pose, scan.hits)))
-        self.map_to_odom = compose(pose, inverse(odom_pose))
-        self.stats['accepted'] += 1
-        return ProcessResult(True, None, node.node_id, pose.copy(), self.map_to_odom.copy(),
-                             response, covariance)
+        node, closures = self._add_node(scan, odom_pose, stamp, threshold, matched)
+        self.timing['process'].append(time.perf_counter() - started)
+        return ProcessResult(True, None, node.node_id, self.nodes[-1].pose.copy(),
+                             self.map_to_odom.copy(), node.response, node.covariance,
+                             tuple(closures), odom_pose)
 
-    def _chain_reference(self, viewpoint: np.ndarray) -> np.ndarray:
-        """Return the chain's points that face the viewpoint (Karto's FindValidPoints)."""
-        parts = [s.hits_world[facing_points_mask(s.hits_world, viewpoint[0], viewpoint[1])]
-                 for s in self.chain]
-        return np.vstack(parts) if parts else np.zeros((0, 2))
+    def _add_node(self, scan, odom_pose, stamp, threshold, matched: MatchResult | None):
+        # 1. Predict: the last correction applied to the new odometry (Karto).
+        predicted = compose(self.map_to_odom, odom_pose)
+        # 2. Match against the running chain (Olson 2009 / Karto, see matcher.py).
+        if matched is None and self.params.use_scan_matching and len(self.chain):
+            matched = self._matcher('sequential', threshold).match(
+                scan.hits, predicted, self._chain_reference(predicted[:2]))
+        if matched is not None:
+            pose, response, covariance = matched.pose, matched.response, matched.covariance
+        else:
+            pose, response, covariance = predicted, 1.0, np.diag([1e-4, 1e-4, 1e-5])
+        node_id = len(self.nodes)
+        barycenter = scan.hits.mean(axis=0)
+        node = Node(node_id, stamp, odom_pose, pose, scan, response, covariance, barycenter)
+        self.nodes.append(node)
+        self._store_position(node_id)
+        self.graph.add_node(node_id, pose)
+        # 3. Edges: the previous node, the running chain, near chains (Karto's AddEdges).
+        means, covariances = [pose], [covariance]
+        if node_id > 0:
+            self._link(node_id - 1, node_id, pose, covariance, EDGE_SEQUENTIAL)
+            self._link_chain(self.chain.node_ids, node_id, pose, covariance, EDGE_SEQUENTIAL)
+            started = time.perf_counter()
+            for mean, cov in self._link_near_chains(node_id, threshold):
+                means.append(mean)
+                covariances.append(cov)
+            self.timing['near_chains'].append(time.perf_counter() - started)
+        if len(means) > 1:
+            self.nodes[node_id] = replace(node, pose=weighted_mean(means, covariances))
+            self.graph.set_initial(node_id, self.nodes[node_id].pose)
+            self._store_position(node_id)
+        self.graph.update()
+        node = self.nodes[node_id]
+        self.chain.add(ChainScan(node_id, node.pose, transform_points(node.pose, scan.hits)))
+        self.index.add(node_id, self._store_position(node_id))
+        # 4. Loop closure.
+        closures = []
+        if self.params.do_loop_closing and node_id > 0:
+            started = time.perf_counter()
+            closures = self._close_loops(node_id, threshold)
+            self.timing['loop_search'].append(time.perf_counter() - started)
+        self.map_to_odom = compose(self.nodes[-1].pose, inverse(odom_pose))
+        self.stats['accepted'] += 1
+        return node, closures
+
+    def _track(self, scan: ScanPoints, stamp: float, threshold: float):
+        """Without odometry: predict at constant velocity, match, return the odometry pose."""
+        if not self.nodes:
+            return np.zeros(3), None
+        last_stamp, last_pose = self._tracked[-1] if self._tracked else (
+            self.nodes[-1].stamp, self.nodes[-1].pose)
+        if stamp - last_stamp < min(self.params.minimum_time_interval, 0.1):
+            return None, None
+        predicted = last_pose
+        if len(self._tracked) >= 2:
+            (t0, p0), (t1, p1) = self._tracked[-2], self._tracked[-1]
+            if t1 > t0:
+                rate = relative(p0, p1) / (t1 - t0)
+                predicted = compose(p1, rate * (stamp - t1))
+        matched = self._matcher('sequential', threshold).match(
+            scan.hits, predicted, self._chain_reference(predicted[:2]))
+        self._tracked = (self._tracked + [(stamp, matched.pose)])[-2:]
+        return compose(inverse(self.map_to_odom), matched.pose), matched
+
+    def _link(self, a: int, b: int, pose_b: np.ndarray, covariance: np.ndarray, kind: str):
+        """Add an edge a -> b once (Karto's LinkScans skips an existing edge)."""
+        if b in self.adjacency[a]:
+            return
+        self.graph.add_edge(a, b, self.nodes[a].pose, pose_b, covariance, kind)
+        self.adjacency[a].add(b)
+        self.adjacency[b].add(a)
+
+    def _closest(self, chain, node_id: int, pose: np.ndarray) -> tuple[int, float]:
+        """Return the chain node closest to a node at a pose, and its distance."""
+        here = self._reference_of(pose, self.nodes[node_id].barycenter)
+        best, best_d = chain[0], np.inf
+        for node_id in chain:
+            d = float(np.hypot(*(self._position(node_id) - here)))
+            if d < best_d:
+                best, best_d = node_id, d
+        return best, best_d
+
+    def _link_chain(self, chain, node_id: int, pose, covariance, kind: str) -> bool:
+        """Link the chain's closest node if within link_scan_maximum_distance (Karto)."""
+        chain = [c for c in chain if c != node_id]
+        if not chain:
+            return False
+        closest, distance = self._closest(chain, node_id, pose)
+        if distance ** 2 < self.params.link_scan_maximum_distance ** 2 + LINK_TOLERANCE:
+            self._link(closest, node_id, pose, covariance, kind)
+            return True
+        return False
+
+    def _link_near_chains(self, node_id: int, threshold: float):
+        """Match near chains of older passes and link those that match (LinkNearChains)."""
+        positions = self.positions()
+        found = []
+        for chain in near_chains(node_id, self.adjacency, positions,
+                                 self.params.link_scan_maximum_distance,
+                                 self.params.loop_match_minimum_chain_size):
+            node = self.nodes[node_id]
+            reference = self._reference(chain, node.pose[:2])
+            result = self._matcher('sequential', threshold).match(
+                node.scan.hits, node.pose, reference, penalize=False)
+            if result.response > self.params.link_match_minimum_response_fine - LINK_TOLERANCE:
+                if self._link_chain(chain, node_id, result.pose, result.covariance, EDGE_LINK):
+                    found.append((result.pose, result.covariance))
+        return found
+
+    def _close_loops(self, node_id: int, threshold: float) -> list[LoopRecord]:
+        """Try every candidate chain (Karto's TryCloseLoop); return the accepted records."""
+        p = self.params
+        accepted = []
+        chains = candidate_chains(node_id, self.index, self.adjacency, self.positions(),
+                                  p.loop_search_maximum_distance,
+                                  p.loop_match_minimum_chain_size)
+        for chain in chains:
+            record = self._try_chain(node_id, chain, threshold)
+            self.loop_records.append(record)
+            self.stats['loop_candidates'] += 1
+            if record.accepted:
+                accepted.append(record)
+                self.stats['loop_closures'] += 1
+                self._apply_poses(self.graph.optimize())
+            else:
+                self.stats[f'loop_rejected_{record.rejected_by}'] += 1
+        return accepted
+
+    def _try_chain(self, node_id: int, chain: list[int], threshold: float) -> LoopRecord:
+        """Match one candidate chain through Karto's gates and link it if it passes."""
+        p = self.params
+        node = self.nodes[node_id]
+        started = time.perf_counter()
+        reference = self._reference(chain, node.pose[:2])
+        coarse = self._matcher('loop', threshold).match(
+            node.scan.hits, node.pose, reference, penalize=False, refine=False,
+            branch_and_bound=self.branch_and_bound)
+        search_ms = (time.perf_counter() - started) * 1e3
+        rejected = gate_coarse(coarse.response, coarse.covariance,
+                               p.loop_match_minimum_response_coarse,
+                               p.loop_maximum_variance_coarse)
+        fine = None
+        if rejected is None:
+            fine = self._matcher('sequential', threshold).match(
+                node.scan.hits, coarse.pose, reference, penalize=False)
+            if fine.response < p.loop_match_minimum_response_fine:
+                rejected = REJECT_FINE_RESPONSE
+        if rejected is None:
+            # Karto moves the scan to the loop match before linking the chain to it.
+            self.nodes[node_id] = replace(node, pose=fine.pose)
+            if not self._link_chain(chain, node_id, fine.pose, fine.covariance, EDGE_LOOP):
+                self.nodes[node_id] = node
+                rejected = REJECT_TOO_FAR
+            self._store_position(node_id)
+        return LoopRecord(
+            stamp=node.stamp, node_id=node_id, chain=tuple(chain),
+            coarse_response=float(coarse.response),
+            coarse_variance=(float(coarse.covariance[0, 0]), float(coarse.covariance[1, 1])),
+            fine_response=None if fine is None else float(fine.response),
+            min_coarse_response=p.loop_match_minimum_response_coarse,
+            max_coarse_variance=p.loop_maximum_variance_coarse,
+            min_fine_response=p.loop_match_minimum_response_fine,
+            accepted=rejected is None, rejected_by=rejected,
+            pose=None if fine is None else tuple(float(v) for v in fine.pose),
+            search_ms=search_ms)
+
+    def _apply_poses(self, poses: np.ndarray) -> None:
+        """Move every node to its optimised pose; refresh the chain, index and map state."""
+        for i, pose in enumerate(poses):
+            self.nodes[i] = replace(self.nodes[i], pose=pose)
+            self._store_position(i)
+        self.chain.replace_poses(
+            dict(enumerate(poses)),
+            lambda i, pose: ChainScan(i, pose, transform_points(pose, self.nodes[i].scan.hits)))
+        self.index.rebuild(self.positions())
+        self._grid_nodes = 0  # poses moved: the next map request rebuilds the grid
+        self._tracked = []  # odometry-free tracking restarts from the corrected nodes
+
+    # -- queries -----------------------------------------------------------------------------
+
+    def _store_position(self, node_id: int) -> np.ndarray:
+        """Cache a node's reference position after its pose was set; return it."""
+        if node_id >= len(self._positions):
+            self._positions = np.vstack([self._positions, np.zeros_like(self._positions)])
+        position = self.nodes[node_id].reference_position(self.params.use_scan_barycenter)
+        self._positions[node_id] = position
+        return position
+
+    def _position(self, node_id: int) -> np.ndarray:
+        return self._positions[node_id]
+
+    def _reference_of(self, pose: np.ndarray, barycenter: np.ndarray) -> np.ndarray:
+        if self.params.use_scan_barycenter:
+            return transform_points(pose, barycenter[None, :])[0]
+        return np.asarray(pose[:2])
+
+    def positions(self) -> np.ndarray:
+        """Return every node's reference position (N, 2), a view of the cache."""
+        return self._positions[:len(self.nodes)]
 
     def _skipped(self, reason: str) -> ProcessResult:
         return ProcessResult(False, reason, None, None, self.map_to_odom.copy())
@@ -145,17 +402,19 @@ class Mapper:
         """Return every node's stamp (N,)."""
         return np.array([n.stamp for n in self.nodes])
 
-    def odometry_between(self, a: int, b: int) -> np.ndarray:
-        """Return the odometry motion from node a to node b."""
-        return relative(self.nodes[a].odom_pose, self.nodes[b].odom_pose)
+    def loop_edges(self) -> list[tuple[int, int]]:
+        """Return the (from, to) node ids of every accepted loop edge."""
+        return [(e.a, e.b) for e in self.graph.edges if e.kind == EDGE_LOOP]
 
     def occupancy_map(self) -> GridMap:
         """
         Return the occupancy grid of all nodes at their current poses.
 
-        The grid is built off the scan-processing path: nodes added since the last call are
-        traced in incrementally; after poses changed (a loop closure) it is rebuilt.
+        Built off the scan path: nodes added since the last call are traced in
+        incrementally; after poses changed (a loop closure) the grid is rebuilt.
         """
+        if self._grid_nodes == 0 and self.nodes:
+            return self.rebuild_map()
         for node in self.nodes[self._grid_nodes:]:
             self.grid.add_scan(node.pose, node.scan)
         self._grid_nodes = len(self.nodes)

@@ -15,6 +15,10 @@ of good scores gives the covariance. Karto's coarse-to-fine variant, reproduced 
    +-half a coarse angle step at fine_search_angle_offset;
 5. covariance: positional from the coarse response surface, angular from the fine one.
 
+For the large loop-closure window the coarse pass can instead run as an exact
+branch-and-bound search over a max-pooled grid pyramid (Hess et al. 2016), which returns the
+same optimum, ties and covariance as the exhaustive search at a fraction of its cost.
+
 Where Karto is slow this is not: the lookup grid only covers the cells the scan can reach
 from the window instead of a fixed 2451 x 2451 grid, the rotated point sets are computed once
 per angle, and the correlation runs in parallel over angles (numba).
@@ -27,7 +31,8 @@ import math
 
 import numpy as np
 
-from slam_py.core.kernels import correlate, OCCUPIED, smear_points
+from slam_py.core.kernels import branch_and_bound, correlate, OCCUPIED, smear_points
+from slam_py.core.se2 import wrap_angle
 
 MAX_VARIANCE = 500.0  # Karto's variance for a dimension the match says nothing about
 DISTANCE_PENALTY_GAIN = 0.2
@@ -166,7 +171,8 @@ class CorrelativeScanMatcher:
         self._window_offset = 0.5 * (side - 1) * config.resolution
 
     def match(self, hits: np.ndarray, predicted_pose: np.ndarray, reference: np.ndarray, *,
-              penalize: bool = True, refine: bool = True) -> MatchResult:
+              penalize: bool = True, refine: bool = True,
+              branch_and_bound: bool = False) -> MatchResult:
         """
         Find the pose of a scan against reference points.
 
@@ -175,7 +181,12 @@ class CorrelativeScanMatcher:
         :param reference: (M, 2) reference points in the map frame.
         :param penalize: apply the motion penalties (Karto's doPenalize).
         :param refine: run the fine pass (Karto's doRefineMatch).
+        :param branch_and_bound: run the coarse pass as an exact branch-and-bound search
+            (only without penalties, whose bound it does not model).
         """
+        if branch_and_bound and penalize:
+            msg = 'branch_and_bound searches without motion penalties only'
+            raise ValueError(msg)
         cfg = self.config
         centre = np.asarray(predicted_pose, dtype=float)
         if len(hits) == 0 or len(reference) == 0:
@@ -188,7 +199,10 @@ class CorrelativeScanMatcher:
             dth = symmetric_steps(angle_offset, cfg.coarse_angle_resolution)
             rows, cols = self._offsets(hits, centre[2] + dth, cfg.resolution)
             lookup = self._lookup(reference, centre, rows, cols)
-            coarse = self._coarse(lookup, rows, cols, centre, dth, penalize)
+            if branch_and_bound:
+                coarse = self._coarse_bnb(lookup, rows, cols, centre, dth)
+            else:
+                coarse = self._coarse(lookup, rows, cols, centre, dth, penalize)
             if coarse[2] > TOLERANCE or attempt == tries:
                 break
             angle_offset += EXPANSION_STEP
@@ -231,6 +245,31 @@ class CorrelativeScanMatcher:
         mean, best = _mean_of_best(response, centre[0] + dxy, centre[1] + dxy, centre[2] + dth)
         covariance = self._positional_covariance(response.max(axis=0), best, mean, centre, dxy,
                                                  step)
+        return mean, covariance, best
+
+    def _coarse_bnb(self, lookup, rows, cols, centre, dth):
+        """Run the coarse pass by branch and bound: the same result as _coarse unpenalised."""
+        cfg = self.config
+        step = 2 * cfg.resolution
+        dxy = symmetric_steps(self._window_offset, step)
+        n_pos = len(dxy)
+        levels = int(math.ceil(math.log2(n_pos))) + 1
+        pooled = pooled_levels(lookup.grid, 2, levels)
+        row0, col0 = lookup.centre_cell
+        first = int(karto_round(dxy[0] / cfg.resolution))
+        n_points = rows.shape[1]
+        # Karto keeps responses within 0.1 of the best: 10 * N in summed grid values.
+        a_idx, y_idx, x_idx, sums = branch_and_bound(pooled, rows, cols, row0 + first,
+                                                     col0 + first, 2, n_pos, 10 * n_points)
+        response = sums / (n_points * float(OCCUPIED))
+        tied = sums == sums.max()
+        angles = centre[2] + dth[a_idx[tied]]
+        mean = np.array([centre[0] + dxy[x_idx[tied]].mean(), centre[1] + dxy[y_idx[tied]].mean(),
+                         math.atan2(np.sin(angles).mean(), np.cos(angles).mean())])
+        best = float(response.max())
+        surface = np.zeros((n_pos, n_pos))
+        np.maximum.at(surface, (y_idx, x_idx), response)
+        covariance = self._positional_covariance(surface, best, mean, centre, dxy, step)
         return mean, covariance, best
 
     def _positional_covariance(self, surface, best, mean, centre, dxy, step):
@@ -282,14 +321,37 @@ class CorrelativeScanMatcher:
         norm = at_best[good].sum()
         if norm > TOLERANCE:
             # Karto compares absolute angles with a normalised difference here, a bug that
-            # inflates the variance away from heading 0; this uses the heading itself.
-            spread = (at_best[good] * (angles[good] - mean[2]) ** 2).sum()
+            # inflates the variance away from heading 0; this uses the wrapped difference.
+            spread = (at_best[good] * wrap_angle(angles[good] - mean[2]) ** 2).sum()
             if spread < TOLERANCE:
                 spread = cfg.fine_search_angle_resolution ** 2
             variance = spread / norm
         else:
             variance = 1000.0 * cfg.fine_search_angle_resolution ** 2
         return mean, variance, best
+
+
+def pooled_levels(grid: np.ndarray, step: int, levels: int) -> np.ndarray:
+    """
+    Return the max-pooled grid pyramid of branch and bound (Hess et al. 2016).
+
+    Level h holds at (r, c) the largest grid value over the 2^h x 2^h window positions
+    starting there, positions being step cells apart; cells past the grid count as empty.
+    """
+    pyramid = np.zeros((levels,) + grid.shape, dtype=grid.dtype)
+    pyramid[0] = grid
+    height, width = grid.shape
+    for h in range(1, levels):
+        shift = step * (1 << (h - 1))
+        wide = pyramid[h - 1].copy()
+        if shift < width:
+            np.maximum(wide[:, :width - shift], pyramid[h - 1][:, shift:],
+                       out=wide[:, :width - shift])
+        level = wide.copy()
+        if shift < height:
+            np.maximum(level[:height - shift], wide[shift:], out=level[:height - shift])
+        pyramid[h] = level
+    return pyramid
 
 
 def _mean_of_best(response: np.ndarray, xs: np.ndarray, ys: np.ndarray, angles: np.ndarray):

@@ -1,0 +1,173 @@
+"""
+Loop-closure candidates, their matching gates, and the record every candidate leaves.
+
+Karto's semantics (Mapper::TryCloseLoop): candidate chains are runs of consecutive older
+scans within loop_search_maximum_distance of the current scan, excluding the scans linked
+to it through the graph nearby (its own recent past), at least
+loop_match_minimum_chain_size long. Each is matched coarsely over the loop window (exact
+branch and bound here, Hess et al. 2016), gated by loop_match_minimum_response_coarse and
+loop_match_maximum_variance_coarse (squared, as slam_toolbox passes it), then finely with
+the sequential matcher, gated by loop_match_minimum_response_fine. Every candidate leaves a
+LoopRecord saying which gate stopped it, so a user can see why a loop was not closed.
+"""
+
+from __future__ import annotations
+
+from collections import defaultdict, deque
+from dataclasses import dataclass
+import math
+
+import numpy as np
+
+REJECT_COARSE_RESPONSE = 'coarse_response'
+REJECT_COARSE_VARIANCE = 'coarse_variance'
+REJECT_FINE_RESPONSE = 'fine_response'
+REJECT_TOO_FAR = 'link_distance'
+
+
+@dataclass(frozen=True)
+class LoopRecord:
+    """One evaluated loop candidate: inputs, responses, thresholds and the verdict."""
+
+    stamp: float
+    node_id: int
+    chain: tuple[int, ...]
+    coarse_response: float
+    coarse_variance: tuple[float, float]
+    fine_response: float | None
+    min_coarse_response: float
+    max_coarse_variance: float
+    min_fine_response: float
+    accepted: bool
+    rejected_by: str | None
+    pose: tuple[float, float, float] | None
+    search_ms: float
+
+    def as_dict(self) -> dict:
+        """Return the record as plain JSON-ready values."""
+        return {k: (list(v) if isinstance(v, tuple) else v) for k, v in self.__dict__.items()}
+
+
+def gate_coarse(response: float, covariance: np.ndarray, min_response: float,
+                max_variance: float) -> str | None:
+    """Return the coarse gate that rejects a loop match, or None (Karto's conditions)."""
+    if not response > min_response:
+        return REJECT_COARSE_RESPONSE
+    if not (covariance[0, 0] < max_variance and covariance[1, 1] < max_variance):
+        return REJECT_COARSE_VARIANCE
+    return None
+
+
+class SpatialIndex:
+    """A hash grid of node positions for radius queries that stay cheap as the map grows."""
+
+    def __init__(self, cell: float) -> None:
+        self.cell = max(cell, 1e-3)
+        self._cells: dict[tuple[int, int], list[int]] = defaultdict(list)
+        self._xy: dict[int, np.ndarray] = {}
+
+    def _key(self, xy) -> tuple[int, int]:
+        return int(math.floor(xy[0] / self.cell)), int(math.floor(xy[1] / self.cell))
+
+    def add(self, node_id: int, xy: np.ndarray) -> None:
+        """Index one node at a position."""
+        self._xy[node_id] = np.asarray(xy, dtype=float)
+        self._cells[self._key(xy)].append(node_id)
+
+    def rebuild(self, positions: np.ndarray) -> None:
+        """Re-index every node at new positions (after an optimisation)."""
+        self._cells.clear()
+        self._xy.clear()
+        for node_id, xy in enumerate(positions):
+            self.add(node_id, xy)
+
+    def within(self, xy: np.ndarray, radius: float) -> list[int]:
+        """Return the ids of the nodes within radius of xy, sorted."""
+        kx, ky = self._key(xy)
+        reach = int(math.ceil(radius / self.cell))
+        limit = radius * radius + 1e-6  # Karto's KT_TOLERANCE on squared distances
+        found = []
+        for ix in range(kx - reach, kx + reach + 1):
+            for iy in range(ky - reach, ky + reach + 1):
+                for node_id in self._cells.get((ix, iy), ()):
+                    d = self._xy[node_id] - xy
+                    if d[0] * d[0] + d[1] * d[1] < limit:
+                        found.append(node_id)
+        return sorted(found)
+
+
+def near_linked(start: int, adjacency: dict[int, set[int]], positions: np.ndarray,
+                radius: float) -> set[int]:
+    """Return the nodes reachable from start through edges while within radius (Karto)."""
+    origin = positions[start]
+    seen = {start}
+    queue = deque([start])
+    while queue:
+        node = queue.popleft()
+        for other in adjacency.get(node, ()):
+            if other not in seen and np.hypot(*(positions[other] - origin)) <= radius:
+                seen.add(other)
+                queue.append(other)
+    return seen
+
+
+def candidate_chains(current: int, index: SpatialIndex, adjacency: dict[int, set[int]],
+                     positions: np.ndarray, radius: float, min_size: int) -> list[list[int]]:
+    """
+    Return Karto's loop-closure candidate chains for the current node, oldest first.
+
+    As Karto walks the nodes in order: a node within radius joins the run, a node linked to
+    the current one nearby clears it, and a node out of the radius ends it, keeping it as a
+    candidate when it is long enough.
+    """
+    linked = near_linked(current, adjacency, positions, radius)
+    chains, run, previous = [], [], None
+    for node_id in index.within(positions[current], radius):
+        if node_id >= current:
+            continue
+        if previous is not None and node_id != previous + 1:
+            # a node out of the radius ends the run: long enough, it is a candidate
+            if len(run) >= min_size:
+                chains.append(run)
+            run = []
+        if node_id in linked:
+            run = []  # a run touching the current node's own past is not a candidate
+        else:
+            run.append(node_id)
+        previous = node_id
+    if len(run) >= min_size:
+        chains.append(run)
+    return chains
+
+
+def near_chains(current: int, adjacency: dict[int, set[int]], positions: np.ndarray,
+                radius: float, min_size: int) -> list[list[int]]:
+    """
+    Return Karto's near chains of a node (Mapper::FindNearChains), for links.
+
+    Around each node linked to the current one within radius, grow the run of consecutive
+    ids staying within radius; a run that reaches the current node is its own past and
+    is dropped, as are runs shorter than min_size.
+    """
+    origin = positions[current]
+    n = len(positions)
+
+    def close(i: int) -> bool:
+        return float(np.hypot(*(positions[i] - origin))) ** 2 < radius * radius + 1e-6
+
+    processed: set[int] = set()
+    chains = []
+    for seed in sorted(near_linked(current, adjacency, positions, radius) - {current}):
+        if seed in processed:
+            continue
+        processed.add(seed)
+        lo = seed
+        while lo - 1 >= 0 and close(lo - 1):
+            lo -= 1
+        hi = seed
+        while hi + 1 < n and close(hi + 1):
+            hi += 1
+        processed.update(range(lo, hi + 1))
+        if hi < current and hi - lo + 1 >= min_size:
+            chains.append(list(range(lo, hi + 1)))
+    return chains

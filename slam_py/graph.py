@@ -1,0 +1,171 @@
+"""
+The GTSAM pose graph: the only module that imports gtsam.
+
+A Pose2 node per accepted scan, the first fixed by a prior (it defines the map frame), and
+BetweenFactorPose2 edges for sequential matches, links to near chains and loop closures,
+each weighted by its match covariance rotated into the frame of the edge's first pose (as
+Karto's LinkInfo does). Between loop closures the graph grows incrementally in iSAM2
+(Kaess et al. 2012), which costs microseconds per node; a loop closure is solved either by
+iSAM2 with extra relinearisation steps or by a batch Levenberg-Marquardt solve of the whole
+graph (bench/slam.py compares them). Loop edges can carry a robust kernel
+(ceres_loss_function: HuberLoss, CauchyLoss).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import gtsam
+import numpy as np
+
+EDGE_SEQUENTIAL = 'sequential'
+EDGE_LINK = 'link'
+EDGE_LOOP = 'loop'
+
+_PRIOR_SIGMAS = np.array([1e-4, 1e-4, 1e-5])
+_ROBUST = {'huber': lambda: gtsam.noiseModel.mEstimator.Huber.Create(1.345),
+           'cauchy': lambda: gtsam.noiseModel.mEstimator.Cauchy.Create(0.1)}
+SOLVERS = ('isam2', 'batch')
+
+
+@dataclass(frozen=True)
+class Edge:
+    """A constraint: pose of node b seen from node a, its covariance (in a's frame), kind."""
+
+    a: int
+    b: int
+    measurement: np.ndarray
+    covariance: np.ndarray
+    kind: str
+
+
+def _pose(p) -> gtsam.Pose2:
+    return gtsam.Pose2(float(p[0]), float(p[1]), float(p[2]))
+
+
+def _array(p: gtsam.Pose2) -> np.ndarray:
+    return np.array([p.x(), p.y(), p.theta()])
+
+
+def covariance_in_frame(covariance: np.ndarray, heading: float) -> np.ndarray:
+    """Rotate a map-frame (x, y, theta) covariance into a frame with the given heading."""
+    c, s = np.cos(heading), np.sin(heading)
+    rot = np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]])
+    return rot @ covariance @ rot.T
+
+
+def _noise(covariance: np.ndarray, robust: str | None):
+    # Keep the information finite and the matrix symmetric positive definite.
+    cov = 0.5 * (covariance + covariance.T) + np.eye(3) * 1e-9
+    model = gtsam.noiseModel.Gaussian.Covariance(cov)
+    if robust is not None:
+        model = gtsam.noiseModel.Robust.Create(_ROBUST[robust](), model)
+    return model
+
+
+class PoseGraph:
+    """
+    Nodes and edges of the SLAM graph with their optimised poses.
+
+    :param robust_kernel: 'huber', 'cauchy' or None, applied to loop edges.
+    :param solver: 'isam2' or 'batch': how loop closures are solved.
+    """
+
+    def __init__(self, robust_kernel: str | None = None, solver: str = 'isam2') -> None:
+        if solver not in SOLVERS:
+            msg = f'solver must be one of {SOLVERS}, not {solver!r}'
+            raise ValueError(msg)
+        self.robust_kernel = robust_kernel
+        self.solver = solver
+        self.edges: list[Edge] = []
+        self._graph = gtsam.NonlinearFactorGraph()
+        self._initial = gtsam.Values()
+        self._isam = self._new_isam()
+        self._pending_graph = gtsam.NonlinearFactorGraph()
+        self._pending_values = gtsam.Values()
+        self._n_nodes = 0
+
+    @staticmethod
+    def _new_isam() -> gtsam.ISAM2:
+        params = gtsam.ISAM2Params()
+        params.setRelinearizeThreshold(0.01)
+        params.relinearizeSkip = 1
+        return gtsam.ISAM2(params)
+
+    def __len__(self) -> int:
+        return self._n_nodes
+
+    def add_node(self, node_id: int, pose: np.ndarray) -> None:
+        """Add a node with its initial pose; the first node gets the prior that fixes it."""
+        if node_id != self._n_nodes:
+            msg = f'nodes are added in order: expected {self._n_nodes}, got {node_id}'
+            raise ValueError(msg)
+        self._pending_values.insert(node_id, _pose(pose))
+        self._initial.insert(node_id, _pose(pose))
+        if node_id == 0:
+            prior = gtsam.PriorFactorPose2(0, _pose(pose),
+                                           gtsam.noiseModel.Diagonal.Sigmas(_PRIOR_SIGMAS))
+            self._pending_graph.add(prior)
+            self._graph.add(prior)
+        self._n_nodes += 1
+
+    def add_edge(self, a: int, b: int, pose_a: np.ndarray, pose_b: np.ndarray,
+                 covariance: np.ndarray, kind: str) -> Edge:
+        """
+        Constrain node b to lie at pose_b when node a is at pose_a (both map frame).
+
+        :param covariance: the match covariance of pose_b in the map frame (Karto).
+        """
+        ca, sa = np.cos(pose_a[2]), np.sin(pose_a[2])
+        d = np.asarray(pose_b[:2]) - pose_a[:2]
+        dtheta = np.arctan2(np.sin(pose_b[2] - pose_a[2]), np.cos(pose_b[2] - pose_a[2]))
+        measurement = np.array([ca * d[0] + sa * d[1], -sa * d[0] + ca * d[1], dtheta])
+        local = covariance_in_frame(np.asarray(covariance, dtype=float), pose_a[2])
+        edge = Edge(a, b, measurement, local, kind)
+        robust = self.robust_kernel if kind == EDGE_LOOP else None
+        factor = gtsam.BetweenFactorPose2(a, b, _pose(measurement), _noise(local, robust))
+        self._pending_graph.add(factor)
+        self._graph.add(factor)
+        self.edges.append(edge)
+        return edge
+
+    def update(self) -> None:
+        """Fold the pending nodes and edges into iSAM2 (cheap; no estimate is read)."""
+        if self._pending_graph.size() or self._pending_values.size():
+            self._isam.update(self._pending_graph, self._pending_values)
+            self._pending_graph = gtsam.NonlinearFactorGraph()
+            self._pending_values = gtsam.Values()
+
+    def optimize(self, *, iterations: int = 3) -> np.ndarray:
+        """Solve the graph (after a loop closure) and return every node's pose (N, 3)."""
+        if self.solver == 'batch':
+            estimate = self._batch()
+        else:
+            self.update()
+            for _ in range(iterations):
+                self._isam.update()
+            estimate = self._isam.calculateEstimate()
+        return self._poses_of(estimate)
+
+    def _batch(self) -> gtsam.Values:
+        """Levenberg-Marquardt over the whole graph, then restart iSAM2 from its solution."""
+        self._pending_graph = gtsam.NonlinearFactorGraph()
+        self._pending_values = gtsam.Values()
+        guess = self._initial
+        if self._isam.size():
+            guess = self._isam.calculateEstimate()
+            for key in range(guess.size(), self._n_nodes):
+                guess.insert(key, self._initial.atPose2(key))
+        params = gtsam.LevenbergMarquardtParams()
+        params.setMaxIterations(50)
+        estimate = gtsam.LevenbergMarquardtOptimizer(self._graph, guess, params).optimize()
+        self._isam = self._new_isam()
+        self._isam.update(self._graph, estimate)
+        return estimate
+
+    def _poses_of(self, estimate: gtsam.Values) -> np.ndarray:
+        return np.array([_array(estimate.atPose2(k)) for k in range(self._n_nodes)])
+
+    def set_initial(self, node_id: int, pose: np.ndarray) -> None:
+        """Record a better initial guess for a node (used by batch solves)."""
+        self._initial.update(node_id, _pose(pose))

@@ -1,0 +1,74 @@
+"""The GTSAM pose graph: priors, edges in the right frame, solvers, robust loop edges."""
+
+import numpy as np
+import pytest
+from slam_py.core.se2 import compose, wrap_angle
+from slam_py.graph import covariance_in_frame, EDGE_LOOP, EDGE_SEQUENTIAL, PoseGraph
+
+STEP = np.array([1.0, 0.0, np.pi / 2])  # four of these close a unit square
+COV = np.diag([1e-4, 1e-4, 1e-5])
+
+
+def square_graph(solver, robust=None, bad_loop=False, drift=0.02):
+    """Four sides of a square with drifting odometry, then a loop edge back to the start."""
+    graph = PoseGraph(robust, solver)
+    truth = [np.zeros(3)]
+    for _ in range(4):
+        truth.append(compose(truth[-1], STEP))
+    guess = [np.zeros(3)]
+    for _ in range(4):
+        guess.append(compose(guess[-1], STEP + np.array([drift, 0.0, drift])))
+    for i, pose in enumerate(guess):
+        graph.add_node(i, pose)
+        if i:
+            graph.add_edge(i - 1, i, guess[i - 1], compose(guess[i - 1], STEP), COV,
+                           EDGE_SEQUENTIAL)
+    target = np.array([0.5, 0.5, 0.0]) if bad_loop else np.zeros(3)
+    graph.add_edge(0, 4, np.zeros(3), target, COV, EDGE_LOOP)
+    return graph, np.array(truth)
+
+
+@pytest.mark.parametrize('solver', ['isam2', 'batch'])
+def test_loop_edge_pulls_the_square_closed(solver):
+    """Solving puts the drifted square back onto the truth, node 0 held by its prior."""
+    graph, truth = square_graph(solver)
+    poses = graph.optimize()
+    np.testing.assert_allclose(poses[0], 0.0, atol=1e-6)
+    np.testing.assert_allclose(poses[:, :2], truth[:, :2], atol=2e-3)
+
+
+def test_solvers_agree():
+    """iSAM2 and the batch solve reach the same poses."""
+    a = square_graph('isam2')[0].optimize()
+    b = square_graph('batch')[0].optimize()
+    np.testing.assert_allclose(a[:, :2], b[:, :2], atol=1e-4)
+    np.testing.assert_allclose(wrap_angle(a[:, 2] - b[:, 2]), 0.0, atol=1e-4)
+
+
+def test_robust_kernel_limits_a_wrong_loop():
+    """A wrong loop edge bends the square less under a Cauchy kernel than without one."""
+    plain = square_graph('batch', None, bad_loop=True)
+    robust = square_graph('batch', 'cauchy', bad_loop=True)
+    error = [np.abs(g.optimize()[:, :2] - t[:, :2]).max() for g, t in (plain, robust)]
+    assert error[1] < 0.5 * error[0]
+
+
+def test_edges_are_expressed_in_the_first_pose_frame():
+    """The measurement and covariance of an edge are rotated into node a's frame."""
+    graph = PoseGraph()
+    graph.add_node(0, np.array([1.0, 1.0, np.pi / 2]))
+    graph.add_node(1, np.array([1.0, 2.0, np.pi / 2]))
+    cov = np.diag([4e-4, 1e-4, 1e-5])  # loose along map x
+    edge = graph.add_edge(0, 1, np.array([1.0, 1.0, np.pi / 2]), np.array([1.0, 2.0, np.pi / 2]),
+                          cov, EDGE_SEQUENTIAL)
+    np.testing.assert_allclose(edge.measurement, [1.0, 0.0, 0.0], atol=1e-12)
+    np.testing.assert_allclose(edge.covariance, np.diag([1e-4, 4e-4, 1e-5]), atol=1e-12)
+    np.testing.assert_allclose(covariance_in_frame(cov, 0.0), cov)
+
+
+def test_nodes_must_come_in_order():
+    """Adding node 2 before node 1 is refused."""
+    graph = PoseGraph()
+    graph.add_node(0, np.zeros(3))
+    with pytest.raises(ValueError, match='expected 1'):
+        graph.add_node(2, np.zeros(3))
