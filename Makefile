@@ -26,6 +26,7 @@ bench: setup
 	$(PY) -m pip install -q -r bench/requirements.txt 2>/dev/null
 	$(PY) bench/matcher.py
 	$(PY) bench/grid.py
+	$(PY) bench/slam.py
 
 # Re-pin the transitive set after changing requirements.txt.
 lock: setup

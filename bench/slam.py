@@ -1,0 +1,193 @@
+"""
+Full SLAM: slam_py's Mapper against yag-slam, a Karto-style graph SLAM.
+
+yag-slam runs slam_toolbox's own matcher (karto-scanmatcher); both run on synthetic loops
+with ground truth and on real recordings with odometry.
+
+Both get the same scans (the scan filter's choice at slam_toolbox's defaults) and
+slam_toolbox's default parameters. Printed per run: per-scan time (median, p95), loop
+closures accepted, trajectory error against ground truth where there is one, and the
+wall time against the recording's duration. A second table compares slam_py's loop search
+by branch and bound against the exhaustive search, and its two loop solvers.
+
+Run: make bench   (or .venv/bin/python bench/slam.py after pip install -r
+bench/requirements.txt)
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import os
+from pathlib import Path
+import platform
+import time
+
+import numpy as np
+from slam_py.core.mapper import Mapper
+from slam_py.core.se2 import compose
+from slam_py.fileio.logs import LaserRecord, read_log
+from slam_py.params import SlamParams
+from slam_py.sim.metrics import ate_rmse
+from slam_py.sim.scenarios import geometry_of, SEQUENCES
+
+DATASETS = Path(__file__).resolve().parent.parent.parent / 'shared' / 'datasets'
+REAL = {
+    'mit-csail (CARMEN)': 'mit-csail/mit-csail.clf',
+    'Malaga one loop (MRPT)': 'mrpt_malaga/sena_one_loop.laser2d.txt',
+    'Duke loop5 (DP-SLAM)': 'dpslam_duke/loop5.log',
+}
+
+
+def synthetic_records(seq) -> tuple[list[LaserRecord], np.ndarray]:
+    """Return a simulated run as records, and its ground truth poses."""
+    from slam_py.core.scan import LaserMount
+    geometry = geometry_of(seq.model)
+    records = [LaserRecord(float(t), r, geometry, LaserMount(), o)
+               for t, r, o in zip(seq.stamps, seq.ranges, seq.odom_poses)]
+    return records, seq.true_poses
+
+
+def run_slam_py(records, params, **options):
+    """Run slam_py's Mapper; return per-scan seconds, indices taken, mapper, wall seconds."""
+    mapper = Mapper(params, **options)
+    seconds, taken = [], []
+    start = time.perf_counter()
+    for i, rec in enumerate(records):
+        began = time.perf_counter()
+        result = mapper.process_ranges(rec.ranges, rec.geometry, rec.odom_pose, rec.stamp,
+                                       mount=rec.mount)
+        if result.accepted:
+            seconds.append(time.perf_counter() - began)
+            taken.append(i)
+    return np.array(seconds), taken, mapper, time.perf_counter() - start
+
+
+def run_yag_slam(records, params, taken):
+    """Run yag-slam on the scans slam_py took; return per-scan seconds, loops, poses, wall."""
+    from yag_slam.graph_slam import GraphSlam
+    from yag_slam.models import LocalizedRangeScan
+    from yag_slam.scan_matching import Scan2DMatcherCpp
+
+    common = {'distance_variance_penalty': params.distance_variance,
+              'angle_variance_penalty': params.angle_variance,
+              'minimum_distance_penalty': params.minimum_distance_penalty,
+              'minimum_angle_penalty': params.minimum_angle_penalty,
+              'coarse_search_angle_offset': params.coarse_search_angle_offset,
+              'coarse_angle_resolution': params.coarse_angle_resolution,
+              'fine_search_angle_resolution': params.fine_search_angle_offset,
+              'use_response_expansion': params.use_response_expansion,
+              'range_threshold': params.max_laser_range}
+    seq = dict(common, search_size=params.correlation_search_space_dimension,
+               resolution=params.correlation_search_space_resolution,
+               smear_deviation=params.correlation_search_space_smear_deviation)
+    loop = dict(common, search_size=params.loop_search_space_dimension,
+                resolution=params.loop_search_space_resolution,
+                smear_deviation=params.loop_search_space_smear_deviation)
+    slam = GraphSlam(Scan2DMatcherCpp(seq), Scan2DMatcherCpp(loop, loop=True),
+                     scan_buffer_len=params.scan_buffer_size,
+                     loop_search_dist=params.loop_search_maximum_distance,
+                     loop_search_min_chain_size=params.loop_match_minimum_chain_size,
+                     min_response_coarse=params.loop_match_minimum_response_coarse,
+                     min_response_fine=params.loop_match_minimum_response_fine)
+    seconds, loops, scans = [], 0, []
+    start = time.perf_counter()
+    for i in taken:
+        rec = records[i]
+        g = rec.geometry
+        sensor = compose(rec.odom_pose, np.array([rec.mount.x, rec.mount.y, rec.mount.yaw]))
+        ranges = np.where(np.isfinite(rec.ranges), rec.ranges, g.range_max + 1.0)
+        angle_max = g.angle_min + g.angle_increment * (len(ranges) - 1)
+        scan = LocalizedRangeScan(ranges.tolist(), g.angle_min, angle_max, g.angle_increment,
+                                  g.range_min, g.range_max,
+                                  min(params.max_laser_range, g.range_max), *sensor)
+        began = time.perf_counter()
+        _, closed = slam.process_scan(scan)
+        seconds.append(time.perf_counter() - began)
+        loops += bool(closed)
+        scans.append(scan)
+    wall = time.perf_counter() - start
+    poses = np.array([[s.corrected_pose.x, s.corrected_pose.y, 0.0] for s in scans])
+    return np.array(seconds[1:]), loops, poses, wall
+
+
+def _row(name, label, seconds, n, loops, ate, wall, duration):
+    rtf = f'{duration / wall:6.1f}x' if duration else '    - '
+    ate_text = f'{ate:7.3f}' if ate is not None else '      -'
+    return (f'| {name:34s} | {label:9s} | {n:5d} | {np.median(seconds) * 1e3:9.2f} | '
+            f'{np.percentile(seconds, 95) * 1e3:7.2f} | {loops:5d} | {ate_text} | {rtf} |')
+
+
+def main() -> None:
+    """Run every sequence with both systems and print the tables."""
+    parser = argparse.ArgumentParser(description=__doc__.split('\n')[1])
+    parser.add_argument('--no-yag', action='store_true', help='skip the yag-slam runs')
+    args = parser.parse_args()
+    params = SlamParams()
+    runs = []
+    for name, make in SEQUENCES.items():
+        records, truth = synthetic_records(make(0))
+        runs.append((f'synthetic {name}', records, truth))
+    for name, rel in REAL.items():
+        if (DATASETS / rel).exists():
+            runs.append((name, list(read_log(DATASETS / rel)), None))
+    print(f'# bench/slam.py  {datetime.date.today()}  {platform.node()}  '
+          f'{platform.processor() or platform.machine()}  {os.cpu_count()} cores')
+    print('# slam_toolbox default parameters; both systems get the scans the filter takes; '
+          'per-scan time of accepted scans; speed = recording duration / wall time')
+    header = (f"| {'run':34s} | {'system':9s} | {'scans':>5s} | {'median ms':>9s} | "
+              f"{'p95 ms':>7s} | {'loops':>5s} | {'ATE m':>7s} | {'speed':>7s} |")
+    print(header)
+    print('|' + '|'.join('-' * len(c) for c in header.split('|')[1:-1]) + '|')
+    search_rows = []
+    for name, records, truth in runs:
+        duration = 0.0 if 'Duke' in name else (
+            records[-1].stamp - records[0].stamp)
+        seconds, taken, mapper, wall = run_slam_py(records, params)
+        ate = ate_rmse(mapper.poses(), truth[taken]) if truth is not None else None
+        print(_row(name, 'slam_py', seconds, len(taken), mapper.stats['loop_closures'], ate,
+                   wall, duration))
+        if not args.no_yag:
+            y_seconds, y_loops, y_poses, y_wall = run_yag_slam(records, params, taken)
+            y_ate = ate_rmse(y_poses, truth[taken]) if truth is not None else None
+            print(_row(name, 'yag-slam', y_seconds, len(taken), y_loops, y_ate, y_wall,
+                       duration))
+        brute = run_slam_py(records, params, branch_and_bound=False)[2]
+        batch = run_slam_py(records, params, solver='batch')[2]
+        search_rows.append((name, mapper, brute, batch, truth, taken))
+    print()
+    print(f"| {'run':34s} | loop searches | B&B median ms | exhaustive median ms "
+          '| same verdicts | ATE iSAM2 | ATE batch | loop solve iSAM2 ms | batch ms |')
+    print('|' + '-' * 36 + '|---------------|---------------|----------------------'
+          '|---------------|-----------|-----------|---------------------|----------|')
+    for name, mapper, brute, batch, truth, taken in search_rows:
+        bnb_ms = [r.search_ms for r in mapper.loop_records]
+        ex_ms = [r.search_ms for r in brute.loop_records]
+        same = [(r.node_id, r.chain, r.accepted) for r in mapper.loop_records] == [
+            (r.node_id, r.chain, r.accepted) for r in brute.loop_records]
+        ate_i = ate_rmse(mapper.poses(), truth[taken]) if truth is not None else None
+        ate_b = ate_rmse(batch.poses(), truth[taken]) if truth is not None else None
+        solve_i = _median_ms(mapper.timing['loop_search'], mapper)
+        solve_b = _median_ms(batch.timing['loop_search'], batch)
+        print(f'| {name:34s} | {len(bnb_ms):13d} | {_med(bnb_ms):13s} | {_med(ex_ms):20s} | '
+              f'{str(same):13s} | {_fmt(ate_i):9s} | {_fmt(ate_b):9s} | {solve_i:19s} | '
+              f'{solve_b:8s} |')
+
+
+def _med(values) -> str:
+    return f'{np.median(values):.2f}' if values else '-'
+
+
+def _fmt(value) -> str:
+    return f'{value:.3f}' if value is not None else '-'
+
+
+def _median_ms(loop_seconds, mapper) -> str:
+    """Median time of the loop-search steps that closed a loop (search plus solve)."""
+    closing = [s for s, n in zip(loop_seconds, range(1, len(mapper.nodes)))
+               if any(r.node_id == n and r.accepted for r in mapper.loop_records)]
+    return f'{np.median(closing) * 1e3:.1f}' if closing else '-'
+
+
+if __name__ == '__main__':
+    main()

@@ -1,0 +1,177 @@
+"""
+Readers of the classic 2D laser text logs.
+
+CARMEN (FLASER, ROBOTLASER1), the Duke DP-SLAM log, and MRPT's LASER2D text export (Málaga).
+Each yields LaserRecords in time order; a line that cannot be parsed is skipped, counted
+and reported once with its line number.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+import logging
+import math
+import os
+from pathlib import Path
+from typing import Iterator
+
+import numpy as np
+
+from slam_py.core.scan import LaserMount, ScanGeometry
+from slam_py.core.se2 import relative
+
+_LOG = logging.getLogger(__name__)
+
+CARMEN_NO_RETURN = 81.9  # SICK lasers in CARMEN logs report 81.91 for "no return"
+
+
+class LogFormatError(ValueError):
+    """A file that is not a laser log of any known format."""
+
+
+@dataclass(frozen=True)
+class LaserRecord:
+    """One scan of a recording: stamp (s), ranges (m), geometry, mount and odometry."""
+
+    stamp: float
+    ranges: np.ndarray
+    geometry: ScanGeometry
+    mount: LaserMount
+    odom_pose: np.ndarray | None
+
+
+@dataclass
+class LogStats:
+    """What a reader skipped: line numbers of unparsable lines, by format."""
+
+    bad_lines: list[int] = field(default_factory=list)
+
+    def note(self, path: str, number: int, err: Exception) -> None:
+        """Count one bad line; warn for the first."""
+        if not self.bad_lines:
+            _LOG.warning('%s:%d: skipped an unreadable line (%s)', path, number, err)
+        self.bad_lines.append(number)
+
+
+def _half_circle(n: int, range_max: float) -> ScanGeometry:
+    """Return a 180 degree scan from -90 deg: n odd spans it end to end, n even in n steps."""
+    inc = math.pi / (n - 1) if n % 2 else math.pi / n
+    return ScanGeometry(-math.pi / 2, inc, 0.0, range_max, -math.pi / 2 + inc * (n - 1))
+
+
+def _flaser(fields: list[str]) -> LaserRecord:
+    n = int(fields[1])
+    ranges = np.array(fields[2:2 + n], dtype=float)
+    laser = np.array(fields[2 + n:5 + n], dtype=float)
+    odom = np.array(fields[5 + n:8 + n], dtype=float)
+    stamp = float(fields[8 + n])
+    offset = relative(odom, laser)
+    return LaserRecord(stamp, ranges, _half_circle(n, CARMEN_NO_RETURN),
+                       LaserMount(float(offset[0]), float(offset[1]), float(offset[2])), odom)
+
+
+def _robotlaser1(fields: list[str]) -> LaserRecord:
+    start, fov, res, max_range = (float(v) for v in fields[2:6])
+    n = int(fields[8])
+    ranges = np.array(fields[9:9 + n], dtype=float)
+    k = 9 + n
+    k += 1 + int(fields[k])  # remissions
+    laser = np.array(fields[k:k + 3], dtype=float)
+    odom = np.array(fields[k + 3:k + 6], dtype=float)
+    stamp = float(fields[k + 11])
+    offset = relative(odom, laser)
+    geometry = ScanGeometry(start, res, 0.0, min(max_range, CARMEN_NO_RETURN),
+                            start + res * (n - 1))
+    del fov
+    return LaserRecord(stamp, ranges, geometry,
+                       LaserMount(float(offset[0]), float(offset[1]), float(offset[2])), odom)
+
+
+def read_carmen(path: str | os.PathLike[str], stats: LogStats | None = None
+                ) -> Iterator[LaserRecord]:
+    """Yield the FLASER and ROBOTLASER1 scans of a CARMEN log with their odometry."""
+    stats = stats if stats is not None else LogStats()
+    with open(path, encoding='ascii', errors='replace') as stream:
+        for number, line in enumerate(stream, 1):
+            fields = line.split()
+            if not fields or fields[0] not in ('FLASER', 'ROBOTLASER1'):
+                continue
+            try:
+                yield _flaser(fields) if fields[0] == 'FLASER' else _robotlaser1(fields)
+            except (ValueError, IndexError) as err:
+                stats.note(os.fspath(path), number, err)
+
+
+def read_duke(path: str | os.PathLike[str], *, period: float = 1.0,
+              stats: LogStats | None = None) -> Iterator[LaserRecord]:
+    """
+    Yield the scans of a DP-SLAM log (Odometry / Laser line pairs, no timestamps).
+
+    :param period: seconds assigned between scans, since the log has no stamps.
+    """
+    stats = stats if stats is not None else LogStats()
+    odom = None
+    count = 0
+    with open(path, encoding='ascii', errors='replace') as stream:
+        for number, line in enumerate(stream, 1):
+            fields = line.split()
+            try:
+                if fields and fields[0] == 'Odometry':
+                    odom = np.array(fields[1:4], dtype=float)
+                elif fields and fields[0] == 'Laser':
+                    n = int(fields[1])
+                    ranges = np.array(fields[2:2 + n], dtype=float)
+                    if len(ranges) != n:
+                        raise ValueError(f'{len(ranges)} of {n} ranges')
+                    yield LaserRecord(count * period, ranges, _half_circle(n, 8.19),
+                                      LaserMount(), odom)
+                    count += 1
+            except (ValueError, IndexError) as err:
+                stats.note(os.fspath(path), number, err)
+
+
+def read_mrpt_laser2d(path: str | os.PathLike[str], stats: LogStats | None = None
+                      ) -> Iterator[LaserRecord]:
+    """Yield the scans of MRPT's LASER2D text export (the Málaga recordings)."""
+    stats = stats if stats is not None else LogStats()
+    with open(path, encoding='ascii', errors='replace') as stream:
+        for number, line in enumerate(stream, 1):
+            fields = line.split()
+            if not fields or fields[0] != 'LASER2D':
+                continue
+            try:
+                stamp = float(fields[1])
+                n = int(fields[2])
+                aperture, angle_min = float(fields[3]), float(fields[4])
+                right_to_left = fields[5] == '1'
+                max_range = float(fields[6])
+                sensor = [float(v) for v in fields[7:10]]
+                odom = np.array(fields[10:13], dtype=float)
+                ranges = np.array(fields[13:13 + n], dtype=float)
+                valid = np.array(fields[13 + n:13 + 2 * n], dtype=int).astype(bool)
+                if len(ranges) != n or len(valid) != n:
+                    raise ValueError(f'{len(ranges)} ranges and {len(valid)} flags of {n}')
+                ranges[~valid] = np.nan
+                inc = aperture / (n - 1)
+                first = angle_min if right_to_left else -angle_min
+                step = inc if right_to_left else -inc
+                geometry = ScanGeometry(first, step, 0.0, max_range, first + step * (n - 1))
+                yield LaserRecord(stamp, ranges, geometry, LaserMount(*sensor), odom)
+            except (ValueError, IndexError) as err:
+                stats.note(os.fspath(path), number, err)
+
+
+def read_log(path: str | os.PathLike[str], stats: LogStats | None = None
+             ) -> Iterator[LaserRecord]:
+    """Yield the scans of a text laser log, recognising its format from its content."""
+    with open(path, encoding='ascii', errors='replace') as stream:
+        head = stream.read(65536)
+    words = {line.split()[0] for line in head.splitlines() if line.split()}
+    if words & {'FLASER', 'ROBOTLASER1'}:
+        return read_carmen(path, stats)
+    if 'LASER2D' in words:
+        return read_mrpt_laser2d(path, stats)
+    if 'Laser' in words and 'Odometry' in words:
+        return read_duke(path, stats=stats)
+    msg = f'{Path(path).name}: not a CARMEN, DP-SLAM or MRPT LASER2D laser log'
+    raise LogFormatError(msg)

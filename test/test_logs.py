@@ -1,0 +1,68 @@
+"""Text laser logs: CARMEN, DP-SLAM and MRPT LASER2D readers."""
+
+import math
+
+from conftest import ROOT
+import numpy as np
+import pytest
+from slam_py.fileio.logs import LogFormatError, LogStats, read_log
+
+DATASETS = ROOT.parent / 'shared' / 'datasets'
+
+
+def test_carmen_flaser_with_laser_offset(tmp_path):
+    """FLASER: ranges, 180 degrees from -90, odometry, and the laser offset as the mount."""
+    ranges = ' '.join(['1.5'] * 181)
+    path = tmp_path / 'a.clf'
+    path.write_text('# comment\nPARAM x 1\n'
+                    f'FLASER 181 {ranges} 1.1 2.0 0.0 1.0 2.0 0.0 100.5 host 0.5\n'
+                    'FLASER 181 1.0 broken\n'
+                    f'FLASER 181 {ranges} 2.1 2.0 0.0 2.0 2.0 0.0 101.5 host 1.5\n')
+    stats = LogStats()
+    records = list(read_log(path, stats))
+    assert len(records) == 2 and stats.bad_lines == [4]
+    first = records[0]
+    assert first.stamp == 100.5 and first.ranges.shape == (181,)
+    assert first.geometry.angle_min == pytest.approx(-math.pi / 2)
+    assert first.geometry.angle_increment == pytest.approx(math.pi / 180)
+    np.testing.assert_allclose(first.odom_pose, [1.0, 2.0, 0.0])
+    assert first.mount.x == pytest.approx(0.1) and first.mount.y == pytest.approx(0.0)
+
+
+def test_duke_and_mrpt_formats(tmp_path):
+    """DP-SLAM pairs get synthetic stamps; LASER2D invalid flags become NaN."""
+    duke = tmp_path / 'loop.log'
+    duke.write_text('Odometry 1.0 2.0 0.5\nLaser 3 1.0 2.0 3.0\nOdometry 1.5 2.0 0.5\n'
+                    'Laser 3 1.0 2.0 3.0\n')
+    records = list(read_log(duke))
+    assert [r.stamp for r in records] == [0.0, 1.0]
+    np.testing.assert_allclose(records[1].odom_pose, [1.5, 2.0, 0.5])
+    mrpt = tmp_path / 'x.laser2d.txt'
+    mrpt.write_text('LASER2D 10.5 3 3.141593 -1.570796 1 80.0 0.78 0.0 0.0 1.0 2.0 0.1 '
+                    '1.0 2.0 3.0 1 0 1\n')
+    (record,) = read_log(mrpt)
+    assert np.isnan(record.ranges[1]) and record.ranges[2] == 3.0
+    assert record.mount.x == pytest.approx(0.78)
+    assert record.geometry.angle_increment == pytest.approx(math.pi / 2, rel=1e-6)
+
+
+def test_unknown_format_is_refused(tmp_path):
+    """A file that is no laser log is refused with its name."""
+    path = tmp_path / 'notes.txt'
+    path.write_text('hello world\n')
+    with pytest.raises(LogFormatError, match='notes.txt'):
+        read_log(path)
+
+
+def test_real_recordings_read_completely():
+    """The shared recordings read with their documented scan counts and beam layouts."""
+    expected = {'mit-csail/mit-csail.clf': (1988, 361),
+                'dpslam_duke/loop5.log': (551, 181),
+                'mrpt_malaga/sena_one_loop.laser2d.txt': (224, 361)}
+    for rel, (scans, beams) in expected.items():
+        stats = LogStats()
+        records = list(read_log(DATASETS / rel, stats))
+        assert len(records) == scans and not stats.bad_lines, rel
+        assert all(r.ranges.shape == (beams,) for r in records), rel
+        stamps = np.array([r.stamp for r in records])
+        assert np.all(np.diff(stamps) >= 0), rel
