@@ -12,7 +12,7 @@ setup:
 	@bash tools/setup_env.sh
 
 demo: setup
-	$(ISOLATED) $(VENV)/bin/slam_py demo
+	$(VENV)/bin/slam_py demo
 
 # Lint (ament's flake8 and pep257) and every test, inside a loopback-only network namespace.
 test: setup

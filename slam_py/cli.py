@@ -7,9 +7,13 @@ import logging
 from pathlib import Path
 import sys
 
-from slam_py.params import load_params, ParameterError, specs_by_group
+from slam_py.fileio.bags import BagError, BagReader, write_recording
+from slam_py.fileio.logs import LogFormatError, LogStats, read_log
+from slam_py.fileio.outputs import GraphFileError
+from slam_py.params import load_params, ParameterError, SlamParams, specs_by_group
 
-CONFIG_DIR = Path(__file__).resolve().parent.parent / 'config'
+PACKAGE_ROOT = Path(__file__).resolve().parent.parent
+TEXT_LOG_SUFFIXES = ('.clf', '.log', '.txt')
 
 
 def _cmd_params(args: argparse.Namespace) -> int:
@@ -24,11 +28,77 @@ def _cmd_params(args: argparse.Namespace) -> int:
     return 0
 
 
+def _params_of(args: argparse.Namespace) -> SlamParams:
+    params = load_params(args.params) if args.params else SlamParams()
+    if args.no_odometry:
+        params = params.replace(use_odometry=False)
+    return params
+
+
+def run_replay(path: Path, out: Path, params: SlamParams, *, scan_topic: str = '/scan',
+               odom_topic: str | None = None, progress: bool = True) -> dict:
+    """Replay a bag or a text log into out; return the report."""
+    from slam_py.replay import replay
+    if path.is_file() and path.suffix in TEXT_LOG_SUFFIXES:
+        stats = LogStats()
+        records = list(read_log(path, stats))
+        if not params.use_odometry:
+            records = [r.__class__(r.stamp, r.ranges, r.geometry, r.mount, None)
+                       for r in records]
+        report = replay(records, out, params=params, source=str(path), total=len(records),
+                        progress=progress)
+        return report
+    with BagReader(path, scan_topic=scan_topic, odom_topic=odom_topic,
+                   odom_frame=params.odom_frame, base_frame=params.base_frame,
+                   use_odometry=params.use_odometry,
+                   tolerance=params.transform_timeout) as reader:
+        total = reader.contents.counts.get(scan_topic)
+        return replay(reader.records(), out, params=params, source=str(path), total=total,
+                      progress=progress, reader_skips=reader.skipped)
+
+
+def _print_report(report: dict, out: Path) -> None:
+    loops = report['loop_closures']
+    rtf = report['real_time_factor']
+    print(f"{report['scans_read']} scans read, {report['scans_accepted']} mapped, "
+          f"{loops['accepted']} loop closures ({loops['rejected']} candidates rejected), "
+          f"{report['wall_s']:.1f} s" + (f', {rtf:.1f}x real time' if rtf else ''))
+    print(f'outputs in {out}/: ' + ', '.join(report['outputs'].values()) + ', report.json')
+
+
+def _cmd_replay(args: argparse.Namespace) -> int:
+    """Replay a recording into map, picture, trajectory, pose graph and report."""
+    out = Path(args.out)
+    report = run_replay(Path(args.bag), out, _params_of(args), scan_topic=args.scan_topic,
+                        odom_topic=args.odom_topic, progress=not args.no_progress)
+    _print_report(report, out)
+    return 130 if report['interrupted'] else 0
+
+
+def _cmd_convert(args: argparse.Namespace) -> int:
+    """Convert a text laser log into a rosbag2 (or ROS 1) recording."""
+    stats = LogStats()
+    count = write_recording(args.out, read_log(args.log, stats), storage=args.storage)
+    print(f'{count} scans written to {args.out}'
+          + (f'; {len(stats.bad_lines)} unreadable lines skipped' if stats.bad_lines else ''))
+    return 0
+
+
+def demo_recording() -> Path:
+    """Return the bundled recording: in the source tree, or in the installed share folder."""
+    source = PACKAGE_ROOT / 'data' / 'mit-csail'
+    if source.exists():
+        return source
+    from ament_index_python.packages import get_package_share_directory
+    return Path(get_package_share_directory('slam_py')) / 'data' / 'mit-csail'
+
+
 def _cmd_demo(args: argparse.Namespace) -> int:
-    """Run the most complete job there is on the shipped defaults."""
-    for path in sorted(CONFIG_DIR.glob('*.yaml')):
-        params = load_params(path)
-        print(f'{path.name}: {len(params.as_dict())} parameters valid (mode {params.mode})')
+    """Replay the bundled MIT CSAIL recording into ./slam_py_demo/ and say where it went."""
+    out = Path(args.out)
+    report = run_replay(demo_recording(), out, SlamParams(), progress=not args.no_progress)
+    _print_report(report, out)
+    print(f'the map picture: {(out / "map.png").resolve()}')
     return 0
 
 
@@ -40,7 +110,27 @@ def build_parser() -> argparse.ArgumentParser:
     check.add_argument('yaml', help='a slam_py or slam_toolbox parameter file')
     check.add_argument('--node-name', default='slam_toolbox', help='section to read')
     check.set_defaults(func=_cmd_params)
-    demo = sub.add_parser('demo', help='run the bundled demonstration')
+
+    rep = sub.add_parser('replay', help='map a recording offline into files')
+    rep.add_argument('bag', help='rosbag2 folder or file (sqlite3, mcap), ROS 1 .bag, or a '
+                                 'text log (.clf, .log, .txt)')
+    rep.add_argument('--params', help='slam_toolbox-style parameter YAML')
+    rep.add_argument('--out', default='slam_py_out', help='output folder')
+    rep.add_argument('--scan-topic', default='/scan')
+    rep.add_argument('--odom-topic', help='nav_msgs/Odometry topic instead of /tf')
+    rep.add_argument('--no-odometry', action='store_true', help='map without odometry')
+    rep.add_argument('--no-progress', action='store_true', help='no progress bar')
+    rep.set_defaults(func=_cmd_replay)
+
+    conv = sub.add_parser('convert', help='convert a text laser log into a recording')
+    conv.add_argument('log', help='CARMEN .clf/.log, DP-SLAM .log or MRPT .laser2d.txt')
+    conv.add_argument('--out', required=True, help='the recording to write')
+    conv.add_argument('--storage', choices=('mcap', 'sqlite3', 'ros1'), default='mcap')
+    conv.set_defaults(func=_cmd_convert)
+
+    demo = sub.add_parser('demo', help='replay the bundled MIT CSAIL recording')
+    demo.add_argument('--out', default='slam_py_demo')
+    demo.add_argument('--no-progress', action='store_true')
     demo.set_defaults(func=_cmd_demo)
     return parser
 
@@ -51,7 +141,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
-    except ParameterError as err:
+    except (ParameterError, BagError, LogFormatError, GraphFileError, OSError) as err:
         print(f'slam_py: {err}', file=sys.stderr)
         return 2
 

@@ -1,0 +1,375 @@
+"""
+Reading recordings (rosbag2 sqlite3 and mcap, ROS 1 bags) and writing rosbag2 files.
+
+Everything goes through rosbags; nothing of ROS is needed. Scans come from
+sensor_msgs/LaserScan or MultiEchoLaserScan (first echo), odometry from odom -> base_frame
+on /tf (interpolated at the scan stamp) or from a nav_msgs/Odometry topic, the laser mounting
+from /tf_static. Problems with the file or its topics raise BagError naming them; a scan
+whose odometry or stamp is unusable is skipped and counted by reason.
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+from dataclasses import dataclass
+import math
+import os
+from pathlib import Path
+from typing import Iterator
+
+import numpy as np
+from rosbags.highlevel import AnyReader
+from rosbags.typesys import get_types_from_msg, get_typestore, Stores
+
+from slam_py.core.scan import LaserMount, ScanGeometry
+from slam_py.core.se2 import compose, wrap_angle
+from slam_py.fileio.logs import LaserRecord
+
+LASER_TYPES = ('sensor_msgs/msg/LaserScan', 'sensor_msgs/msg/MultiEchoLaserScan')
+ODOM_TYPE = 'nav_msgs/msg/Odometry'
+TF_TYPE = 'tf2_msgs/msg/TFMessage'
+SKIP_NO_ODOMETRY = 'no_odometry_at_stamp'
+SKIP_STAMP_ORDER = 'stamp_not_increasing'
+TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
+
+
+class BagError(ValueError):
+    """A recording that cannot be replayed: unreadable, or missing what is needed."""
+
+
+def _stamp(header) -> float:
+    return header.stamp.sec + header.stamp.nanosec * 1e-9
+
+
+def _yaw(q) -> float:
+    return math.atan2(2.0 * (q.w * q.z + q.x * q.y), 1.0 - 2.0 * (q.y * q.y + q.z * q.z))
+
+
+def _pose2(transform) -> np.ndarray:
+    return np.array([transform.translation.x, transform.translation.y,
+                     _yaw(transform.rotation)])
+
+
+def _frame(name: str) -> str:
+    return name.lstrip('/')
+
+
+@dataclass
+class OdometryTrack:
+    """Odometry poses over time, interpolated at any stamp within tolerance of the data."""
+
+    stamps: np.ndarray
+    poses: np.ndarray
+
+    def at(self, stamp: float, tolerance: float) -> np.ndarray | None:
+        """Return the pose at stamp (linear in x, y and on the circle in theta), or None."""
+        if len(self.stamps) == 0:
+            return None
+        i = int(np.searchsorted(self.stamps, stamp))
+        if i == 0 or i == len(self.stamps):
+            k = 0 if i == 0 else len(self.stamps) - 1
+            return self.poses[k].copy() if abs(self.stamps[k] - stamp) <= tolerance else None
+        t0, t1 = self.stamps[i - 1], self.stamps[i]
+        if stamp - t0 > tolerance and t1 - stamp > tolerance and t1 - t0 > 2 * tolerance:
+            return None  # a gap in the odometry around this scan
+        f = 0.0 if t1 == t0 else (stamp - t0) / (t1 - t0)
+        p0, p1 = self.poses[i - 1], self.poses[i]
+        pose = p0 + f * (p1 - p0)
+        pose[2] = wrap_angle(p0[2] + f * wrap_angle(p1[2] - p0[2]))
+        return pose
+
+
+@dataclass(frozen=True)
+class BagContents:
+    """What a recording offers: its topics with types, and message counts."""
+
+    topics: dict[str, str]
+    counts: dict[str, int]
+
+
+class BagReader:
+    """
+    One recording opened for replay.
+
+    :param path: a rosbag2 folder or file (sqlite3, mcap) or a ROS 1 .bag.
+    :param scan_topic: the laser topic.
+    :param odom_topic: a nav_msgs/Odometry topic, or None to read odom -> base_frame on /tf.
+    :param use_odometry: False replays without odometry (slam_py's odometry-free mode).
+    """
+
+    def __init__(self, path: str | os.PathLike[str], *, scan_topic: str = '/scan',
+                 odom_topic: str | None = None, odom_frame: str = 'odom',
+                 base_frame: str = 'base_footprint', use_odometry: bool = True,
+                 tolerance: float = 0.2) -> None:
+        self.path = Path(path)
+        self.scan_topic = scan_topic
+        self.odom_topic = odom_topic
+        self.odom_frame = _frame(odom_frame)
+        self.base_frame = _frame(base_frame)
+        self.use_odometry = use_odometry
+        self.tolerance = tolerance
+        self.skipped: Counter = Counter()
+        try:
+            self._reader = AnyReader([self.path], default_typestore=TYPESTORE)
+            self._reader.open()
+        except Exception as err:  # rosbags raises several types for unreadable files
+            msg = f'{self.path}: cannot open the recording: {err}'
+            raise BagError(msg) from err
+        self.contents = BagContents(
+            {c.topic: c.msgtype for c in self._reader.connections},
+            {c.topic: c.msgcount for c in self._reader.connections})
+        self._check_topics()
+
+    def close(self) -> None:
+        """Close the recording."""
+        self._reader.close()
+
+    def __enter__(self) -> BagReader:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def _check_topics(self) -> None:
+        topics = self.contents.topics
+        listing = ', '.join(f'{t} ({m})' for t, m in sorted(topics.items())) or 'none'
+        if self.scan_topic not in topics:
+            msg = f'{self.path}: no topic {self.scan_topic}; the recording has: {listing}'
+            raise BagError(msg)
+        if topics[self.scan_topic] not in LASER_TYPES:
+            msg = (f'{self.path}: {self.scan_topic} is {topics[self.scan_topic]}, not a '
+                   'LaserScan or MultiEchoLaserScan')
+            raise BagError(msg)
+        if self.use_odometry and self.odom_topic is not None and \
+                topics.get(self.odom_topic) != ODOM_TYPE:
+            msg = f'{self.path}: no nav_msgs/Odometry topic {self.odom_topic}; it has: {listing}'
+            raise BagError(msg)
+        if self.use_odometry and self.odom_topic is None and '/tf' not in topics:
+            msg = (f'{self.path}: no /tf topic, so no {self.odom_frame} -> {self.base_frame} '
+                   'odometry; pass --odom-topic or replay without odometry (--no-odometry)')
+            raise BagError(msg)
+
+    def _messages(self, topics):
+        connections = [c for c in self._reader.connections if c.topic in topics]
+        try:
+            for connection, timestamp, raw in self._reader.messages(connections=connections):
+                yield connection, timestamp, self._reader.deserialize(raw, connection.msgtype)
+        except BagError:
+            raise
+        except Exception as err:
+            msg = f'{self.path}: the recording is damaged: {err}'
+            raise BagError(msg) from err
+
+    def _static_tree(self) -> dict[str, tuple[str, np.ndarray, bool]]:
+        """Return child -> (parent, 2D pose, z axis pointing down) from /tf_static."""
+        tree: dict[str, tuple[str, np.ndarray]] = {}
+        if '/tf_static' in self.contents.topics:
+            for _, _, msg in self._messages({'/tf_static'}):
+                for t in msg.transforms:
+                    q = t.transform.rotation
+                    z_down = 1.0 - 2.0 * (q.x * q.x + q.y * q.y) < 0.0
+                    tree[_frame(t.child_frame_id)] = (_frame(t.header.frame_id),
+                                                      _pose2(t.transform), z_down)
+        return tree
+
+    @staticmethod
+    def _pose_in(child: str, ancestor: str, tree) -> np.ndarray | None:
+        """Return child's pose in ancestor's frame through the static tree, or None."""
+        pose = np.zeros(3)
+        seen = set()
+        while child != ancestor:
+            if child not in tree or child in seen:
+                return None
+            seen.add(child)
+            parent, link, _ = tree[child]
+            pose = compose(link, pose)
+            child = parent
+        return pose
+
+    @staticmethod
+    def _flipped(child: str, ancestor: str, tree) -> bool:
+        """Return whether child's z axis points down in ancestor (an odd number of flips)."""
+        flipped = False
+        while child != ancestor and child in tree:
+            parent, _, z_down = tree[child]
+            flipped ^= z_down
+            child = parent
+        return flipped
+
+    def _odometry(self, tree) -> OdometryTrack:
+        """Collect odom -> base_frame over the whole recording."""
+        stamps, poses = [], []
+        if self.odom_topic is not None:
+            for _, _, msg in self._messages({self.odom_topic}):
+                p = msg.pose.pose
+                stamps.append(_stamp(msg.header))
+                poses.append([p.position.x, p.position.y, _yaw(p.orientation)])
+        else:
+            frames = Counter()
+            for _, _, msg in self._messages({'/tf'}):
+                for t in msg.transforms:
+                    parent, child = _frame(t.header.frame_id), _frame(t.child_frame_id)
+                    frames[f'{parent} -> {child}'] += 1
+                    if parent != self.odom_frame:
+                        continue
+                    # odom -> base_frame, or odom -> a static ancestor of base_frame
+                    below = self._pose_in(self.base_frame, child, tree)
+                    if below is None:
+                        continue
+                    stamps.append(_stamp(t.header))
+                    poses.append(compose(_pose2(t.transform), below))
+            if not stamps:
+                seen = ', '.join(sorted(frames)) or 'none'
+                msg = (f'{self.path}: /tf has no {self.odom_frame} -> {self.base_frame} '
+                       f'transform (it has: {seen}); set base_frame/odom_frame, pass '
+                       '--odom-topic, or replay without odometry (--no-odometry)')
+                raise BagError(msg)
+        order = np.argsort(stamps, kind='stable')
+        return OdometryTrack(np.array(stamps)[order], np.array(poses).reshape(-1, 3)[order])
+
+    def records(self) -> Iterator[LaserRecord]:
+        """Yield the scans in stamp order with odometry and mounting; skips are counted."""
+        tree = self._static_tree()
+        track = self._odometry(tree) if self.use_odometry else None
+        mounts: dict[str, LaserMount] = {}
+        last_stamp = -math.inf
+        for connection, _, msg in self._messages({self.scan_topic}):
+            stamp = _stamp(msg.header)
+            if stamp <= last_stamp:
+                self.skipped[SKIP_STAMP_ORDER] += 1
+                continue
+            frame = _frame(msg.header.frame_id)
+            if frame not in mounts:
+                mounts[frame] = self._mount(frame, tree)
+            odom = None
+            if track is not None:
+                odom = track.at(stamp, self.tolerance)
+                if odom is None:
+                    self.skipped[SKIP_NO_ODOMETRY] += 1
+                    continue
+            last_stamp = stamp
+            yield LaserRecord(stamp, _ranges(msg, connection.msgtype), _geometry(msg),
+                              mounts[frame], odom)
+
+    def _mount(self, frame: str, tree) -> LaserMount:
+        """Return the laser's pose in base_frame, upside down when its z axis points down."""
+        if frame == self.base_frame or not frame:
+            return LaserMount()
+        pose = self._pose_in(frame, self.base_frame, tree)
+        if pose is None:
+            msg = (f'{self.path}: no static transform from {self.base_frame} to the laser '
+                   f'frame {frame!r} on /tf_static')
+            raise BagError(msg)
+        return LaserMount(float(pose[0]), float(pose[1]), float(pose[2]),
+                          upside_down=self._flipped(frame, self.base_frame, tree))
+
+
+def _geometry(msg) -> ScanGeometry:
+    return ScanGeometry(float(msg.angle_min), float(msg.angle_increment), float(msg.range_min),
+                        float(msg.range_max), float(msg.angle_max))
+
+
+def _ranges(msg, msgtype: str) -> np.ndarray:
+    if msgtype == 'sensor_msgs/msg/MultiEchoLaserScan':
+        return np.array([e.echoes[0] if len(e.echoes) else np.nan for e in msg.ranges])
+    return np.asarray(msg.ranges, dtype=float)
+
+
+def _quaternion(yaw: float, upside_down: bool = False):
+    """Return (x, y, z, w) of a yaw, rolled by pi when upside down."""
+    if upside_down:
+        return (math.cos(yaw / 2), math.sin(yaw / 2), 0.0, 0.0)
+    return (0.0, 0.0, math.sin(yaw / 2), math.cos(yaw / 2))
+
+
+class _Messages:
+    """Build the messages of one typestore (ROS 2 Jazzy or ROS 1 Noetic)."""
+
+    def __init__(self, ros1: bool) -> None:
+        self.ros1 = ros1
+        self.store = get_typestore(Stores.ROS1_NOETIC if ros1 else Stores.ROS2_JAZZY)
+        if TF_TYPE not in self.store.types:  # Noetic's store lacks tf2_msgs
+            self.store.register(get_types_from_msg(
+                'geometry_msgs/TransformStamped[] transforms', TF_TYPE))
+        self.t = self.store.types
+
+    def header(self, stamp: float, frame: str, seq: int = 0):
+        sec = int(math.floor(stamp))
+        time_type = self.t['builtin_interfaces/msg/Time']
+        stamp_msg = time_type(sec=sec, nanosec=int(round((stamp - sec) * 1e9)) % 1000000000)
+        if self.ros1:
+            return self.t['std_msgs/msg/Header'](seq=seq, stamp=stamp_msg, frame_id=frame)
+        return self.t['std_msgs/msg/Header'](stamp=stamp_msg, frame_id=frame)
+
+    def transform(self, stamp, parent, child, pose, upside_down=False):
+        qx, qy, qz, qw = _quaternion(float(pose[2]), upside_down)
+        t = self.t
+        return t['geometry_msgs/msg/TransformStamped'](
+            header=self.header(stamp, parent), child_frame_id=child,
+            transform=t['geometry_msgs/msg/Transform'](
+                translation=t['geometry_msgs/msg/Vector3'](x=float(pose[0]), y=float(pose[1]),
+                                                           z=0.0),
+                rotation=t['geometry_msgs/msg/Quaternion'](x=qx, y=qy, z=qz, w=qw)))
+
+    def tf(self, transforms):
+        return self.t[TF_TYPE](transforms=transforms)
+
+    def scan(self, rec: LaserRecord, frame: str, seq: int):
+        g = rec.geometry
+        n = len(rec.ranges)
+        angle_max = g.angle_min + g.angle_increment * (n - 1)
+        return self.t['sensor_msgs/msg/LaserScan'](
+            header=self.header(rec.stamp, frame, seq), angle_min=g.angle_min,
+            angle_max=angle_max, angle_increment=g.angle_increment, time_increment=0.0,
+            scan_time=0.0, range_min=g.range_min, range_max=g.range_max,
+            ranges=np.asarray(rec.ranges, dtype=np.float32),
+            intensities=np.zeros(0, dtype=np.float32))
+
+    def serialize(self, msg, msgtype: str):
+        if self.ros1:
+            return self.store.serialize_ros1(msg, msgtype)
+        return self.store.serialize_cdr(msg, msgtype)
+
+
+def write_recording(path: str | os.PathLike[str], records, *, storage: str = 'mcap',
+                    scan_topic: str = '/scan', laser_frame: str = 'laser',
+                    base_frame: str = 'base_footprint', odom_frame: str = 'odom') -> int:
+    """
+    Write scans with their odometry and laser mounting as a recording; return the scan count.
+
+    :param storage: 'mcap' or 'sqlite3' (rosbag2), or 'ros1' (a ROS 1 .bag).
+    """
+    from rosbags.rosbag1 import Writer as Writer1
+    from rosbags.rosbag2 import StoragePlugin, Writer as Writer2
+
+    ros1 = storage == 'ros1'
+    make = _Messages(ros1)
+    path = Path(path)
+    if ros1:
+        writer = Writer1(path)
+    else:
+        plugin = StoragePlugin.MCAP if storage == 'mcap' else StoragePlugin.SQLITE3
+        writer = Writer2(path, version=9, storage_plugin=plugin)
+    count = 0
+    with writer:
+        laser_type = 'sensor_msgs/msg/LaserScan'
+        scans = writer.add_connection(scan_topic, laser_type, typestore=make.store)
+        tf = writer.add_connection('/tf', TF_TYPE, typestore=make.store)
+        kwargs = {'latching': 1} if ros1 else {}
+        static = writer.add_connection('/tf_static', TF_TYPE, typestore=make.store, **kwargs)
+        for rec in records:
+            stamp_ns = int(round(rec.stamp * 1e9))
+            if count == 0:
+                mount = rec.mount
+                msg = make.tf([make.transform(rec.stamp, base_frame, laser_frame,
+                                              (mount.x, mount.y, mount.yaw),
+                                              mount.upside_down)])
+                writer.write(static, stamp_ns, make.serialize(msg, TF_TYPE))
+            if rec.odom_pose is not None:
+                msg = make.tf([make.transform(rec.stamp, odom_frame, base_frame,
+                                              rec.odom_pose)])
+                writer.write(tf, stamp_ns, make.serialize(msg, TF_TYPE))
+            writer.write(scans, stamp_ns,
+                         make.serialize(make.scan(rec, laser_frame, count), laser_type))
+            count += 1
+    return count

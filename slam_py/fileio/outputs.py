@@ -1,0 +1,187 @@
+"""
+Files slam_py writes: map_server maps, a picture, TUM trajectories, reports, pose graphs.
+
+Every file is written atomically (a temporary file in the same folder, then a rename), so
+a reader never sees half a file and an interrupted write leaves the old one. The pose graph
+is an .npz of plain arrays (read back with allow_pickle=False: nothing is unpickled).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+import struct
+import tempfile
+import zlib
+
+import numpy as np
+
+from slam_py.core.grid import GridMap
+
+# map_server's trinary image values and thresholds, as map_saver writes them
+PGM_OCCUPIED, PGM_FREE, PGM_UNKNOWN = 0, 254, 205
+OCCUPIED_THRESH, FREE_THRESH = 0.65, 0.25
+GRAPH_FORMAT = 'slam_py.posegraph.v1'
+
+
+class GraphFileError(ValueError):
+    """A pose-graph file that is not one slam_py wrote, or is damaged."""
+
+
+def write_atomic(path: str | os.PathLike[str], data: bytes) -> Path:
+    """Write bytes to path through a temporary file and a rename; return the path."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f'.{path.name}.', suffix='.tmp')
+    try:
+        with os.fdopen(fd, 'wb') as stream:
+            stream.write(data)
+            stream.flush()
+            os.fsync(stream.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path
+
+
+def map_image(grid_map: GridMap) -> np.ndarray:
+    """Return the map as map_server's trinary grey image, top row first."""
+    image = np.full(grid_map.data.shape, PGM_UNKNOWN, dtype=np.uint8)
+    image[grid_map.data == 0] = PGM_FREE
+    image[grid_map.data == 100] = PGM_OCCUPIED
+    return image[::-1]
+
+
+def write_map(grid_map: GridMap, folder: str | os.PathLike[str], name: str = 'map'
+              ) -> tuple[Path, Path]:
+    """Write name.pgm and name.yaml in map_server's format; return both paths."""
+    folder = Path(folder)
+    image = map_image(grid_map)
+    height, width = image.shape
+    pgm = write_atomic(folder / f'{name}.pgm',
+                       f'P5\n{width} {height}\n255\n'.encode() + image.tobytes())
+    origin = [float(grid_map.origin[0]), float(grid_map.origin[1]), 0.0]
+    yaml_text = (f'image: {name}.pgm\nmode: trinary\nresolution: {grid_map.resolution}\n'
+                 f'origin: {origin}\nnegate: 0\noccupied_thresh: {OCCUPIED_THRESH}\n'
+                 f'free_thresh: {FREE_THRESH}\n')
+    return pgm, write_atomic(folder / f'{name}.yaml', yaml_text.encode())
+
+
+def _png(rgb: np.ndarray) -> bytes:
+    """Encode an (H, W, 3) uint8 image as PNG (zlib, no filter)."""
+    height, width, _ = rgb.shape
+    raw = b''.join(b'\x00' + rgb[row].tobytes() for row in range(height))
+
+    def chunk(kind: bytes, body: bytes) -> bytes:
+        return (struct.pack('>I', len(body)) + kind + body
+                + struct.pack('>I', zlib.crc32(kind + body) & 0xFFFFFFFF))
+
+    header = struct.pack('>IIBBBBB', width, height, 8, 2, 0, 0, 0)
+    return (b'\x89PNG\r\n\x1a\n' + chunk(b'IHDR', header)
+            + chunk(b'IDAT', zlib.compress(raw, 6)) + chunk(b'IEND', b''))
+
+
+def _draw_segments(rgb, cells_from, cells_to, colour) -> None:
+    """Draw straight segments between (col, row) pixel positions onto the image."""
+    height, width, _ = rgb.shape
+    for a, b in zip(cells_from, cells_to):
+        n = int(max(abs(b[0] - a[0]), abs(b[1] - a[1]))) + 1
+        cols = np.round(np.linspace(a[0], b[0], n)).astype(int)
+        rows = np.round(np.linspace(a[1], b[1], n)).astype(int)
+        ok = (cols >= 0) & (cols < width) & (rows >= 0) & (rows < height)
+        rgb[rows[ok], cols[ok]] = colour
+
+
+def render_png(grid_map: GridMap, poses: np.ndarray, loop_edges=(), *, scale: int = 2
+               ) -> bytes:
+    """Return a PNG of the map with the trajectory (red) and loop-closure edges (blue)."""
+    grey = map_image(grid_map)
+    rgb = np.repeat(np.repeat(np.stack([grey] * 3, axis=-1), scale, 0), scale, 1)
+    height = grey.shape[0]
+
+    def pixels(xy):
+        cells = (np.asarray(xy)[:, :2] - grid_map.origin) / grid_map.resolution
+        return np.column_stack([cells[:, 0], height - cells[:, 1]]) * scale
+
+    if len(poses) > 1:
+        p = pixels(poses)
+        _draw_segments(rgb, p[:-1], p[1:], (220, 30, 30))
+    if len(loop_edges):
+        p = pixels(poses)
+        edges = np.asarray(loop_edges, dtype=int)
+        _draw_segments(rgb, p[edges[:, 0]], p[edges[:, 1]], (30, 80, 230))
+    return _png(rgb)
+
+
+def _quaternion_z(yaw: float) -> tuple[float, float]:
+    return float(np.sin(yaw / 2)), float(np.cos(yaw / 2))
+
+
+def write_tum(path: str | os.PathLike[str], stamps, poses) -> Path:
+    """Write a TUM trajectory: one line per pose, `stamp x y z qx qy qz qw`."""
+    lines = []
+    for stamp, (x, y, yaw) in zip(stamps, poses):
+        qz, qw = _quaternion_z(yaw)
+        lines.append(f'{stamp:.9f} {x:.6f} {y:.6f} 0.0 0.0 0.0 {qz:.9f} {qw:.9f}\n')
+    return write_atomic(path, ''.join(lines).encode())
+
+
+def write_json(path: str | os.PathLike[str], data) -> Path:
+    """Write JSON (indented, sorted keys) atomically."""
+    return write_atomic(path, (json.dumps(data, indent=2, sort_keys=True, default=float)
+                               + '\n').encode())
+
+
+def write_pose_graph(path: str | os.PathLike[str], mapper) -> Path:
+    """Save the Mapper's nodes, scans and edges as an .npz of plain arrays."""
+    nodes = mapper.nodes
+    hits = [n.scan.hits for n in nodes]
+    frees = [n.scan.free_ends for n in nodes]
+    edges = mapper.graph.edges
+    arrays = {
+        'format': np.array(GRAPH_FORMAT),
+        'params': np.array(json.dumps(mapper.params.as_dict(), default=list)),
+        'stamps': np.array([n.stamp for n in nodes]),
+        'poses': mapper.poses(),
+        'odom_poses': np.array([n.odom_pose for n in nodes]).reshape(-1, 3),
+        'origins': np.array([n.scan.origin for n in nodes]).reshape(-1, 2),
+        'hit_offsets': np.cumsum([0] + [len(h) for h in hits]),
+        'hits': np.vstack(hits) if hits else np.zeros((0, 2)),
+        'free_offsets': np.cumsum([0] + [len(f) for f in frees]),
+        'free_ends': np.vstack(frees) if frees else np.zeros((0, 2)),
+        'edge_nodes': np.array([(e.a, e.b) for e in edges], dtype=np.int64).reshape(-1, 2),
+        'edge_kinds': np.array([e.kind for e in edges], dtype='U16'),
+        'edge_measurements': np.array([e.measurement for e in edges]).reshape(-1, 3),
+        'edge_covariances': np.array([e.covariance for e in edges]).reshape(-1, 3, 3),
+    }
+    path = Path(path)
+    tmp = path.with_name(f'.{path.name}.building')
+    with open(tmp, 'wb') as stream:
+        np.savez_compressed(stream, **arrays)
+    data = tmp.read_bytes()
+    tmp.unlink()
+    return write_atomic(path, data)
+
+
+def read_pose_graph(path: str | os.PathLike[str]) -> dict[str, np.ndarray]:
+    """Load a pose-graph file as arrays, refusing anything that is not a valid one."""
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            arrays = {k: data[k] for k in data.files}
+    except (OSError, ValueError, zlib.error) as err:
+        msg = f'{path}: not a readable pose-graph file: {err}'
+        raise GraphFileError(msg) from err
+    if str(arrays.get('format', '')) != GRAPH_FORMAT:
+        msg = f'{path}: not a {GRAPH_FORMAT} file'
+        raise GraphFileError(msg)
+    n = len(arrays['stamps'])
+    shapes_ok = (arrays['poses'].shape == (n, 3) and arrays['odom_poses'].shape == (n, 3)
+                 and arrays['hit_offsets'].shape == (n + 1,)
+                 and arrays['hit_offsets'][-1] == len(arrays['hits'])
+                 and np.all(arrays['edge_nodes'] < max(n, 1)))
+    if not shapes_ok:
+        msg = f'{path}: inconsistent pose-graph arrays'
+        raise GraphFileError(msg)
+    return arrays

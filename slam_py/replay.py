@@ -1,0 +1,135 @@
+"""
+Offline replay: a recording through the Mapper as fast as the CPU allows, into files.
+
+Writes map.pgm + map.yaml (map_server), map.png (map, trajectory, loop edges),
+trajectory.tum, posegraph.npz and report.json. An interrupted replay (Ctrl-C) still writes
+what it has.
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+import logging
+import os
+from pathlib import Path
+import sys
+import time
+from typing import Iterable
+
+import numpy as np
+
+from slam_py.core.mapper import Mapper
+from slam_py.fileio.logs import LaserRecord
+from slam_py.fileio.outputs import (
+    render_png, write_atomic, write_json, write_map, write_pose_graph, write_tum)
+from slam_py.params import SlamParams
+
+_LOG = logging.getLogger(__name__)
+
+
+def _summary(seconds) -> dict:
+    values = np.asarray(seconds, dtype=float) * 1e3
+    if values.size == 0:
+        return {'count': 0}
+    return {'count': int(values.size), 'median_ms': float(np.median(values)),
+            'p95_ms': float(np.percentile(values, 95)), 'max_ms': float(values.max())}
+
+
+def _progress(records, total, enabled):
+    """Wrap records in a tqdm bar on a terminal (scans/s, nodes, loop closures)."""
+    if not enabled or not sys.stderr.isatty():
+        return records, None
+    from tqdm import tqdm
+    bar = tqdm(records, total=total, unit='scan', dynamic_ncols=True)
+    return bar, bar
+
+
+def replay(records: Iterable[LaserRecord], out_dir: str | os.PathLike[str], *,
+           params: SlamParams = SlamParams(), source: str = '', total: int | None = None,
+           progress: bool = True, reader_skips: Counter | None = None) -> dict:
+    """
+    Map a recording and write every output; return the report (also report.json).
+
+    :param records: the scans, in time order.
+    :param out_dir: where the files go (created).
+    :param reader_skips: scans the reader skipped, by reason (counted in the report).
+    """
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    mapper = Mapper(params)
+    first = last = None
+    read_seconds = []
+    interrupted = False
+    iterator, bar = _progress(records, total, progress)
+    started = time.perf_counter()
+    try:
+        tick = time.perf_counter()
+        for rec in iterator:
+            read_seconds.append(time.perf_counter() - tick)
+            first = rec.stamp if first is None else first
+            last = rec.stamp
+            mapper.process_ranges(rec.ranges, rec.geometry, rec.odom_pose, rec.stamp,
+                                  mount=rec.mount)
+            if bar is not None:
+                bar.set_postfix(nodes=len(mapper.nodes), loops=mapper.stats['loop_closures'],
+                                refresh=False)
+            tick = time.perf_counter()
+    except KeyboardInterrupt:
+        interrupted = True
+        _LOG.warning('replay interrupted: writing what was mapped so far')
+    finally:
+        if bar is not None:
+            bar.close()
+    processing = time.perf_counter() - started
+    report = _write_outputs(mapper, out, source=source)
+    wall = time.perf_counter() - started
+    recording = (last - first) if first is not None else 0.0
+    skipped = {k[len('skipped_'):]: v for k, v in mapper.stats.items()
+               if k.startswith('skipped_')}
+    skipped.update({k[len('rejected_'):]: v for k, v in mapper.stats.items()
+                    if k.startswith('rejected_')})
+    skipped.update(dict(reader_skips or {}))
+    records_loop = [r.as_dict() for r in mapper.loop_records]
+    report.update({
+        'source': source,
+        'interrupted': interrupted,
+        'scans_read': int(mapper.stats['scans']) + sum((reader_skips or {}).values()),
+        'scans_accepted': int(mapper.stats['accepted']),
+        'scans_skipped': skipped,
+        'invalid_beams': int(mapper.stats['invalid_beams']),
+        'loop_closures': {
+            'accepted': sum(r['accepted'] for r in records_loop),
+            'rejected': sum(not r['accepted'] for r in records_loop),
+            'candidates': records_loop,
+        },
+        'timing': {'read': _summary(read_seconds),
+                   'process_accepted_scan': _summary(mapper.timing['process']),
+                   'near_chains': _summary(mapper.timing['near_chains']),
+                   'loop_search': _summary(mapper.timing['loop_search'])},
+        'recording_s': recording,
+        'processing_s': processing,
+        'wall_s': wall,
+        'real_time_factor': recording / wall if wall > 0 else None,
+    })
+    write_json(out / 'report.json', report)
+    return report
+
+
+def _write_outputs(mapper: Mapper, out: Path, *, source: str) -> dict:
+    """Write the map, picture, trajectory and graph; return their names and build time."""
+    started = time.perf_counter()
+    outputs = {}
+    if mapper.nodes:
+        grid_map = mapper.occupancy_map()
+        map_seconds = time.perf_counter() - started
+        pgm, yaml_path = write_map(grid_map, out)
+        png = write_atomic(out / 'map.png',
+                           render_png(grid_map, mapper.poses(), mapper.loop_edges()))
+        outputs = {'map_pgm': pgm.name, 'map_yaml': yaml_path.name, 'map_png': png.name}
+    else:
+        map_seconds = 0.0
+        _LOG.warning('%s: no scan was accepted; no map written', source or 'replay')
+    outputs['trajectory'] = write_tum(out / 'trajectory.tum', mapper.stamps(),
+                                      mapper.poses()).name
+    outputs['pose_graph'] = write_pose_graph(out / 'posegraph.npz', mapper).name
+    return {'outputs': outputs, 'map_build_s': map_seconds}
