@@ -28,6 +28,7 @@ setup(
             'async_slam_toolbox_node = slam_py.ros.node:main_async',
             'sync_slam_toolbox_node = slam_py.ros.node:main_sync',
             'slam_py = slam_py.cli:main',
+            'synthetic_scan_publisher = slam_py.ros.sim_publisher:main',
         ],
     },
 )

@@ -129,6 +129,17 @@ class PoseGraph:
         self.edges.append(edge)
         return edge
 
+    def add_measured_edge(self, a: int, b: int, measurement: np.ndarray,
+                          covariance: np.ndarray, kind: str) -> Edge:
+        """Add an edge whose measurement and covariance are already in node a's frame."""
+        edge = Edge(a, b, np.asarray(measurement, float), np.asarray(covariance, float), kind)
+        robust = self.robust_kernel if kind == EDGE_LOOP else None
+        self._pending_graph.add(gtsam.BetweenFactorPose2(a, b, _pose(edge.measurement),
+                                                         _noise(edge.covariance, robust)))
+        self._graph.add(self._pending_graph.at(self._pending_graph.size() - 1))
+        self.edges.append(edge)
+        return edge
+
     def update(self) -> None:
         """Fold the pending nodes and edges into iSAM2 (cheap; no estimate is read)."""
         if self._pending_graph.size() or self._pending_values.size():

@@ -57,6 +57,7 @@ class ParamSpec:
     choices: tuple[str, ...] | None = None
     cpp_only: bool = False
     length: int | None = None
+    runtime: bool = False  # may be changed while the node runs (ros2 param set)
 
     @property
     def kind(self) -> type:
@@ -125,10 +126,10 @@ class ParamSpec:
 
 def _param(default: Any, group: str, doc: str, low: float | None = None,
            high: float | None = None, *, choices: tuple[str, ...] | None = None,
-           cpp_only: bool = False, length: int | None = None) -> Any:
+           cpp_only: bool = False, length: int | None = None, runtime: bool = False) -> Any:
     """Declare one parameter as a dataclass field carrying its ParamSpec."""
     spec = {'default': default, 'group': group, 'doc': doc, 'low': low, 'high': high,
-            'choices': choices, 'cpp_only': cpp_only, 'length': length}
+            'choices': choices, 'cpp_only': cpp_only, 'length': length, 'runtime': runtime}
     return field(default=default, metadata={'spec': spec})
 
 
@@ -295,6 +296,12 @@ class SlamParams:
     # -- slam_py extensions (not in slam_toolbox) -------------------------------------------
     use_odometry: bool = _param(
         True, EXTENSION, 'Read odom -> base_frame; false: predict with constant velocity')
+    map_save_path: str = _param(
+        'map', EXTENSION, 'Path stem save_map writes (<stem>.pgm, <stem>.yaml); settable live',
+        runtime=True)
+    posegraph_path: str = _param(
+        'posegraph', EXTENSION, 'Path stem serialize_map writes and deserialize_map reads '
+        '(<stem>.npz); settable live', runtime=True)
 
     # Karto's variances. slam_toolbox hands Karto the square of these YAML values, so the
     # "same" YAML means the same search; this is the only place the squaring happens.

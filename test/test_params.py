@@ -42,7 +42,8 @@ SLAM_TOOLBOX_DEFAULTS = {
     'lifelong_constraint_multiplier': 0.08, 'lifelong_nearby_penalty': 0.001,
     'lifelong_candidates_scale': 0.03,
 }
-SLAM_PY_EXTENSIONS = {'use_odometry': True}
+SLAM_PY_EXTENSIONS = {'use_odometry': True, 'map_save_path': 'map',
+                      'posegraph_path': 'posegraph'}
 
 
 def test_every_slam_toolbox_parameter_has_its_default():

@@ -57,6 +57,11 @@ class ScanFilter:
         self._last_pose = np.array(odom_pose, dtype=float)
         return None
 
+    def restart_clock(self, stamp: float) -> None:
+        """Accept time going backwards (a recording restarted): measure from stamp."""
+        if self._last_stamp is not None:
+            self._last_stamp = min(self._last_stamp, stamp - self.minimum_time_interval)
+
     def moved_enough(self, odom_pose: np.ndarray) -> bool:
         """Return whether travel or rotation since the last taken scan reach a threshold."""
         if self._last_pose is None:

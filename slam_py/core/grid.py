@@ -130,3 +130,28 @@ class OccupancyGrid:
                                 self.occupancy_threshold)
         corner = self.origin - 0.5 * self.resolution
         return GridMap(data, self.resolution, corner)
+
+
+class MapBuilder:
+    """
+    Keep a grid up to date from snapshots of the graph, off the scan-processing path.
+
+    A snapshot is (generation, poses, scans); the generation changes whenever poses move
+    (a loop closure), which rebuilds the grid; otherwise only the new scans are traced.
+    """
+
+    def __init__(self, grid: OccupancyGrid) -> None:
+        self.grid = grid
+        self._generation: int | None = None
+        self._traced = 0
+
+    def update(self, generation: int, poses, scans) -> GridMap:
+        """Bring the grid up to the snapshot and return the map."""
+        if generation != self._generation or len(scans) < self._traced:
+            self.grid.rebuild(poses, scans)
+        else:
+            for pose, scan in zip(poses[self._traced:], scans[self._traced:]):
+                self.grid.add_scan(pose, scan)
+        self._generation = generation
+        self._traced = len(scans)
+        return self.grid.to_map()

@@ -6,6 +6,7 @@ Grids are row-major [row = y cell, col = x cell]. Kernels take only arrays and s
 
 from __future__ import annotations
 
+import ctypes.util
 import heapq
 import os
 from pathlib import Path
@@ -15,13 +16,19 @@ from pathlib import Path
 if 'NUMBA_CACHE_DIR' not in os.environ and not os.access(Path(__file__).parent, os.W_OK):
     os.environ['NUMBA_CACHE_DIR'] = str(Path.home() / '.cache' / 'slam_py' / 'numba')
 
+# The node calls parallel kernels from two threads (scan processing and map building);
+# numba's default workqueue layer aborts on that, OpenMP and TBB do not.
+if 'NUMBA_THREADING_LAYER' not in os.environ and (
+        ctypes.util.find_library('gomp') or ctypes.util.find_library('tbb')):
+    os.environ['NUMBA_THREADING_LAYER'] = 'threadsafe'
+
 import numba  # noqa: E402
 import numpy as np  # noqa: E402
 
 OCCUPIED = 100  # Karto's GridStates_Occupied: the top value of the lookup grid
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def facing_points_mask(points, viewpoint_x, viewpoint_y):
     """
     Mark the points of one scan (in beam order) that face the viewpoint.
@@ -59,7 +66,7 @@ def facing_points_mask(points, viewpoint_x, viewpoint_y):
     return keep
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def smear_points(grid, rows, cols, kernel):
     """
     Stamp a smear kernel (max-composited) at each cell (rows[i], cols[i]) of a uint8 grid.
@@ -89,7 +96,7 @@ def smear_points(grid, rows, cols, kernel):
             np.maximum(row, kernel[kr + half, k_lo:k_hi], row)
 
 
-@numba.njit(cache=True, parallel=True)
+@numba.njit(cache=True, nogil=True, parallel=True)
 def correlate(grid, offset_rows, offset_cols, row0, col0, step, ny, nx):
     """
     Sum the grid under each angle's point set for every position of a window.
@@ -134,7 +141,7 @@ def correlate(grid, offset_rows, offset_cols, row0, col0, step, ny, nx):
     return out
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _trace_line(pass_count, r0, c0, r1, c1):
     """
     Add one pass to every cell of a line, both ends included (Karto's Grid::TraceLine).
@@ -169,7 +176,7 @@ def _trace_line(pass_count, r0, c0, r1, c1):
             pass_count[row, col] += 1
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def trace_rays(pass_count, hit_count, origin_rows, origin_cols, starts, end_rows, end_cols,
                is_hit):
     """
@@ -193,7 +200,7 @@ def trace_rays(pass_count, hit_count, origin_rows, origin_cols, starts, end_rows
                 hit_count[r1, c1] += 1
 
 
-@numba.njit(cache=True, parallel=True)
+@numba.njit(cache=True, nogil=True, parallel=True)
 def trace_rays_parallel(height, width, n_chunks, origin_rows, origin_cols, starts, end_rows,
                         end_cols, is_hit):
     """
@@ -217,7 +224,7 @@ def trace_rays_parallel(height, width, n_chunks, origin_rows, origin_cols, start
     return pass_count, hit_count
 
 
-@numba.njit(cache=True, parallel=True)
+@numba.njit(cache=True, nogil=True, parallel=True)
 def occupancy_values(pass_count, hit_count, min_pass_through, occupancy_threshold):
     """
     Turn pass and hit counts into -1 unknown, 0 free, 100 occupied (Karto's UpdateCell).
@@ -240,7 +247,7 @@ def occupancy_values(pass_count, hit_count, min_pass_through, occupancy_threshol
     return out
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _block_sum(level, a, y0, x0, offset_rows, offset_cols, row0, col0, step):
     """Sum one pooled level under angle a's points placed at window position (y0, x0)."""
     height, width = level.shape
@@ -255,7 +262,7 @@ def _block_sum(level, a, y0, x0, offset_rows, offset_cols, row0, col0, step):
     return total
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def branch_and_bound(pooled, offset_rows, offset_cols, row0, col0, step, n_pos, band):
     """
     Exact search of a window of n_pos x n_pos positions and every angle (Hess et al. 2016).

@@ -23,7 +23,7 @@ import numpy as np
 
 from slam_py.core.chain import ChainScan, RunningChain
 from slam_py.core.filter import ScanFilter
-from slam_py.core.grid import GridMap, OccupancyGrid
+from slam_py.core.grid import GridMap, MapBuilder, OccupancyGrid
 from slam_py.core.kernels import facing_points_mask
 from slam_py.core.loop import (
     candidate_chains, gate_coarse, LoopRecord, near_chains, REJECT_FINE_RESPONSE,
@@ -105,7 +105,8 @@ class Mapper:
         self.chain = RunningChain(params.scan_buffer_size,
                                   params.scan_buffer_maximum_scan_distance)
         self.graph = PoseGraph(params.loop_robust_kernel, solver)
-        self.grid = OccupancyGrid.from_params(params)
+        self.map_builder = MapBuilder(OccupancyGrid.from_params(params))
+        self.generation = 0  # changes whenever existing poses move (loop closures)
         self.index = SpatialIndex(max(params.loop_search_maximum_distance, 1.0))
         self.nodes: list[Node] = []
         self.adjacency: dict[int, set[int]] = defaultdict(set)
@@ -114,9 +115,9 @@ class Mapper:
         self.timing: dict[str, list[float]] = defaultdict(list)
         self.map_to_odom = np.zeros(3)
         self._matchers: dict[tuple[str, float], CorrelativeScanMatcher] = {}
-        self._grid_nodes = 0  # nodes traced into the grid at their current poses
         self._tracked: list[tuple[float, np.ndarray]] = []  # odometry-free: recent matches
         self._positions = np.zeros((64, 2))  # reference positions, grown by doubling
+        self._anchor: np.ndarray | None = None  # restored map: where the next scan starts
 
     # -- matchers ----------------------------------------------------------------------------
 
@@ -192,6 +193,12 @@ class Mapper:
                              tuple(closures), odom_pose)
 
     def _add_node(self, scan, odom_pose, stamp, threshold, matched: MatchResult | None):
+        restarted = self._anchor is not None
+        if restarted:
+            # A restored map: the first new scan is taken to be at the anchor pose, and it
+            # is tied to the saved scans near it, not to the last saved scan.
+            self.map_to_odom = compose(self._anchor, inverse(odom_pose))
+            self._anchor = None
         # 1. Predict: the last correction applied to the new odometry (Karto).
         predicted = compose(self.map_to_odom, odom_pose)
         # 2. Match against the running chain (Olson 2009 / Karto, see matcher.py).
@@ -211,7 +218,8 @@ class Mapper:
         # 3. Edges: the previous node, the running chain, near chains (Karto's AddEdges).
         means, covariances = [pose], [covariance]
         if node_id > 0:
-            self._link(node_id - 1, node_id, pose, covariance, EDGE_SEQUENTIAL)
+            if not restarted:
+                self._link(node_id - 1, node_id, pose, covariance, EDGE_SEQUENTIAL)
             self._link_chain(self.chain.node_ids, node_id, pose, covariance, EDGE_SEQUENTIAL)
             started = time.perf_counter()
             for mean, cov in self._link_near_chains(node_id, threshold):
@@ -366,8 +374,47 @@ class Mapper:
             dict(enumerate(poses)),
             lambda i, pose: ChainScan(i, pose, transform_points(pose, self.nodes[i].scan.hits)))
         self.index.rebuild(self.positions())
-        self._grid_nodes = 0  # poses moved: the next map request rebuilds the grid
+        self.generation += 1  # poses moved: the next map request rebuilds the grid
         self._tracked = []  # odometry-free tracking restarts from the corrected nodes
+
+    # -- restoring a saved graph -----------------------------------------------------------
+
+    @classmethod
+    def from_pose_graph(cls, arrays: dict[str, np.ndarray], params: SlamParams,
+                        **options) -> Mapper:
+        """
+        Rebuild a Mapper from a saved pose graph (fileio.outputs.read_pose_graph).
+
+        Mapping continues from the first node (map_start_at_dock) or from map_start_pose:
+        the next scan is placed there and matched against the saved scans nearest to it.
+        """
+        mapper = cls(params, **options)
+        hit_at, free_at = arrays['hit_offsets'], arrays['free_offsets']
+        for i, stamp in enumerate(arrays['stamps']):
+            hits = arrays['hits'][hit_at[i]:hit_at[i + 1]]
+            scan = ScanPoints(hits, arrays['free_ends'][free_at[i]:free_at[i + 1]],
+                              arrays['origins'][i], Counter(), len(hits))
+            pose = arrays['poses'][i]
+            mapper.nodes.append(Node(i, float(stamp), arrays['odom_poses'][i], pose, scan, 1.0,
+                                     np.eye(3) * 1e-4, hits.mean(axis=0)))
+            mapper.graph.add_node(i, pose)
+            mapper.index.add(i, mapper._store_position(i))
+        for (a, b), kind, measurement, covariance in zip(
+                arrays['edge_nodes'], arrays['edge_kinds'], arrays['edge_measurements'],
+                arrays['edge_covariances']):
+            mapper.graph.add_measured_edge(int(a), int(b), measurement, covariance, str(kind))
+            mapper.adjacency[int(a)].add(int(b))
+            mapper.adjacency[int(b)].add(int(a))
+        mapper.graph.update()
+        anchor = (mapper.nodes[0].pose if params.map_start_at_dock and mapper.nodes
+                  else np.array(params.map_start_pose))
+        mapper._anchor = anchor
+        near = mapper.index.within(anchor[:2], params.scan_buffer_maximum_scan_distance)
+        near = sorted(near, key=lambda i: np.hypot(*(mapper._positions[i] - anchor[:2])))
+        for i in sorted(near[:params.scan_buffer_size]):
+            node = mapper.nodes[i]
+            mapper.chain.add(ChainScan(i, node.pose, transform_points(node.pose, node.scan.hits)))
+        return mapper
 
     # -- queries -----------------------------------------------------------------------------
 
@@ -406,22 +453,17 @@ class Mapper:
         """Return the (from, to) node ids of every accepted loop edge."""
         return [(e.a, e.b) for e in self.graph.edges if e.kind == EDGE_LOOP]
 
+    def map_snapshot(self) -> tuple[int, np.ndarray, list[ScanPoints]]:
+        """Return (generation, poses, scans): what a map builder on another thread needs."""
+        nodes = list(self.nodes)
+        return self.generation, np.array([n.pose for n in nodes]).reshape(-1, 3), [
+            n.scan for n in nodes]
+
     def occupancy_map(self) -> GridMap:
         """
         Return the occupancy grid of all nodes at their current poses.
 
-        Built off the scan path: nodes added since the last call are traced in
-        incrementally; after poses changed (a loop closure) the grid is rebuilt.
+        Built on request, off the scan path: new nodes are traced in incrementally; after
+        poses moved (a loop closure) the grid is rebuilt.
         """
-        if self._grid_nodes == 0 and self.nodes:
-            return self.rebuild_map()
-        for node in self.nodes[self._grid_nodes:]:
-            self.grid.add_scan(node.pose, node.scan)
-        self._grid_nodes = len(self.nodes)
-        return self.grid.to_map()
-
-    def rebuild_map(self) -> GridMap:
-        """Rebuild the occupancy grid from every node at its current pose."""
-        self.grid.rebuild([n.pose for n in self.nodes], [n.scan for n in self.nodes])
-        self._grid_nodes = len(self.nodes)
-        return self.grid.to_map()
+        return self.map_builder.update(*self.map_snapshot())

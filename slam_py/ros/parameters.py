@@ -28,7 +28,7 @@ def descriptor_for(spec: ParamSpec) -> ParameterDescriptor:
         type=_ROS_TYPES[spec.kind].value,
         description=spec.doc,
         additional_constraints=f'allowed {spec.allowed()}',
-        read_only=True,
+        read_only=not spec.runtime,
     )
     if spec.low is not None and spec.high is not None:
         if spec.kind is float:

@@ -1,0 +1,131 @@
+"""
+A small TF buffer for what SLAM needs, since tf2_ros has no wheel.
+
+It keeps the odometry chain odom -> base_frame over time and the static tree below base_frame.
+
+It takes plain (stamp, parent, child, x, y, yaw) tuples, so it is tested without ROS. The
+odometry pose at a scan stamp is interpolated between the two transforms around it;
+a stamp outside the buffered span by more than the tolerance has no pose. Time going
+backwards (a recording restarted) clears the dynamic buffer.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass
+import threading
+
+import numpy as np
+
+from slam_py.core.se2 import compose, wrap_angle
+
+ODOMETRY_GAP = 1.0  # s between odometry transforms beyond which the scan is not interpolated
+
+
+@dataclass(frozen=True)
+class Lookup:
+    """The result of an odometry lookup: a pose, or why there is none and the time gap."""
+
+    pose: np.ndarray | None
+    reason: str | None = None
+    gap: float = 0.0
+
+
+class TfBuffer:
+    """Buffer odom -> base_frame (direct, or through a static ancestor of base_frame)."""
+
+    def __init__(self, odom_frame: str, base_frame: str, duration: float) -> None:
+        self.odom_frame = odom_frame.lstrip('/')
+        self.base_frame = base_frame.lstrip('/')
+        self.duration = duration
+        self._static: dict[str, tuple[str, np.ndarray, bool]] = {}
+        self._odom: deque[tuple[float, np.ndarray]] = deque()
+        self._lock = threading.Lock()
+        self.resets = 0
+
+    def add_static(self, parent: str, child: str, pose, z_down: bool = False) -> None:
+        """Record a static transform parent -> child."""
+        with self._lock:
+            self._static[child.lstrip('/')] = (parent.lstrip('/'), np.asarray(pose, float),
+                                               z_down)
+
+    def add(self, stamp: float, parent: str, child: str, pose) -> bool:
+        """Record a dynamic transform; return True if time went backwards (buffer reset)."""
+        parent, child = parent.lstrip('/'), child.lstrip('/')
+        if parent != self.odom_frame:
+            return False
+        with self._lock:
+            below = self._pose_in(self.base_frame, child)
+            if below is None:
+                return False
+            reset = bool(self._odom) and stamp < self._odom[-1][0] - 1e-9
+            if reset:
+                self._odom.clear()
+                self.resets += 1
+            self._odom.append((stamp, compose(np.asarray(pose, float), below)))
+            while self._odom and self._odom[0][0] < stamp - self.duration:
+                self._odom.popleft()
+            return reset
+
+    def clear(self) -> None:
+        """Forget the dynamic transforms (the static tree stays)."""
+        with self._lock:
+            self._odom.clear()
+
+    def _pose_in(self, child: str, ancestor: str) -> np.ndarray | None:
+        pose = np.zeros(3)
+        seen = set()
+        while child != ancestor:
+            if child not in self._static or child in seen:
+                return None
+            seen.add(child)
+            parent, link, _ = self._static[child]
+            pose = compose(link, pose)
+            child = parent
+        return pose
+
+    def mount(self, laser_frame: str) -> tuple[np.ndarray, bool] | None:
+        """Return the laser frame's pose in base_frame and whether it is upside down."""
+        laser_frame = laser_frame.lstrip('/')
+        with self._lock:
+            pose = self._pose_in(laser_frame, self.base_frame) if laser_frame else np.zeros(3)
+            if pose is None:
+                return None
+            flipped, child = False, laser_frame
+            while child != self.base_frame and child in self._static:
+                parent, _, z_down = self._static[child]
+                flipped ^= z_down
+                child = parent
+            return pose, flipped
+
+    def latest_stamp(self) -> float | None:
+        """Return the stamp of the newest odometry transform."""
+        with self._lock:
+            return self._odom[-1][0] if self._odom else None
+
+    def odom_at(self, stamp: float, tolerance: float) -> Lookup:
+        """Return the interpolated odom -> base_frame pose at stamp."""
+        with self._lock:
+            if not self._odom:
+                return Lookup(None, f'no {self.odom_frame} -> {self.base_frame} transform yet')
+            first, last = self._odom[0][0], self._odom[-1][0]
+            if stamp > last:
+                if stamp - last <= tolerance:
+                    return Lookup(self._odom[-1][1].copy())
+                return Lookup(None, 'the newest odometry is older than the scan', stamp - last)
+            if stamp < first:
+                if first - stamp <= tolerance:
+                    return Lookup(self._odom[0][1].copy())
+                return Lookup(None, 'the scan is older than the buffered odometry', first - stamp)
+            stamps = np.fromiter((s for s, _ in self._odom), float, len(self._odom))
+            i = int(np.searchsorted(stamps, stamp))
+            if stamps[i] == stamp:
+                return Lookup(self._odom[i][1].copy())
+            t0, p0 = self._odom[i - 1]
+            t1, p1 = self._odom[i]
+            if t1 - t0 > ODOMETRY_GAP and min(stamp - t0, t1 - stamp) > tolerance:
+                return Lookup(None, 'the scan falls in a gap of the odometry', t1 - t0)
+            f = (stamp - t0) / (t1 - t0)
+            pose = p0 + f * (p1 - p0)
+            pose[2] = wrap_angle(p0[2] + f * wrap_angle(p1[2] - p0[2]))
+            return Lookup(pose)
