@@ -27,6 +27,7 @@ bench: setup
 	$(PY) bench/matcher.py
 	$(PY) bench/grid.py
 	$(PY) bench/slam.py
+	$(ISOLATED) $(PY) bench/node.py
 
 # Re-pin the transitive set after changing requirements.txt.
 lock: setup

@@ -392,6 +392,8 @@ class SlamToolboxNode(Node):
         logging.getLogger('slam_py').removeHandler(self._log_handler)
 
     def destroy_node(self) -> None:
+        if hasattr(self, 'stats'):
+            self.get_logger().info('slam_py stats: ' + json.dumps(dict(self.stats)))
         self._running = False
         with self._wake:
             self._wake.notify_all()

@@ -12,6 +12,7 @@ seed, odom_gap (start and end of a stretch without odometry, s), publish_odom, l
 from __future__ import annotations
 
 import sys
+import time
 
 from geometry_msgs.msg import PoseStamped
 import numpy as np
@@ -67,6 +68,7 @@ class SyntheticScanPublisher(Node):
         self.static_pub.publish(TFMessage(transforms=[conv.make_transform(
             self.base_frame, self.laser_frame, (0.0, 0.0, 0.0), stamp)]))
         self.published: list[tuple[float, np.ndarray]] = []  # (stamp, true pose)
+        self.wall_times: dict[float, float] = {}  # stamp -> wall time it was published
         self.create_timer(1.0 / (rate * scale), self.step)
 
     @property
@@ -97,6 +99,7 @@ class SyntheticScanPublisher(Node):
                          range_max=m.range_max)
         scan.ranges = ranges.astype(np.float32).tolist()
         self.scan_pub.publish(scan)
+        self.wall_times[round(t, 6)] = time.monotonic()
         truth = PoseStamped(header=Header(stamp=stamp, frame_id='map'))
         pose = self.run.true_poses[k]
         truth.pose.position.x, truth.pose.position.y = float(pose[0]), float(pose[1])
