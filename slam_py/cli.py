@@ -93,6 +93,14 @@ def demo_recording() -> Path:
     return Path(get_package_share_directory('slam_py')) / 'data' / 'mit-csail'
 
 
+def _cmd_play(args: argparse.Namespace) -> int:
+    """Publish a rosbag2 recording on ROS topics with /clock."""
+    from slam_py.ros.play import play
+    count = play(args.bag, rate=args.rate)
+    print(f'{count} messages published')
+    return 0
+
+
 def _cmd_demo(args: argparse.Namespace) -> int:
     """Replay the bundled MIT CSAIL recording into ./slam_py_demo/ and say where it went."""
     out = Path(args.out)
@@ -127,6 +135,11 @@ def build_parser() -> argparse.ArgumentParser:
     conv.add_argument('--out', required=True, help='the recording to write')
     conv.add_argument('--storage', choices=('mcap', 'sqlite3', 'ros1'), default='mcap')
     conv.set_defaults(func=_cmd_convert)
+
+    player = sub.add_parser('play', help='publish a rosbag2 recording with /clock')
+    player.add_argument('bag', help='rosbag2 folder or file (sqlite3, mcap)')
+    player.add_argument('--rate', type=float, default=1.0, help='playback speed factor')
+    player.set_defaults(func=_cmd_play)
 
     demo = sub.add_parser('demo', help='replay the bundled MIT CSAIL recording')
     demo.add_argument('--out', default='slam_py_demo')

@@ -23,6 +23,8 @@ from slam_py.core.grid import GridMap
 PGM_OCCUPIED, PGM_FREE, PGM_UNKNOWN = 0, 254, 205
 OCCUPIED_THRESH, FREE_THRESH = 0.65, 0.25
 GRAPH_FORMAT = 'slam_py.posegraph.v1'
+_UMASK = os.umask(0)
+os.umask(_UMASK)
 
 
 class GraphFileError(ValueError):
@@ -35,6 +37,7 @@ def write_atomic(path: str | os.PathLike[str], data: bytes) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f'.{path.name}.', suffix='.tmp')
     try:
+        os.chmod(tmp, 0o666 & ~_UMASK)  # mkstemp makes 0600; files get the usual mode
         with os.fdopen(fd, 'wb') as stream:
             stream.write(data)
             stream.flush()
@@ -94,10 +97,16 @@ def _draw_segments(rgb, cells_from, cells_to, colour) -> None:
         rgb[rows[ok], cols[ok]] = colour
 
 
-def render_png(grid_map: GridMap, poses: np.ndarray, loop_edges=(), *, scale: int = 2
-               ) -> bytes:
-    """Return a PNG of the map with the trajectory (red) and loop-closure edges (blue)."""
+def render_png(grid_map: GridMap, poses: np.ndarray, loop_edges=(), *,
+               scale: int | None = None) -> bytes:
+    """
+    Return a PNG of the map with the trajectory (red) and loop-closure edges (blue).
+
+    :param scale: pixels per cell; by default 2 for maps under 1000 cells wide, else 1.
+    """
     grey = map_image(grid_map)
+    if scale is None:
+        scale = 2 if max(grey.shape) < 1000 else 1
     rgb = np.repeat(np.repeat(np.stack([grey] * 3, axis=-1), scale, 0), scale, 1)
     height = grey.shape[0]
 
