@@ -87,19 +87,29 @@ def _robotlaser1(fields: list[str]) -> LaserRecord:
                        LaserMount(float(offset[0]), float(offset[1]), float(offset[2])), odom)
 
 
-def read_carmen(path: str | os.PathLike[str], stats: LogStats | None = None
-                ) -> Iterator[LaserRecord]:
-    """Yield the FLASER and ROBOTLASER1 scans of a CARMEN log with their odometry."""
-    stats = stats if stats is not None else LogStats()
+def _parse_lines(path, stats: LogStats, keywords: tuple[str, ...], parse
+                 ) -> Iterator[LaserRecord]:
+    """Yield parse(fields) for the lines starting with a keyword; count unreadable ones."""
     with open(path, encoding='ascii', errors='replace') as stream:
         for number, line in enumerate(stream, 1):
             fields = line.split()
-            if not fields or fields[0] not in ('FLASER', 'ROBOTLASER1'):
+            if not fields or fields[0] not in keywords:
                 continue
             try:
-                yield _flaser(fields) if fields[0] == 'FLASER' else _robotlaser1(fields)
+                record = parse(fields)
             except (ValueError, IndexError) as err:
                 stats.note(os.fspath(path), number, err)
+                continue
+            if record is not None:
+                yield record
+
+
+def read_carmen(path: str | os.PathLike[str], stats: LogStats | None = None
+                ) -> Iterator[LaserRecord]:
+    """Yield the FLASER and ROBOTLASER1 scans of a CARMEN log with their odometry."""
+    return _parse_lines(path, stats if stats is not None else LogStats(),
+                        ('FLASER', 'ROBOTLASER1'),
+                        lambda f: _flaser(f) if f[0] == 'FLASER' else _robotlaser1(f))
 
 
 def read_duke(path: str | os.PathLike[str], *, period: float = 1.0,
@@ -109,56 +119,50 @@ def read_duke(path: str | os.PathLike[str], *, period: float = 1.0,
 
     :param period: seconds assigned between scans, since the log has no stamps.
     """
-    stats = stats if stats is not None else LogStats()
-    odom = None
-    count = 0
-    with open(path, encoding='ascii', errors='replace') as stream:
-        for number, line in enumerate(stream, 1):
-            fields = line.split()
-            try:
-                if fields and fields[0] == 'Odometry':
-                    odom = np.array(fields[1:4], dtype=float)
-                elif fields and fields[0] == 'Laser':
-                    n = int(fields[1])
-                    ranges = np.array(fields[2:2 + n], dtype=float)
-                    if len(ranges) != n:
-                        raise ValueError(f'{len(ranges)} of {n} ranges')
-                    yield LaserRecord(count * period, ranges, _half_circle(n, 8.19),
-                                      LaserMount(), odom)
-                    count += 1
-            except (ValueError, IndexError) as err:
-                stats.note(os.fspath(path), number, err)
+    state = {'odom': None, 'count': 0}
+
+    def parse(fields):
+        if fields[0] == 'Odometry':
+            state['odom'] = np.array(fields[1:4], dtype=float)
+            return None
+        n = int(fields[1])
+        ranges = np.array(fields[2:2 + n], dtype=float)
+        if len(ranges) != n:
+            raise ValueError(f'{len(ranges)} of {n} ranges')
+        record = LaserRecord(state['count'] * period, ranges, _half_circle(n, 8.19),
+                             LaserMount(), state['odom'])
+        state['count'] += 1
+        return record
+
+    return _parse_lines(path, stats if stats is not None else LogStats(),
+                        ('Odometry', 'Laser'), parse)
+
+
+def _laser2d(fields: list[str]) -> LaserRecord:
+    stamp = float(fields[1])
+    n = int(fields[2])
+    aperture, angle_min = float(fields[3]), float(fields[4])
+    right_to_left = fields[5] == '1'
+    max_range = float(fields[6])
+    sensor = [float(v) for v in fields[7:10]]
+    odom = np.array(fields[10:13], dtype=float)
+    ranges = np.array(fields[13:13 + n], dtype=float)
+    valid = np.array(fields[13 + n:13 + 2 * n], dtype=int).astype(bool)
+    if len(ranges) != n or len(valid) != n:
+        raise ValueError(f'{len(ranges)} ranges and {len(valid)} flags of {n}')
+    ranges[~valid] = np.nan
+    inc = aperture / (n - 1)
+    first = angle_min if right_to_left else -angle_min
+    step = inc if right_to_left else -inc
+    geometry = ScanGeometry(first, step, 0.0, max_range, first + step * (n - 1))
+    return LaserRecord(stamp, ranges, geometry, LaserMount(*sensor), odom)
 
 
 def read_mrpt_laser2d(path: str | os.PathLike[str], stats: LogStats | None = None
                       ) -> Iterator[LaserRecord]:
     """Yield the scans of MRPT's LASER2D text export (the Málaga recordings)."""
-    stats = stats if stats is not None else LogStats()
-    with open(path, encoding='ascii', errors='replace') as stream:
-        for number, line in enumerate(stream, 1):
-            fields = line.split()
-            if not fields or fields[0] != 'LASER2D':
-                continue
-            try:
-                stamp = float(fields[1])
-                n = int(fields[2])
-                aperture, angle_min = float(fields[3]), float(fields[4])
-                right_to_left = fields[5] == '1'
-                max_range = float(fields[6])
-                sensor = [float(v) for v in fields[7:10]]
-                odom = np.array(fields[10:13], dtype=float)
-                ranges = np.array(fields[13:13 + n], dtype=float)
-                valid = np.array(fields[13 + n:13 + 2 * n], dtype=int).astype(bool)
-                if len(ranges) != n or len(valid) != n:
-                    raise ValueError(f'{len(ranges)} ranges and {len(valid)} flags of {n}')
-                ranges[~valid] = np.nan
-                inc = aperture / (n - 1)
-                first = angle_min if right_to_left else -angle_min
-                step = inc if right_to_left else -inc
-                geometry = ScanGeometry(first, step, 0.0, max_range, first + step * (n - 1))
-                yield LaserRecord(stamp, ranges, geometry, LaserMount(*sensor), odom)
-            except (ValueError, IndexError) as err:
-                stats.note(os.fspath(path), number, err)
+    return _parse_lines(path, stats if stats is not None else LogStats(), ('LASER2D',),
+                        _laser2d)
 
 
 def read_log(path: str | os.PathLike[str], stats: LogStats | None = None

@@ -404,19 +404,23 @@ class SlamToolboxNode(Node):
         super().destroy_node()
 
 
-def main(args: list[str] | None = None, processing: str = 'async') -> int:
-    """Run the node until shut down; return the process exit status."""
+def spin_until_shutdown(make_node, args: list[str] | None = None) -> int:
+    """
+    Run one node the rclpy way (Humble to Jazzy) until shut down; return the exit status.
+
+    rclpy.init, spin, then destroy and try_shutdown whatever happened; a bad parameter ends
+    with its message and status 2. rclpy's MultiThreadedExecutor costs more than it gives
+    here: callbacks only store messages, and scans and maps have threads of their own.
+    """
     rclpy.init(args=args)
     node = None
     status = 0
     try:
-        node = SlamToolboxNode(processing)
-        # rclpy's MultiThreadedExecutor costs more than it gives here: callbacks only store
-        # messages, and scans and maps have threads of their own.
+        node = make_node()
         executor = SingleThreadedExecutor()
         executor.add_node(node)
         executor.spin()
-    except ParameterError as err:
+    except (ParameterError, ValueError) as err:
         print(f'slam_py: refusing to start: {err}', file=sys.stderr)
         status = 2
     except (KeyboardInterrupt, ExternalShutdownException):
@@ -426,6 +430,11 @@ def main(args: list[str] | None = None, processing: str = 'async') -> int:
             node.destroy_node()
         rclpy.try_shutdown()
     return status
+
+
+def main(args: list[str] | None = None, processing: str = 'async') -> int:
+    """Run the SLAM node until shut down; return the process exit status."""
+    return spin_until_shutdown(lambda: SlamToolboxNode(processing), args)
 
 
 def main_async(args: list[str] | None = None) -> None:

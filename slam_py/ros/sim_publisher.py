@@ -16,13 +16,11 @@ import time
 
 from geometry_msgs.msg import PoseStamped
 import numpy as np
-import rclpy
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import LaserScan
 from slam_py.ros import conversions as conv
-from slam_py.ros.node import TF_QOS, TF_STATIC_QOS
+from slam_py.ros.node import spin_until_shutdown, TF_QOS, TF_STATIC_QOS
 from slam_py.sim.lidar import SCAN_270, SCAN_360
 from slam_py.sim.scenarios import DRIFT, LOOP_WAYPOINTS
 from slam_py.sim.trajectory import OdometryError, simulate
@@ -110,18 +108,7 @@ class SyntheticScanPublisher(Node):
 
 def main(args: list[str] | None = None) -> int:
     """Run the publisher until shut down."""
-    rclpy.init(args=args)
-    node = None
-    try:
-        node = SyntheticScanPublisher()
-        rclpy.spin(node)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
-    return 0
+    return spin_until_shutdown(SyntheticScanPublisher, args)
 
 
 if __name__ == '__main__':
