@@ -393,7 +393,11 @@ class SlamToolboxNode(Node):
 
     def destroy_node(self) -> None:
         if hasattr(self, 'stats'):
-            self.get_logger().info('slam_py stats: ' + json.dumps(dict(self.stats)))
+            line = 'slam_py stats: ' + json.dumps(dict(self.stats))
+            if self.context.ok():
+                self.get_logger().info(line)
+            else:  # shut down by a signal: rosout is gone, stderr is not
+                print(line, file=sys.stderr)
         self._running = False
         with self._wake:
             self._wake.notify_all()
