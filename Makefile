@@ -19,7 +19,7 @@ test: setup
 	$(ISOLATED) $(PY) -m pytest -q test
 
 lint: setup
-	$(PY) -m pytest -q test/test_flake8.py test/test_pep257.py
+	$(ISOLATED) $(PY) -m pytest -q test/test_flake8.py test/test_pep257.py
 
 # Benchmarks print tables against the peers (installed here only, never for the tests).
 bench: setup
