@@ -13,7 +13,7 @@ from slam_py.fileio.outputs import GraphFileError
 from slam_py.params import load_params, ParameterError, SlamParams, specs_by_group
 
 PACKAGE_ROOT = Path(__file__).resolve().parent.parent
-TEXT_LOG_SUFFIXES = ('.clf', '.log', '.txt')
+TEXT_LOG_SUFFIXES = ('.clf', '.log', '.txt', '.dat')
 
 
 def _cmd_params(args: argparse.Namespace) -> int:

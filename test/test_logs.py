@@ -56,13 +56,32 @@ def test_unknown_format_is_refused(tmp_path):
 
 def test_real_recordings_read_completely():
     """The shared recordings read with their documented scan counts and beam layouts."""
-    expected = {'mit-csail/mit-csail.clf': (1988, 361),
-                'dpslam_duke/loop5.log': (551, 181),
-                'mrpt_malaga/sena_one_loop.laser2d.txt': (224, 361)}
-    for rel, (scans, beams) in expected.items():
+    expected = {'mit-csail/mit-csail.clf': (1988, 361, 0),
+                'dpslam_duke/loop5.log': (551, 181, 0),
+                'mrpt_malaga/sena_one_loop.laser2d.txt': (224, 361, 0),
+                'coreslam_mines/exp1.dat': (756, 682, 0),
+                'coreslam_mines/test_lab.dat': (590, 682, 1)}  # its last line is cut short
+    for rel, (scans, beams, bad) in expected.items():
         stats = LogStats()
         records = list(read_log(DATASETS / rel, stats))
-        assert len(records) == scans and not stats.bad_lines, rel
+        assert len(records) == scans and len(stats.bad_lines) == bad, rel
         assert all(r.ranges.shape == (beams,) for r in records), rel
         stamps = np.array([r.stamp for r in records])
         assert np.all(np.diff(stamps) >= 0), rel
+
+
+def test_mines_wheel_ticks_make_odometry(tmp_path):
+    """Equal ticks on both wheels drive straight; opposite ticks turn on the spot."""
+    ranges = ' '.join(['1000'] * 682)
+    header = ' '.join(['0'] * 21)
+    lines = [f'{t} 0 {left} {right} {header} {ranges}' for t, left, right in
+             ((1000000, 0, 0), (1100000, 2000, 2000), (1200000, 1000, 3000))]
+    path = tmp_path / 'run.dat'
+    path.write_text('\n'.join(lines) + '\n')
+    records = list(read_log(path))
+    turn = 2 * math.pi * 0.077  # one wheel turn in metres
+    np.testing.assert_allclose(records[1].odom_pose, [turn, 0.0, 0.0], atol=1e-12)
+    # half a turn back on the left, half forward on the right: (0.5 + 0.5) turn / axle
+    assert records[2].odom_pose[2] == pytest.approx(turn / 0.33)
+    assert records[0].stamp == 1.0 and records[0].ranges[0] == 1.0
+    assert records[0].mount.x == pytest.approx(0.145)

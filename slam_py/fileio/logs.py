@@ -1,7 +1,8 @@
 """
 Readers of the classic 2D laser text logs.
 
-CARMEN (FLASER, ROBOTLASER1), the Duke DP-SLAM log, and MRPT's LASER2D text export (Málaga).
+CARMEN (FLASER, ROBOTLASER1), the Duke DP-SLAM log, MRPT's LASER2D text export (Málaga)
+and the CoreSLAM (Mines ParisTech) wheel-tick logs.
 Each yields LaserRecords in time order; a line that cannot be parsed is skipped, counted
 and reported once with its line number.
 """
@@ -165,6 +166,67 @@ def read_mrpt_laser2d(path: str | os.PathLike[str], stats: LogStats | None = Non
                         _laser2d)
 
 
+MINES_WHEEL_RADIUS = 0.077  # m
+MINES_HALF_AXLE = 0.165  # m
+MINES_TICKS_PER_TURN = 2000
+MINES_BEAMS = 682  # Hokuyo URG-04LX over 240 degrees, ranges in mm, 0 = no return
+MINES_LASER_OFFSET = 0.145  # m ahead of the axle
+# header fields before the ranges -> where the left and right tick counters are
+MINES_LAYOUTS = {25: (2, 3), 13: (1, 2)}  # exp*.dat; test_lab*.dat
+
+
+def read_mines(path: str | os.PathLike[str], stats: LogStats | None = None,
+               *, flip_right: bool | None = None) -> Iterator[LaserRecord]:
+    """
+    Yield the scans of a CoreSLAM (Mines ParisTech) log, odometry from the wheel ticks.
+
+    Lines: time in microseconds, header fields holding the left and right wheel tick
+    counters (25 fields in the exp logs, 13 in the test_lab logs), then the 682 ranges in
+    mm. Differential-drive odometry from the ticks; the test_lab logs count the right wheel
+    backwards (flip_right, guessed from the file name).
+
+    :param flip_right: negate the right wheel counter; None guesses from the file name.
+    """
+    if flip_right is None:
+        flip_right = Path(path).name.startswith('test_lab')
+    inc = math.radians(240.0) / (MINES_BEAMS - 1)
+    geometry = ScanGeometry(-math.radians(120.0), inc, 0.02, 4.0,
+                            -math.radians(120.0) + inc * (MINES_BEAMS - 1))
+    mount = LaserMount(MINES_LASER_OFFSET, 0.0, 0.0)
+    metres_per_tick = 2 * math.pi * MINES_WHEEL_RADIUS / MINES_TICKS_PER_TURN
+    state = {'ticks': None, 'pose': np.zeros(3)}
+
+    def parse(fields):
+        layout = MINES_LAYOUTS.get(len(fields) - MINES_BEAMS)
+        if layout is None:
+            raise ValueError(f'{len(fields)} fields, expected 682 ranges after a header')
+        left = int(float(fields[layout[0]]))
+        right = int(float(fields[layout[1]])) * (-1 if flip_right else 1)
+        if state['ticks'] is not None:
+            d_left = (left - state['ticks'][0]) * metres_per_tick
+            d_right = (right - state['ticks'][1]) * metres_per_tick
+            distance = (d_left + d_right) / 2
+            turn = (d_right - d_left) / (2 * MINES_HALF_AXLE)
+            pose = state['pose']
+            heading = pose[2] + turn / 2
+            state['pose'] = np.array([pose[0] + distance * math.cos(heading),
+                                      pose[1] + distance * math.sin(heading), pose[2] + turn])
+        state['ticks'] = (left, right)
+        ranges = np.array(fields[-MINES_BEAMS:], dtype=float) / 1000.0
+        ranges[ranges <= 0.0] = np.nan  # no return
+        return LaserRecord(int(fields[0]) * 1e-6, ranges, geometry, mount, state['pose'].copy())
+
+    with open(path, encoding='ascii', errors='replace') as stream:
+        for number, line in enumerate(stream, 1):
+            fields = line.split()
+            if not fields:
+                continue
+            try:
+                yield parse(fields)
+            except (ValueError, IndexError) as err:
+                (stats if stats is not None else LogStats()).note(os.fspath(path), number, err)
+
+
 def read_log(path: str | os.PathLike[str], stats: LogStats | None = None
              ) -> Iterator[LaserRecord]:
     """Yield the scans of a text laser log, recognising its format from its content."""
@@ -177,5 +239,8 @@ def read_log(path: str | os.PathLike[str], stats: LogStats | None = None
         return read_mrpt_laser2d(path, stats)
     if 'Laser' in words and 'Odometry' in words:
         return read_duke(path, stats=stats)
-    msg = f'{Path(path).name}: not a CARMEN, DP-SLAM or MRPT LASER2D laser log'
+    first = head.split('\n', 1)[0].split()
+    if len(first) - MINES_BEAMS in MINES_LAYOUTS and first[0].isdigit():
+        return read_mines(path, stats)
+    msg = f'{Path(path).name}: not a CARMEN, DP-SLAM, MRPT LASER2D or CoreSLAM laser log'
     raise LogFormatError(msg)
