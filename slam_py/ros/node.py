@@ -50,6 +50,7 @@ TF_STATIC_QOS = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE,
 MAP_QOS = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
                      durability=DurabilityPolicy.TRANSIENT_LOCAL)
 SYNC_QUEUE_LIMIT = 10000  # a bound on memory if processing falls far behind
+QUEUE_REPORTS = (100, 1000, 5000)  # sync queue lengths that are reported
 WARN_PERIOD_S = 5.0
 
 
@@ -163,6 +164,10 @@ class SlamToolboxNode(Node):
             if len(self._queue) == self._queue.maxlen:
                 self.stats['scans_dropped_busy'] += 1
             self._queue.append(msg)
+            waiting = len(self._queue)
+            self.stats['queue_peak'] = max(self.stats['queue_peak'], waiting)
+            if self.processing == 'sync' and waiting in QUEUE_REPORTS:
+                self.get_logger().warning(f'{waiting} scans queued behind processing')
             self._wake.notify()
 
     def _on_tf(self, msg: TFMessage) -> None:
