@@ -10,6 +10,7 @@ import threading
 import time
 
 from conftest import CONFIG_DIR
+from geometry_msgs.msg import PoseWithCovarianceStamped
 from nav_msgs.msg import OccupancyGrid
 import numpy as np
 import pytest
@@ -236,3 +237,28 @@ def test_two_processes_with_a_params_file(tmp_path):
         proc.terminate()
         output = proc.communicate(timeout=20)[0]
     assert 'slam_py sync node up' in output
+
+
+def test_namespace_and_sim_time():
+    """Relative names follow the namespace, and use_sim_time stamps the map in /clock time."""
+    session = Session()
+    try:
+        pub = session.add(SyntheticScanPublisher(
+            context=session.context, namespace='robot1',
+            parameter_overrides=[Parameter('time_scale', value=TIME_SCALE)]))
+        slam = session.add(SlamToolboxNode('sync', context=session.context, namespace='robot1',
+                                           parameter_overrides=[
+                                               Parameter('scan_topic', value='scan'),
+                                               Parameter('map_name', value='map'),
+                                               Parameter('map_update_interval', value=1.0),
+                                               Parameter('use_sim_time', value=True)]))
+        maps, poses = [], []
+        session.listener.create_subscription(OccupancyGrid, '/robot1/map', maps.append, MAP_QOS)
+        session.listener.create_subscription(PoseWithCovarianceStamped, '/robot1/pose',
+                                             poses.append, 10)
+        assert wait_until(lambda: maps and poses, 60.0), 'nothing on /robot1/map and pose'
+        assert wait_until(lambda: maps[-1].header.stamp.sec > 0, 20.0)
+        assert maps[-1].header.stamp.sec < 10000  # simulated seconds, not wall time
+        assert slam.stats['scans_accepted'] > 0 and pub.index > 0
+    finally:
+        session.close()
