@@ -2,6 +2,7 @@
 
 import json
 
+from conftest import ROOT
 import numpy as np
 import pytest
 from slam_py.cli import main, run_replay
@@ -139,3 +140,17 @@ def test_pose_graph_files_are_validated(tmp_path):
     np.savez(tmp_path / 'other.npz', format=np.array('something else'))
     with pytest.raises(GraphFileError, match='slam_py.posegraph'):
         read_pose_graph(tmp_path / 'other.npz')
+
+
+def test_handheld_ros1_bag_maps_without_odometry(tmp_path):
+    """The shared hand-held ROS 1 bag (no /tf at all) maps once odometry is off."""
+    bag = ROOT.parent / 'shared' / 'datasets' / 'scan_tools_demo' / 'laser_scan_matcher_demo.bag'
+    with pytest.raises(BagError, match='--no-odometry'):
+        run_replay(bag, tmp_path / 'a', SlamParams(), progress=False)
+    report = run_replay(bag, tmp_path / 'b', SlamParams().replace(use_odometry=False),
+                        progress=False)
+    assert report['scans_read'] == 360 and report['scans_accepted'] >= 10
+    pgm = (tmp_path / 'b' / 'map.pgm').read_bytes()
+    width, height = (int(v) for v in pgm.split(b'\n')[1].split())
+    cells = np.frombuffer(pgm[-width * height:], np.uint8)
+    assert (cells == 0).sum() > 300  # walls

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 from collections import Counter
 from dataclasses import dataclass
+import logging
 import math
 import os
 from pathlib import Path
@@ -31,6 +32,7 @@ TF_TYPE = 'tf2_msgs/msg/TFMessage'
 SKIP_NO_ODOMETRY = 'no_odometry_at_stamp'
 SKIP_STAMP_ORDER = 'stamp_not_increasing'
 TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
+_LOG = logging.getLogger(__name__)
 
 
 class BagError(ValueError):
@@ -256,6 +258,11 @@ class BagReader:
         if frame == self.base_frame or not frame:
             return LaserMount()
         pose = self._pose_in(frame, self.base_frame, tree)
+        if pose is None and not self.use_odometry and frame not in tree:
+            # A hand-held scanner: no robot, no odometry, nothing says where the laser sits.
+            _LOG.warning('%s: no transform places laser frame %r; without odometry it is '
+                         'taken as the base frame', self.path, frame)
+            return LaserMount()
         if pose is None:
             msg = (f'{self.path}: no static transform from {self.base_frame} to the laser '
                    f'frame {frame!r} on /tf_static')
