@@ -93,3 +93,17 @@ def test_spatial_index_matches_brute_force():
     for centre in rng.uniform(-20, 20, (20, 2)):
         want = np.nonzero(np.hypot(*(points - centre).T) < 3.0)[0].tolist()
         assert index.within(centre, 3.0) == want
+
+
+def test_sparse_chains_qualify_by_path_length():
+    """Few widely spaced nodes covering enough path form a candidate; few close ones do not."""
+    sparse = np.array([(1.0 * i, 0.0) for i in range(7)] + [(3.0, 0.2)])
+    index = SpatialIndex(3.0)
+    index.rebuild(sparse)
+    current = 7
+    adjacency = {current: set()}
+    # Karto's count alone rejects the 5 nodes within 3 m; their 4 m of path does not.
+    assert candidate_chains(current, index, adjacency, sparse, 3.0, 10) == []
+    assert candidate_chains(current, index, adjacency, sparse, 3.0, 10, 4.0) == [
+        [1, 2, 3, 4, 5]]
+    assert candidate_chains(current, index, adjacency, sparse, 3.0, 10, 4.5) == []

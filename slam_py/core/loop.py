@@ -111,14 +111,28 @@ def near_linked(start: int, adjacency: dict[int, set[int]], positions: np.ndarra
     return seen
 
 
+def _long_enough(run: list[int], positions: np.ndarray, min_size: int,
+                 min_length: float) -> bool:
+    """Return whether a run has min_size nodes, or covers min_length metres of path."""
+    if len(run) >= min_size:
+        return True
+    if min_length <= 0.0 or len(run) < 2:
+        return False
+    steps = np.diff(positions[run], axis=0)
+    return float(np.hypot(steps[:, 0], steps[:, 1]).sum()) >= min_length
+
+
 def candidate_chains(current: int, index: SpatialIndex, adjacency: dict[int, set[int]],
-                     positions: np.ndarray, radius: float, min_size: int) -> list[list[int]]:
+                     positions: np.ndarray, radius: float, min_size: int,
+                     min_length: float = 0.0) -> list[list[int]]:
     """
     Return Karto's loop-closure candidate chains for the current node, oldest first.
 
     As Karto walks the nodes in order: a node within radius joins the run, a node linked to
     the current one nearby clears it, and a node out of the radius ends it, keeping it as a
-    candidate when it is long enough.
+    candidate when it is long enough: min_size nodes (Karto), or, beyond Karto, min_length
+    metres of path, so a robot that covers more than minimum_travel_distance between nodes
+    still gets candidates (slam_toolbox misses its loops).
     """
     linked = near_linked(current, adjacency, positions, radius)
     chains, run, previous = [], [], None
@@ -127,7 +141,7 @@ def candidate_chains(current: int, index: SpatialIndex, adjacency: dict[int, set
             continue
         if previous is not None and node_id != previous + 1:
             # a node out of the radius ends the run: long enough, it is a candidate
-            if len(run) >= min_size:
+            if _long_enough(run, positions, min_size, min_length):
                 chains.append(run)
             run = []
         if node_id in linked:
@@ -135,7 +149,7 @@ def candidate_chains(current: int, index: SpatialIndex, adjacency: dict[int, set
         else:
             run.append(node_id)
         previous = node_id
-    if len(run) >= min_size:
+    if _long_enough(run, positions, min_size, min_length):
         chains.append(run)
     return chains
 

@@ -312,9 +312,12 @@ class Mapper:
         """Try every candidate chain (Karto's TryCloseLoop); return the accepted records."""
         p = self.params
         accepted = []
+        # The chain may also qualify by the path its scans would cover at the filter's
+        # spacing (10 x 0.5 m at the defaults): see loop.candidate_chains.
         chains = candidate_chains(node_id, self.index, self.adjacency, self.positions(),
                                   p.loop_search_maximum_distance,
-                                  p.loop_match_minimum_chain_size)
+                                  p.loop_match_minimum_chain_size,
+                                  p.loop_match_minimum_chain_size * p.minimum_travel_distance)
         for chain in chains:
             record = self._try_chain(node_id, chain, threshold)
             self.loop_records.append(record)
