@@ -25,6 +25,7 @@ import time
 
 import numpy as np
 from slam_py.core.mapper import Mapper
+from slam_py.core.scan import LaserMount
 from slam_py.core.se2 import compose
 from slam_py.fileio.logs import LaserRecord, read_log
 from slam_py.params import SlamParams
@@ -41,7 +42,6 @@ REAL = {
 
 def synthetic_records(seq) -> tuple[list[LaserRecord], np.ndarray]:
     """Return a simulated run as records, and its ground truth poses."""
-    from slam_py.core.scan import LaserMount
     geometry = geometry_of(seq.model)
     records = [LaserRecord(float(t), r, geometry, LaserMount(), o)
                for t, r, o in zip(seq.stamps, seq.ranges, seq.odom_poses)]

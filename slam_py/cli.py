@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import logging
 from pathlib import Path
 import sys
@@ -43,8 +44,7 @@ def run_replay(path: Path, out: Path, params: SlamParams, *, scan_topic: str = '
         stats = LogStats()
         records = list(read_log(path, stats))
         if not params.use_odometry:
-            records = [r.__class__(r.stamp, r.ranges, r.geometry, r.mount, None)
-                       for r in records]
+            records = [dataclasses.replace(r, odom_pose=None) for r in records]
         report = replay(records, out, params=params, source=str(path), total=len(records),
                         progress=progress)
         return report

@@ -87,6 +87,12 @@ def weighted_mean(means: list[np.ndarray], covariances: list[np.ndarray]) -> np.
     return pose
 
 
+def facing_reference(scans_world, viewpoint: np.ndarray) -> np.ndarray:
+    """Stack the map-frame points of scans that face the viewpoint (FindValidPoints)."""
+    parts = [w[facing_points_mask(w, viewpoint[0], viewpoint[1])] for w in scans_world]
+    return np.vstack(parts) if parts else np.zeros((0, 2))
+
+
 class Mapper:
     """
     2D graph SLAM on slam_toolbox's parameters; see the module docstring.
@@ -130,18 +136,13 @@ class Mapper:
         return self._matchers[key]
 
     def _reference(self, node_ids, viewpoint: np.ndarray) -> np.ndarray:
-        """Return the map-frame hits of nodes that face the viewpoint (FindValidPoints)."""
-        parts = []
-        for node_id in node_ids:
-            node = self.nodes[node_id]
-            world = transform_points(node.pose, node.scan.hits)
-            parts.append(world[facing_points_mask(world, viewpoint[0], viewpoint[1])])
-        return np.vstack(parts) if parts else np.zeros((0, 2))
+        """Return the map-frame hits of nodes that face the viewpoint."""
+        return facing_reference((transform_points(self.nodes[i].pose, self.nodes[i].scan.hits)
+                                 for i in node_ids), viewpoint)
 
     def _chain_reference(self, viewpoint: np.ndarray) -> np.ndarray:
-        parts = [s.hits_world[facing_points_mask(s.hits_world, viewpoint[0], viewpoint[1])]
-                 for s in self.chain]
-        return np.vstack(parts) if parts else np.zeros((0, 2))
+        """Return the running chain's hits that face the viewpoint."""
+        return facing_reference((s.hits_world for s in self.chain), viewpoint)
 
     # -- the scan path -----------------------------------------------------------------------
 
