@@ -6,7 +6,7 @@ PY := $(VENV)/bin/python
 ISOLATED := tools/isolated.sh
 export NUMBA_CACHE_DIR := $(CURDIR)/.cache/numba
 
-.PHONY: setup demo test lint unit bench lock clean
+.PHONY: setup demo test lint bench lock clean
 
 setup:
 	@bash tools/setup_env.sh
@@ -23,7 +23,8 @@ lint: setup
 
 # Benchmarks print tables against the peers (installed here only, never for the tests).
 bench: setup
-	$(PY) -m pip install -q -r bench/requirements.txt 2>/dev/null
+	@$(PY) -m pip install -q -r bench/requirements.txt > $(VENV)/bench-pip.log 2>&1 || \
+	  { grep -v '^WARNING: Location' $(VENV)/bench-pip.log | tail -n 20; exit 1; }
 	$(PY) bench/matcher.py
 	$(PY) bench/grid.py
 	$(PY) bench/slam.py
