@@ -109,8 +109,12 @@ def test_every_candidate_says_why_it_was_rejected():
     for changes, gate in (({'loop_match_minimum_response_coarse': 1.0}, 'coarse_response'),
                           ({'loop_match_minimum_response_fine': 1.0}, 'fine_response')):
         mapper = Mapper(SlamParams().replace(**changes))
-        run(mapper, seq)
+        geometry = geometry_of(seq.model)
+        reported = []
+        for stamp, odom, ranges in zip(seq.stamps, seq.odom_poses, seq.ranges):
+            reported.extend(mapper.process_ranges(ranges, geometry, odom, stamp).loop_candidates)
         assert mapper.loop_records and mapper.stats['loop_closures'] == 0
+        assert reported == mapper.loop_records  # each step reports the candidates it tried
         for record in mapper.loop_records:
             assert not record.accepted and record.rejected_by == gate
             assert record.min_coarse_response == mapper.params.loop_match_minimum_response_coarse

@@ -2,6 +2,7 @@
 
 from dataclasses import dataclass, field
 import itertools
+import json
 import os
 from pathlib import Path
 import subprocess
@@ -21,6 +22,7 @@ from slam_py.core.se2 import compose, relative
 from slam_py.ros.conversions import transform_pose2
 from slam_py.ros.node import MAP_QOS, SlamToolboxNode, TF_QOS
 from slam_py.ros.sim_publisher import SyntheticScanPublisher
+from std_msgs.msg import String
 from std_srvs.srv import SetBool, Trigger
 from tf2_msgs.msg import TFMessage
 
@@ -53,8 +55,12 @@ class Session:
         self.executor = SingleThreadedExecutor(context=self.context)
         self.nodes = []
         self.tf = TfLog()
+        self.loop_records = []
         self.listener = self.add(rclpy.create_node('test_listener', context=self.context))
         self.listener.create_subscription(TFMessage, '/tf', self.tf, TF_QOS)
+        self.listener.create_subscription(
+            String, '/slam_toolbox/loop_closure_diagnostics',
+            lambda msg: self.loop_records.append(json.loads(msg.data)), 50)
         self._thread = threading.Thread(target=self.executor.spin, daemon=True)
         self._thread.start()
 
@@ -127,7 +133,7 @@ def loop_session():
     """One drive around the building with drifting odometry, both nodes in one process."""
     session = Session()
     pub = publisher(session)
-    slam = slam_node(session, 'async')
+    slam = slam_node(session, 'sync')
     run_to_end(session, pub, slam)
     yield session, pub, slam
     session.close()
@@ -152,6 +158,15 @@ def test_map_to_base_matches_ground_truth_after_the_loop(loop_session):
     assert odom_error > 0.3  # the odometry really drifted
     assert np.hypot(*(pose[:2] - truth[:2])) < 0.1
     assert slam.stats['scans_accepted'] > 50
+
+
+def test_every_loop_candidate_is_published(loop_session):
+    """Each evaluated candidate arrives on the diagnostics topic with its verdict."""
+    session, _, slam = loop_session
+    assert wait_until(lambda: len(session.loop_records) == len(slam.mapper.loop_records), 5.0)
+    assert any(r['accepted'] for r in session.loop_records)
+    for record in session.loop_records:
+        assert {'coarse_response', 'min_fine_response', 'rejected_by', 'chain'} <= set(record)
 
 
 def test_late_subscriber_receives_the_map(loop_session):
@@ -246,7 +261,7 @@ def test_namespace_and_sim_time():
         pub = session.add(SyntheticScanPublisher(
             context=session.context, namespace='robot1',
             parameter_overrides=[Parameter('time_scale', value=TIME_SCALE)]))
-        slam = session.add(SlamToolboxNode('sync', context=session.context, namespace='robot1',
+        slam = session.add(SlamToolboxNode('async', context=session.context, namespace='robot1',
                                            parameter_overrides=[
                                                Parameter('scan_topic', value='scan'),
                                                Parameter('map_name', value='map'),

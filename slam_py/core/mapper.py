@@ -75,6 +75,7 @@ class ProcessResult:
     covariance: np.ndarray | None = None
     loop_closures: tuple[LoopRecord, ...] = field(default_factory=tuple)
     odom_pose: np.ndarray | None = None
+    loop_candidates: tuple[LoopRecord, ...] = field(default_factory=tuple)  # all evaluated
 
 
 def weighted_mean(means: list[np.ndarray], covariances: list[np.ndarray]) -> np.ndarray:
@@ -187,11 +188,13 @@ class Mapper:
         if len(scan.hits) == 0:
             self.stats[f'skipped_{SKIP_NO_HITS}'] += 1
             return self._skipped(SKIP_NO_HITS)
+        records_before = len(self.loop_records)
         node, closures = self._add_node(scan, odom_pose, stamp, threshold, matched)
         self.timing['process'].append(time.perf_counter() - started)
         return ProcessResult(True, None, node.node_id, self.nodes[-1].pose.copy(),
                              self.map_to_odom.copy(), node.response, node.covariance,
-                             tuple(closures), odom_pose)
+                             tuple(closures), odom_pose,
+                             tuple(self.loop_records[records_before:]))
 
     def _add_node(self, scan, odom_pose, stamp, threshold, matched: MatchResult | None):
         restarted = self._anchor is not None

@@ -261,7 +261,7 @@ class SlamToolboxNode(Node):
         self.pose_pub.publish(conv.pose_message(
             result.pose, result.covariance, p.map_frame, ros_stamp,
             p.position_covariance_scale, p.yaw_covariance_scale))
-        for record in result.loop_closures:
+        for record in result.loop_candidates:  # accepted and rejected, with the gate
             self.loop_pub.publish(String(data=json.dumps(record.as_dict())))
         if not p.use_odometry:
             self.tf_pub.publish(TFMessage(transforms=[conv.make_transform(
