@@ -172,6 +172,18 @@ def main() -> None:
         print(f'| {name:34s} | {len(bnb_ms):13d} | {_med(bnb_ms):13s} | {_med(ex_ms):20s} | '
               f'{str(same):13s} | {_fmt(ate_i):9s} | {_fmt(ate_b):9s} | {solve_i:19s} | '
               f'{solve_b:8s} |')
+    print()
+    print(f"| {'run':34s} | slam_py median ms per quarter of the run | nodes |")
+    print('|' + '-' * 36 + '|------------------------------------------|-------|')
+    for name, mapper, *_ in search_rows:
+        print(f'| {name:34s} | {_quarters(mapper):40s} | {len(mapper.nodes):5d} |')
+
+
+def _quarters(mapper) -> str:
+    """Median per-scan ms in each quarter of the run: flat means cost does not grow."""
+    t = np.array(mapper.timing['process']) * 1e3
+    q = max(len(t) // 4, 1)
+    return ' / '.join(f'{np.median(t[k * q:(k + 1) * q]):.2f}' for k in range(4))
 
 
 def _med(values) -> str:

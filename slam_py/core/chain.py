@@ -41,10 +41,6 @@ class RunningChain:
                 self.max_distance:
             self._scans.popleft()
 
-    def clear(self) -> None:
-        """Drop every scan."""
-        self._scans.clear()
-
     def replace_poses(self, poses: dict[int, np.ndarray], rebuild) -> None:
         """After an optimisation, move each chain scan to its new pose (rebuild(node_id, pose))."""
         self._scans = deque(rebuild(s.node_id, poses[s.node_id]) if s.node_id in poses else s
