@@ -182,6 +182,25 @@ def test_late_subscriber_receives_the_map(loop_session):
     assert (cells == 100).sum() > 300 and (cells == 0).sum() > 3000
 
 
+def test_serialize_reset_and_deserialize(loop_session, tmp_path):
+    """The graph saved by serialize_map comes back after reset; a bad file is refused."""
+    session, _, slam = loop_session
+    nodes = len(slam.mapper.nodes)
+    slam.set_parameters([Parameter('posegraph_path', value=str(tmp_path / 'graph'))])
+    saved = session.call(Trigger, '/slam_toolbox/serialize_map', Trigger.Request())
+    assert saved.success and (tmp_path / 'graph.npz').exists(), saved.message
+    assert session.call(Trigger, '/slam_toolbox/reset', Trigger.Request()).success
+    assert len(slam.mapper.nodes) == 0
+    restored = session.call(Trigger, '/slam_toolbox/deserialize_map', Trigger.Request())
+    assert restored.success, restored.message
+    assert len(slam.mapper.nodes) == nodes
+    (tmp_path / 'bad.npz').write_bytes(b'garbage')
+    slam.set_parameters([Parameter('posegraph_path', value=str(tmp_path / 'bad'))])
+    refused = session.call(Trigger, '/slam_toolbox/deserialize_map', Trigger.Request())
+    assert not refused.success and 'bad.npz' in refused.message
+    assert len(slam.mapper.nodes) == nodes  # the running session is untouched
+
+
 def test_save_map_and_pause(loop_session, tmp_path):
     """save_map writes the map files; while paused, scans are not processed."""
     session, pub, slam = loop_session

@@ -350,8 +350,13 @@ class SlamToolboxNode(Node):
     def _restore(self, path: Path) -> None:
         arrays = read_pose_graph(path)  # refuses a bad file before anything changes
         mapper = Mapper.from_pose_graph(arrays, self.params)
-        with self._mapper_lock:
+        self._replace_mapper(mapper)
+
+    def _replace_mapper(self, mapper: Mapper) -> None:
+        """Swap in another Mapper (reset, deserialize) and start the map over with it."""
+        with self._mapper_lock, self._map_lock:
             self.mapper = mapper
+            self._map_builder = MapBuilder(CoreGrid.from_params(self.params))
             self._published_snapshot = None
 
     def _srv_deserialize(self, request, response):
@@ -372,9 +377,7 @@ class SlamToolboxNode(Node):
         return response
 
     def _srv_reset(self, request, response):
-        with self._mapper_lock:
-            self.mapper = Mapper(self.params)
-            self._published_snapshot = None
+        self._replace_mapper(Mapper(self.params))
         self.tf_buffer.clear()
         self._last_scan_stamp = None
         response.success, response.message = True, 'map cleared'
