@@ -99,30 +99,27 @@ class OccupancyGrid:
         cells = karto_round((xy - self.origin) / self.resolution)
         return cells[:, 1], cells[:, 0]
 
-    def add_scan(self, pose: np.ndarray, scan: ScanPoints) -> None:
-        """Add one scan's rays at its pose (the incremental update)."""
-        origins, ends, is_hit, starts = self._rays([pose], [scan])
+    def _prepared_rays(self, poses, scans):
+        """Grow the grid over the scans' rays; return them as cells for trace_rays."""
+        origins, ends, is_hit, starts = self._rays(poses, scans)
         everything = np.vstack([origins, ends])
         self._ensure_covers(everything.min(axis=0), everything.max(axis=0))
-        o_rows, o_cols = self._cells(origins)
-        e_rows, e_cols = self._cells(ends)
-        trace_rays(self.pass_count, self.hit_count, o_rows, o_cols, starts, e_rows, e_cols,
-                   is_hit)
+        return (*self._cells(origins), starts, *self._cells(ends), is_hit)
+
+    def add_scan(self, pose: np.ndarray, scan: ScanPoints) -> None:
+        """Add one scan's rays at its pose (the incremental update)."""
+        rays = self._prepared_rays([pose], [scan])  # first: it may replace the arrays
+        trace_rays(self.pass_count, self.hit_count, *rays)
 
     def rebuild(self, poses, scans, *, threads: int = 2) -> None:
         """Clear and add all scans at (corrected) poses, in parallel over scan groups."""
         self.clear()
         if len(scans) == 0:
             return
-        origins, ends, is_hit, starts = self._rays(poses, scans)
-        everything = np.vstack([origins, ends])
-        self._ensure_covers(everything.min(axis=0), everything.max(axis=0))
-        o_rows, o_cols = self._cells(origins)
-        e_rows, e_cols = self._cells(ends)
+        rays = self._prepared_rays(poses, scans)
         height, width = self.pass_count.shape
         chunks = max(1, min(threads, len(scans)))
-        self.pass_count, self.hit_count = trace_rays_parallel(
-            height, width, chunks, o_rows, o_cols, starts, e_rows, e_cols, is_hit)
+        self.pass_count, self.hit_count = trace_rays_parallel(height, width, chunks, *rays)
 
     def to_map(self) -> GridMap:
         """Return the map as int8 cells (-1 unknown, 0 free, 100 occupied)."""

@@ -235,9 +235,9 @@ class Mapper:
             self.graph.set_initial(node_id, self.nodes[node_id].pose)
             self._store_position(node_id)
         self.graph.update()
+        self.chain.add(self._chain_scan(node_id))
+        self.index.add(node_id, self._positions[node_id])
         node = self.nodes[node_id]
-        self.chain.add(ChainScan(node_id, node.pose, transform_points(node.pose, scan.hits)))
-        self.index.add(node_id, self._store_position(node_id))
         # 4. Loop closure.
         closures = []
         if self.params.do_loop_closing and node_id > 0:
@@ -277,7 +277,8 @@ class Mapper:
 
     def _closest(self, chain, node_id: int, pose: np.ndarray) -> tuple[int, float]:
         """Return the chain node closest to a node at a pose, and its distance."""
-        here = self._reference_of(pose, self.nodes[node_id].barycenter)
+        here = replace(self.nodes[node_id], pose=pose).reference_position(
+            self.params.use_scan_barycenter)
         best, best_d = chain[0], np.inf
         for node_id in chain:
             d = float(np.hypot(*(self._position(node_id) - here)))
@@ -377,9 +378,7 @@ class Mapper:
         for i, pose in enumerate(poses):
             self.nodes[i] = replace(self.nodes[i], pose=pose)
             self._store_position(i)
-        self.chain.replace_poses(
-            dict(enumerate(poses)),
-            lambda i, pose: ChainScan(i, pose, transform_points(pose, self.nodes[i].scan.hits)))
+        self.chain.replace_poses(dict(enumerate(poses)), lambda i, _: self._chain_scan(i))
         self.index.rebuild(self.positions())
         self.generation += 1  # poses moved: the next map request rebuilds the grid
         self._tracked = []  # odometry-free tracking restarts from the corrected nodes
@@ -419,8 +418,7 @@ class Mapper:
         near = mapper.index.within(anchor[:2], params.scan_buffer_maximum_scan_distance)
         near = sorted(near, key=lambda i: np.hypot(*(mapper._positions[i] - anchor[:2])))
         for i in sorted(near[:params.scan_buffer_size]):
-            node = mapper.nodes[i]
-            mapper.chain.add(ChainScan(i, node.pose, transform_points(node.pose, node.scan.hits)))
+            mapper.chain.add(mapper._chain_scan(i))
         return mapper
 
     # -- queries -----------------------------------------------------------------------------
@@ -433,13 +431,13 @@ class Mapper:
         self._positions[node_id] = position
         return position
 
+    def _chain_scan(self, node_id: int) -> ChainScan:
+        """Return a node as a running-chain entry, its hits in the map frame."""
+        node = self.nodes[node_id]
+        return ChainScan(node_id, node.pose, transform_points(node.pose, node.scan.hits))
+
     def _position(self, node_id: int) -> np.ndarray:
         return self._positions[node_id]
-
-    def _reference_of(self, pose: np.ndarray, barycenter: np.ndarray) -> np.ndarray:
-        if self.params.use_scan_barycenter:
-            return transform_points(pose, barycenter[None, :])[0]
-        return np.asarray(pose[:2])
 
     def positions(self) -> np.ndarray:
         """Return every node's reference position (N, 2), a view of the cache."""

@@ -31,6 +31,7 @@ import math
 
 import numpy as np
 
+from slam_py.core.grid import karto_round
 from slam_py.core.kernels import branch_and_bound, correlate, OCCUPIED, smear_points
 from slam_py.core.se2 import wrap_angle
 
@@ -101,11 +102,6 @@ class MatchResult:
     covariance: np.ndarray
     response: float
     coarse_response: float
-
-
-def karto_round(values):
-    """Round half up, as Karto's math::Round (numpy rounds half to even)."""
-    return np.floor(np.asarray(values) + 0.5).astype(np.int64)
 
 
 def smear_kernel(smear_deviation: float, resolution: float) -> np.ndarray:

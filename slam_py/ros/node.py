@@ -54,6 +54,11 @@ QUEUE_REPORTS = (100, 1000, 5000)  # sync queue lengths that are reported
 WARN_PERIOD_S = 5.0
 
 
+def _npz(stem: str) -> Path:
+    """Return a pose-graph path: the stem with .npz added unless it has it."""
+    return Path(stem if stem.endswith('.npz') else stem + '.npz')
+
+
 class SlamToolboxNode(Node):
     """
     The node, named slam_toolbox by default so slam_toolbox's YAML files apply unchanged.
@@ -85,6 +90,7 @@ class SlamToolboxNode(Node):
         self._map_builder = MapBuilder(CoreGrid.from_params(p))
         self._map_lock = threading.Lock()
         self._map_msg: OccupancyGrid | None = None
+        self._grid_map = None
         self._published_snapshot = None
         self._queue: deque = deque(maxlen=1 if processing == 'async' else SYNC_QUEUE_LIMIT)
         self._wake = threading.Condition()
@@ -141,10 +147,9 @@ class SlamToolboxNode(Node):
 
     def _load_start_map(self) -> None:
         """Continue a serialized map named by map_file_name, if any."""
-        name = self.params.map_file_name
-        if not name:
+        if not self.params.map_file_name:
             return
-        path = Path(name if name.endswith('.npz') else name + '.npz')
+        path = _npz(self.params.map_file_name)
         try:
             self._restore(path)
             self.get_logger().info(f'continuing the map in {path}')
@@ -303,7 +308,7 @@ class SlamToolboxNode(Node):
             grid_map = self._map_builder.update(*snapshot)
             stamp = self.get_clock().now().to_msg()
             msg, info = conv.map_messages(grid_map, self.params.map_frame, stamp)
-            self._map_msg = msg
+            self._map_msg, self._grid_map = msg, grid_map
             self._published_snapshot = key
         self.map_pub.publish(msg)
         self.meta_pub.publish(info)
@@ -321,12 +326,11 @@ class SlamToolboxNode(Node):
 
     def _srv_save_map(self, request, response):
         stem = Path(self.get_parameter('map_save_path').value)
-        msg = self.publish_map()
-        if msg is None:
+        if self.publish_map() is None:
             response.success, response.message = False, 'no map yet'
             return response
         with self._map_lock:
-            grid_map = self._map_builder.grid.to_map()
+            grid_map = self._grid_map  # the map publish_map just built or found current
         try:
             pgm, yaml_path = write_map(grid_map, stem.parent, stem.name)
         except OSError as err:
@@ -336,8 +340,7 @@ class SlamToolboxNode(Node):
         return response
 
     def _srv_serialize(self, request, response):
-        stem = self.get_parameter('posegraph_path').value
-        path = Path(stem if stem.endswith('.npz') else stem + '.npz')
+        path = _npz(self.get_parameter('posegraph_path').value)
         try:
             with self._mapper_lock:
                 written = write_pose_graph(path, self.mapper)
@@ -358,10 +361,10 @@ class SlamToolboxNode(Node):
             self.mapper = mapper
             self._map_builder = MapBuilder(CoreGrid.from_params(self.params))
             self._published_snapshot = None
+            self._map_msg = self._grid_map = None
 
     def _srv_deserialize(self, request, response):
-        stem = self.get_parameter('posegraph_path').value
-        path = Path(stem if stem.endswith('.npz') else stem + '.npz')
+        path = _npz(self.get_parameter('posegraph_path').value)
         try:
             self._restore(path)
         except (GraphFileError, OSError) as err:
