@@ -2,7 +2,7 @@
 
 import numpy as np
 import pytest
-from slam_py.ros.tf_buffer import TfBuffer
+from slam_py.core.tf_buffer import TfBuffer
 
 
 def buffer():

@@ -47,3 +47,13 @@ def transform_points(pose: np.ndarray, points: np.ndarray) -> np.ndarray:
     out[:, 0] = pose[0] + c * points[:, 0] - s * points[:, 1]
     out[:, 1] = pose[1] + s * points[:, 0] + c * points[:, 1]
     return out
+
+
+def yaw_of(q) -> float:
+    """Return the yaw of a quaternion (any object with x, y, z, w)."""
+    return float(np.arctan2(2.0 * (q.w * q.z + q.x * q.y), 1.0 - 2.0 * (q.y * q.y + q.z * q.z)))
+
+
+def z_down(q) -> bool:
+    """Return whether a quaternion turns the z axis downwards (an upside-down mount)."""
+    return bool(1.0 - 2.0 * (q.x * q.x + q.y * q.y) < 0.0)

@@ -23,7 +23,8 @@ from rosbags.highlevel import AnyReader
 from rosbags.typesys import get_types_from_msg, get_typestore, Stores
 
 from slam_py.core.scan import LaserMount, ScanGeometry
-from slam_py.core.se2 import compose, wrap_angle
+from slam_py.core.se2 import compose, wrap_angle, yaw_of, z_down
+from slam_py.core.tf_buffer import TfBuffer
 from slam_py.fileio.logs import LaserRecord
 
 LASER_TYPES = ('sensor_msgs/msg/LaserScan', 'sensor_msgs/msg/MultiEchoLaserScan')
@@ -43,13 +44,9 @@ def _stamp(header) -> float:
     return header.stamp.sec + header.stamp.nanosec * 1e-9
 
 
-def _yaw(q) -> float:
-    return math.atan2(2.0 * (q.w * q.z + q.x * q.y), 1.0 - 2.0 * (q.y * q.y + q.z * q.z))
-
-
 def _pose2(transform) -> np.ndarray:
     return np.array([transform.translation.x, transform.translation.y,
-                     _yaw(transform.rotation)])
+                     yaw_of(transform.rotation)])
 
 
 def _frame(name: str) -> str:
@@ -162,41 +159,15 @@ class BagReader:
             msg = f'{self.path}: the recording is damaged: {err}'
             raise BagError(msg) from err
 
-    def _static_tree(self) -> dict[str, tuple[str, np.ndarray, bool]]:
-        """Return child -> (parent, 2D pose, z axis pointing down) from /tf_static."""
-        tree: dict[str, tuple[str, np.ndarray]] = {}
+    def _static_tree(self) -> TfBuffer:
+        """Return a TF buffer holding the recording's /tf_static tree."""
+        tree = TfBuffer(self.odom_frame, self.base_frame, math.inf)
         if '/tf_static' in self.contents.topics:
             for _, _, msg in self._messages({'/tf_static'}):
                 for t in msg.transforms:
-                    q = t.transform.rotation
-                    z_down = 1.0 - 2.0 * (q.x * q.x + q.y * q.y) < 0.0
-                    tree[_frame(t.child_frame_id)] = (_frame(t.header.frame_id),
-                                                      _pose2(t.transform), z_down)
+                    tree.add_static(t.header.frame_id, t.child_frame_id, _pose2(t.transform),
+                                    z_down(t.transform.rotation))
         return tree
-
-    @staticmethod
-    def _pose_in(child: str, ancestor: str, tree) -> np.ndarray | None:
-        """Return child's pose in ancestor's frame through the static tree, or None."""
-        pose = np.zeros(3)
-        seen = set()
-        while child != ancestor:
-            if child not in tree or child in seen:
-                return None
-            seen.add(child)
-            parent, link, _ = tree[child]
-            pose = compose(link, pose)
-            child = parent
-        return pose
-
-    @staticmethod
-    def _flipped(child: str, ancestor: str, tree) -> bool:
-        """Return whether child's z axis points down in ancestor (an odd number of flips)."""
-        flipped = False
-        while child != ancestor and child in tree:
-            parent, _, z_down = tree[child]
-            flipped ^= z_down
-            child = parent
-        return flipped
 
     def _odometry(self, tree) -> OdometryTrack:
         """Collect odom -> base_frame over the whole recording."""
@@ -205,7 +176,7 @@ class BagReader:
             for _, _, msg in self._messages({self.odom_topic}):
                 p = msg.pose.pose
                 stamps.append(_stamp(msg.header))
-                poses.append([p.position.x, p.position.y, _yaw(p.orientation)])
+                poses.append([p.position.x, p.position.y, yaw_of(p.orientation)])
         else:
             frames = Counter()
             for _, _, msg in self._messages({'/tf'}):
@@ -215,7 +186,7 @@ class BagReader:
                     if parent != self.odom_frame:
                         continue
                     # odom -> base_frame, or odom -> a static ancestor of base_frame
-                    below = self._pose_in(self.base_frame, child, tree)
+                    below = tree.pose_in(self.base_frame, child)
                     if below is None:
                         continue
                     stamps.append(_stamp(t.header))
@@ -253,22 +224,22 @@ class BagReader:
             yield LaserRecord(stamp, _ranges(msg, connection.msgtype), _geometry(msg),
                               mounts[frame], odom)
 
-    def _mount(self, frame: str, tree) -> LaserMount:
+    def _mount(self, frame: str, tree: TfBuffer) -> LaserMount:
         """Return the laser's pose in base_frame, upside down when its z axis points down."""
         if frame == self.base_frame or not frame:
             return LaserMount()
-        pose = self._pose_in(frame, self.base_frame, tree)
-        if pose is None and not self.use_odometry and frame not in tree:
+        found = tree.mount(frame)
+        if found is None and not self.use_odometry and not tree.has_frame(frame):
             # A hand-held scanner: no robot, no odometry, nothing says where the laser sits.
             _LOG.warning('%s: no transform places laser frame %r; without odometry it is '
                          'taken as the base frame', self.path, frame)
             return LaserMount()
-        if pose is None:
+        if found is None:
             msg = (f'{self.path}: no static transform from {self.base_frame} to the laser '
                    f'frame {frame!r} on /tf_static')
             raise BagError(msg)
-        return LaserMount(float(pose[0]), float(pose[1]), float(pose[2]),
-                          upside_down=self._flipped(frame, self.base_frame, tree))
+        (x, y, yaw), flipped = found
+        return LaserMount(float(x), float(y), float(yaw), upside_down=flipped)
 
 
 def _geometry(msg) -> ScanGeometry:

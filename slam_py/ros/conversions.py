@@ -12,6 +12,7 @@ from nav_msgs.msg import MapMetaData, OccupancyGrid
 import numpy as np
 from slam_py.core.grid import GridMap
 from slam_py.core.scan import ScanGeometry
+from slam_py.core.se2 import yaw_of
 from std_msgs.msg import ColorRGBA, Header
 from visualization_msgs.msg import Marker, MarkerArray
 
@@ -25,16 +26,6 @@ def seconds_to_stamp(seconds: float) -> Time:
     """Return float seconds as builtin_interfaces/Time."""
     sec = math.floor(seconds)
     return Time(sec=int(sec), nanosec=min(int(round((seconds - sec) * 1e9)), 999999999))
-
-
-def yaw_of(q) -> float:
-    """Return the yaw of a quaternion."""
-    return math.atan2(2.0 * (q.w * q.z + q.x * q.y), 1.0 - 2.0 * (q.y * q.y + q.z * q.z))
-
-
-def z_down(q) -> bool:
-    """Return whether a rotation turns the z axis downwards (an upside-down mount)."""
-    return 1.0 - 2.0 * (q.x * q.x + q.y * q.y) < 0.0
 
 
 def quaternion(yaw: float) -> Quaternion:

@@ -31,12 +31,13 @@ from sensor_msgs.msg import LaserScan
 from slam_py.core.grid import MapBuilder, OccupancyGrid as CoreGrid
 from slam_py.core.mapper import Mapper
 from slam_py.core.scan import LaserMount
+from slam_py.core.se2 import z_down
+from slam_py.core.tf_buffer import TfBuffer
 from slam_py.fileio.outputs import (
     GraphFileError, read_pose_graph, write_map, write_pose_graph)
 from slam_py.params import DEFAULT_NODE_NAME, ParameterError
 from slam_py.ros import conversions as conv
 from slam_py.ros.parameters import declare_slam_parameters, RosLogHandler
-from slam_py.ros.tf_buffer import TfBuffer
 from std_msgs.msg import String
 from std_srvs.srv import SetBool, Trigger
 from tf2_msgs.msg import TFMessage
@@ -187,7 +188,7 @@ class SlamToolboxNode(Node):
         for t in msg.transforms:
             self.tf_buffer.add_static(t.header.frame_id, t.child_frame_id,
                                       conv.transform_pose2(t.transform),
-                                      conv.z_down(t.transform.rotation))
+                                      z_down(t.transform.rotation))
 
     # -- the worker: scans through the Mapper ------------------------------------------------
 

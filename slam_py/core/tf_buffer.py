@@ -2,6 +2,7 @@
 A small TF buffer for what SLAM needs, since tf2_ros has no wheel.
 
 It keeps the odometry chain odom -> base_frame over time and the static tree below base_frame.
+Pure (no ROS): the node feeds it from /tf and /tf_static, the bag reader from recordings.
 
 It takes plain (stamp, parent, child, x, y, yaw) tuples, so it is tested without ROS. The
 odometry pose at a scan stamp is interpolated between the two transforms around it;
@@ -71,6 +72,16 @@ class TfBuffer:
         """Forget the dynamic transforms (the static tree stays)."""
         with self._lock:
             self._odom.clear()
+
+    def has_frame(self, frame: str) -> bool:
+        """Return whether a static transform names frame as its child."""
+        with self._lock:
+            return frame.lstrip('/') in self._static
+
+    def pose_in(self, child: str, ancestor: str) -> np.ndarray | None:
+        """Return child's pose in ancestor's frame through the static tree, or None."""
+        with self._lock:
+            return self._pose_in(child.lstrip('/'), ancestor.lstrip('/'))
 
     def _pose_in(self, child: str, ancestor: str) -> np.ndarray | None:
         pose = np.zeros(3)
