@@ -64,7 +64,12 @@ def run_slam_py(records, params, **options):
 
 
 def run_yag_slam(records, params, taken):
-    """Run yag-slam on the scans slam_py took; return per-scan seconds, loops, poses, wall."""
+    """
+    Run yag-slam on the scans slam_py took.
+
+    :returns: per-scan seconds, loops closed, poses (N, 3), wall seconds, and the loop
+        edges as (from node, to node, measurement) with nodes numbered as taken.
+    """
     from yag_slam.graph_slam import GraphSlam
     from yag_slam.models import LocalizedRangeScan
     from yag_slam.scan_matching import Scan2DMatcherCpp
@@ -90,7 +95,7 @@ def run_yag_slam(records, params, taken):
                      loop_search_min_chain_size=params.loop_match_minimum_chain_size,
                      min_response_coarse=params.loop_match_minimum_response_coarse,
                      min_response_fine=params.loop_match_minimum_response_fine)
-    seconds, loops, scans = [], 0, []
+    seconds, loops, scans, edges = [], 0, [], []
     start = time.perf_counter()
     for i in taken:
         rec = records[i]
@@ -106,9 +111,15 @@ def run_yag_slam(records, params, taken):
         seconds.append(time.perf_counter() - began)
         loops += bool(closed)
         scans.append(scan)
+        if closed:  # the loop edge is the last one linked (GraphSlam.try_to_close_loop)
+            edge = slam.graph.edges[-1]
+            mean = edge.info.mean  # target seen from source
+            edges.append((edge.source.obj.num, edge.target.obj.num,
+                          (mean.x, mean.y, mean.euler[-1])))
     wall = time.perf_counter() - start
-    poses = np.array([[s.corrected_pose.x, s.corrected_pose.y, 0.0] for s in scans])
-    return np.array(seconds[1:]), loops, poses, wall
+    poses = np.array([[s.corrected_pose.x, s.corrected_pose.y, s.corrected_pose.euler[-1]]
+                      for s in scans])
+    return np.array(seconds[1:]), loops, poses, wall, edges
 
 
 def _row(name, label, seconds, n, loops, ate, wall, duration):
@@ -148,7 +159,7 @@ def main() -> None:
         print(_row(name, 'slam_py', seconds, len(taken), mapper.stats['loop_closures'], ate,
                    wall, duration))
         if not args.no_yag:
-            y_seconds, y_loops, y_poses, y_wall = run_yag_slam(records, params, taken)
+            y_seconds, y_loops, y_poses, y_wall, _ = run_yag_slam(records, params, taken)
             y_ate = ate_rmse(y_poses, truth[taken]) if truth is not None else None
             print(_row(name, 'yag-slam', y_seconds, len(taken), y_loops, y_ate, y_wall,
                        duration))

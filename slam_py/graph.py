@@ -8,7 +8,9 @@ Karto's LinkInfo does). Between loop closures the graph grows incrementally in i
 (Kaess et al. 2012), which costs microseconds per node; a loop closure is solved either by
 iSAM2 with extra relinearisation steps or by a batch Levenberg-Marquardt solve of the whole
 graph (bench/slam.py compares them). Loop edges can carry a robust kernel
-(ceres_loss_function: HuberLoss, CauchyLoss).
+(ceres_loss_function: HuberLoss, CauchyLoss), and an accepted edge can be switched off
+again (remove_edge): its factor leaves iSAM2 and the batch graph, which is how the Mapper's
+back-end drops a loop closure that the rest of the graph contradicts.
 """
 
 from __future__ import annotations
@@ -28,7 +30,7 @@ _ROBUST = {'huber': lambda: gtsam.noiseModel.mEstimator.Huber.Create(1.345),
 SOLVERS = ('isam2', 'batch')
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class Edge:
     """A constraint: pose of node b seen from node a, its covariance (in a's frame), kind."""
 
@@ -77,13 +79,19 @@ class PoseGraph:
             raise ValueError(msg)
         self.robust_kernel = robust_kernel
         self.solver = solver
-        self.edges: list[Edge] = []
+        self.edges: list[Edge] = []  # the active edges, in the order they were added
+        self.removed: list[Edge] = []  # edges switched off by remove_edge
         self._graph = gtsam.NonlinearFactorGraph()
         self._initial = gtsam.Values()
         self._isam = self._new_isam()
         self._pending_graph = gtsam.NonlinearFactorGraph()
         self._pending_values = gtsam.Values()
         self._n_nodes = 0
+        self._prior = None
+        self._factors: dict[int, gtsam.NonlinearFactor] = {}  # id(edge) -> its factor
+        self._isam_slot: dict[int, int] = {}  # id(edge) -> its factor index in iSAM2
+        self._pending_edges: list[tuple[int, Edge]] = []  # (slot in pending graph, edge)
+        self._graph_stale = False  # an edge was removed: rebuild _graph before a batch solve
 
     @staticmethod
     def _new_isam() -> gtsam.ISAM2:
@@ -107,6 +115,7 @@ class PoseGraph:
                                            gtsam.noiseModel.Diagonal.Sigmas(_PRIOR_SIGMAS))
             self._pending_graph.add(prior)
             self._graph.add(prior)
+            self._prior = prior
         self._n_nodes += 1
 
     def add_edge(self, a: int, b: int, pose_a: np.ndarray, pose_b: np.ndarray,
@@ -121,29 +130,46 @@ class PoseGraph:
         dtheta = np.arctan2(np.sin(pose_b[2] - pose_a[2]), np.cos(pose_b[2] - pose_a[2]))
         measurement = np.array([ca * d[0] + sa * d[1], -sa * d[0] + ca * d[1], dtheta])
         local = covariance_in_frame(np.asarray(covariance, dtype=float), pose_a[2])
-        edge = Edge(a, b, measurement, local, kind)
-        robust = self.robust_kernel if kind == EDGE_LOOP else None
-        factor = gtsam.BetweenFactorPose2(a, b, _pose(measurement), _noise(local, robust))
-        self._pending_graph.add(factor)
-        self._graph.add(factor)
-        self.edges.append(edge)
-        return edge
+        return self.add_measured_edge(a, b, measurement, local, kind)
 
     def add_measured_edge(self, a: int, b: int, measurement: np.ndarray,
                           covariance: np.ndarray, kind: str) -> Edge:
         """Add an edge whose measurement and covariance are already in node a's frame."""
         edge = Edge(a, b, np.asarray(measurement, float), np.asarray(covariance, float), kind)
         robust = self.robust_kernel if kind == EDGE_LOOP else None
-        self._pending_graph.add(gtsam.BetweenFactorPose2(a, b, _pose(edge.measurement),
-                                                         _noise(edge.covariance, robust)))
-        self._graph.add(self._pending_graph.at(self._pending_graph.size() - 1))
+        factor = gtsam.BetweenFactorPose2(a, b, _pose(edge.measurement),
+                                          _noise(edge.covariance, robust))
+        self._pending_edges.append((self._pending_graph.size(), edge))
+        self._pending_graph.add(factor)
+        self._graph.add(factor)
+        self._factors[id(edge)] = factor
         self.edges.append(edge)
         return edge
+
+    def remove_edge(self, edge: Edge) -> None:
+        """Switch an edge off: its factor leaves iSAM2 and the graph (optimize() re-solves)."""
+        self.update()
+        self.edges.remove(edge)
+        self.removed.append(edge)
+        del self._factors[id(edge)]
+        self._isam.update(gtsam.NonlinearFactorGraph(), gtsam.Values(),
+                          [self._isam_slot.pop(id(edge))])
+        self._graph_stale = True
+
+    def residual(self, edge: Edge, poses: np.ndarray) -> tuple[float, float]:
+        """Return how far poses disagree with an edge: (translation m, rotation rad)."""
+        predicted = _pose(poses[edge.a]).between(_pose(poses[edge.b]))
+        error = _pose(edge.measurement).between(predicted)
+        return float(np.hypot(error.x(), error.y())), abs(float(error.theta()))
 
     def update(self) -> None:
         """Fold the pending nodes and edges into iSAM2 (cheap; no estimate is read)."""
         if self._pending_graph.size() or self._pending_values.size():
-            self._isam.update(self._pending_graph, self._pending_values)
+            result = self._isam.update(self._pending_graph, self._pending_values)
+            slots = result.getNewFactorsIndices()
+            for position, edge in self._pending_edges:
+                self._isam_slot[id(edge)] = int(slots[position])
+            self._pending_edges = []
             self._pending_graph = gtsam.NonlinearFactorGraph()
             self._pending_values = gtsam.Values()
 
@@ -162,6 +188,13 @@ class PoseGraph:
         """Levenberg-Marquardt over the whole graph, then restart iSAM2 from its solution."""
         self._pending_graph = gtsam.NonlinearFactorGraph()
         self._pending_values = gtsam.Values()
+        self._pending_edges = []
+        if self._graph_stale:
+            self._graph = gtsam.NonlinearFactorGraph()
+            self._graph.add(self._prior)
+            for edge in self.edges:
+                self._graph.add(self._factors[id(edge)])
+            self._graph_stale = False
         guess = self._initial
         if self._isam.size():
             guess = self._isam.calculateEstimate()
@@ -171,7 +204,9 @@ class PoseGraph:
         params.setMaxIterations(50)
         estimate = gtsam.LevenbergMarquardtOptimizer(self._graph, guess, params).optimize()
         self._isam = self._new_isam()
-        self._isam.update(self._graph, estimate)
+        slots = self._isam.update(self._graph, estimate).getNewFactorsIndices()
+        # _graph holds the prior, then every active edge in order
+        self._isam_slot = {id(edge): int(slots[k + 1]) for k, edge in enumerate(self.edges)}
         return estimate
 
     def _poses_of(self, estimate: gtsam.Values) -> np.ndarray:

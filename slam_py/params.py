@@ -302,6 +302,37 @@ class SlamParams:
     posegraph_path: str = _param(
         'posegraph', EXTENSION, 'Path stem serialize_map writes and deserialize_map reads '
         '(<stem>.npz); settable live', runtime=True)
+    # Loop verification (core/loop.py): gates after Karto's, and a back-end that drops an
+    # accepted loop edge the rest of the graph contradicts. On by default.
+    loop_verification: bool = _param(
+        True, EXTENSION, 'Verify loop closures beyond Karto (ambiguity, graph consistency, '
+        'back-end pruning); false gives the gates of Karto alone')
+    loop_match_ambiguity_ratio: float = _param(
+        0.85, EXTENSION, 'A loop match is ambiguous when a distinct pose scores at least this '
+        'fraction of the best coarse response', 0.5, 1.0)
+    loop_match_ambiguity_distance: float = _param(
+        0.3, EXTENSION, 'Poses further than this (m) from the best loop match are distinct',
+        0.01, 100.0)
+    loop_match_ambiguity_angle: float = _param(
+        0.0873, EXTENSION, 'Poses turned more than this (rad) from the best loop match are '
+        'distinct', 0.001, 3.2)
+    loop_consistency_distance: float = _param(
+        0.25, EXTENSION, 'Largest correction (m) a loop may apply to its scan, plus the drift '
+        'allowance below', 0.0, 1000.0)
+    loop_consistency_drift: float = _param(
+        0.05, EXTENSION, 'Drift allowance: m of loop correction per m of graph path between '
+        'the two scans of the loop', 0.0, 10.0)
+    loop_consistency_angle: float = _param(
+        0.1, EXTENSION, 'Largest rotation (rad) a loop may apply to its scan, plus the drift '
+        'allowance below', 0.0, 3.2)
+    loop_consistency_angle_drift: float = _param(
+        0.005, EXTENSION, 'Drift allowance: rad of loop rotation per m of graph path', 0.0, 1.0)
+    loop_prune_residual_distance: float = _param(
+        0.3, EXTENSION, 'After a loop solve, a loop edge still off by more than this (m) is '
+        'switched off', 0.01, 1000.0)
+    loop_prune_residual_angle: float = _param(
+        0.0873, EXTENSION, 'After a loop solve, a loop edge still turned by more than this '
+        '(rad) is switched off', 0.001, 3.2)
 
     # Karto's variances. slam_toolbox hands Karto the square of these YAML values, so the
     # "same" YAML means the same search; this is the only place the squaring happens.

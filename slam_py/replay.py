@@ -100,6 +100,10 @@ def replay(records: Iterable[LaserRecord], out_dir: str | os.PathLike[str], *,
         'loop_closures': {
             'accepted': sum(r['accepted'] for r in records_loop),
             'rejected': sum(not r['accepted'] for r in records_loop),
+            'rejected_by': dict(Counter(r['rejected_by'] for r in records_loop
+                                        if not r['accepted'])),
+            'pruned': len(mapper.pruned_loops),
+            'pruned_edges': mapper.pruned_loops,
             'candidates': records_loop,
         },
         'timing': {'read': _summary(read_seconds),

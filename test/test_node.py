@@ -166,7 +166,8 @@ def test_every_loop_candidate_is_published(loop_session):
     assert wait_until(lambda: len(session.loop_records) == len(slam.mapper.loop_records), 5.0)
     assert any(r['accepted'] for r in session.loop_records)
     for record in session.loop_records:
-        assert {'coarse_response', 'min_fine_response', 'rejected_by', 'chain'} <= set(record)
+        assert {'coarse_response', 'min_fine_response', 'rejected_by', 'chain',
+                'runner_up', 'max_ambiguity_ratio', 'correction'} <= set(record)
 
 
 def test_late_subscriber_receives_the_map(loop_session):

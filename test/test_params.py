@@ -43,7 +43,13 @@ SLAM_TOOLBOX_DEFAULTS = {
     'lifelong_candidates_scale': 0.03,
 }
 SLAM_PY_EXTENSIONS = {'use_odometry': True, 'map_save_path': 'map',
-                      'posegraph_path': 'posegraph'}
+                      'posegraph_path': 'posegraph',
+                      'loop_verification': True, 'loop_match_ambiguity_ratio': 0.85,
+                      'loop_match_ambiguity_distance': 0.3,
+                      'loop_match_ambiguity_angle': 0.0873, 'loop_consistency_distance': 0.25,
+                      'loop_consistency_drift': 0.05, 'loop_consistency_angle': 0.1,
+                      'loop_consistency_angle_drift': 0.005,
+                      'loop_prune_residual_distance': 0.3, 'loop_prune_residual_angle': 0.0873}
 
 
 def test_every_slam_toolbox_parameter_has_its_default():

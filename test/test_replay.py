@@ -51,6 +51,10 @@ def test_replay_of_each_format_matches_ground_truth(storage, loop_records, tmp_p
     on_disk = json.loads((out / 'report.json').read_text())
     assert on_disk['scans_read'] == len(records) == report['scans_read']
     assert on_disk['loop_closures']['accepted'] >= 1
+    closures = on_disk['loop_closures']
+    assert closures['pruned'] == len(closures['pruned_edges']) == 0
+    assert sum(closures['rejected_by'].values()) == closures['rejected']
+    assert all(c['max_ambiguity_ratio'] is not None for c in closures['candidates'])
     assert on_disk['timing']['process_accepted_scan']['count'] == report['scans_accepted']
     assert (out / 'map.pgm').read_bytes().startswith(b'P5\n')
     assert (out / 'map.png').read_bytes().startswith(b'\x89PNG')

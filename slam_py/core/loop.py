@@ -9,12 +9,33 @@ branch and bound here, Hess et al. 2016), gated by loop_match_minimum_response_c
 loop_match_maximum_variance_coarse (squared, as slam_toolbox passes it), then finely with
 the sequential matcher, gated by loop_match_minimum_response_fine. Every candidate leaves a
 LoopRecord saying which gate stopped it, so a user can see why a loop was not closed.
+
+Karto's gates measure how well a scan fits a chain, not whether it fits only there; in
+buildings (identical rooms, corridors, periodic doors) a scan fits several places equally
+well, and one wrong loop edge folds the map. With loop_verification (a slam_py extension,
+on by default) two more gates follow, and a back-end check in the Mapper:
+
+- ambiguity: the coarse search's runner-up, the best pose distinct from the optimum
+  (matcher.runner_up), scoring at least loop_match_ambiguity_ratio of the best means the
+  match is not unique (the second peak of a periodic structure, the ridge of a corridor);
+  this is the uniqueness test of place recognition, applied to the correlation surface;
+- graph consistency: the correction the loop applies to its scan must be one that drift
+  could have built up along the graph between the two scans (a chi-like bound that grows
+  with the shortest graph path, graph_path_at_least): odometry and scan matching cannot
+  explain a jump of metres between two rooms a few metres of travel apart. This plays the
+  role of the Mahalanobis test against the graph's own uncertainty (Olson 2009, Latif et
+  al. 2013) with a drift model instead of the over-confident matcher covariances;
+- back-end pruning: after each loop solve, a loop edge that the optimised graph still
+  contradicts (residual above loop_prune_residual_*) is switched off and the graph solved
+  again, worst first, as switchable constraints or DCS would turn it off (Sunderhauf and
+  Protzel 2012, Agarwal et al. 2013), and reported.
 """
 
 from __future__ import annotations
 
 from collections import defaultdict, deque
 from dataclasses import dataclass
+import heapq
 import math
 
 import numpy as np
@@ -23,6 +44,8 @@ REJECT_COARSE_RESPONSE = 'coarse_response'
 REJECT_COARSE_VARIANCE = 'coarse_variance'
 REJECT_FINE_RESPONSE = 'fine_response'
 REJECT_TOO_FAR = 'link_distance'
+REJECT_AMBIGUOUS = 'ambiguous'
+REJECT_INCONSISTENT = 'graph_consistency'
 
 
 @dataclass(frozen=True)
@@ -42,6 +65,12 @@ class LoopRecord:
     rejected_by: str | None
     pose: tuple[float, float, float] | None
     search_ms: float
+    # loop verification (None when the gate did not run)
+    runner_up: float | None = None
+    max_ambiguity_ratio: float | None = None
+    correction: tuple[float, float] | None = None  # (m, rad) the loop would move its scan
+    allowed_correction: tuple[float, float] | None = None  # at the path length found
+    path_length: float | None = None  # graph path between the scans, m (a lower bound)
 
     def as_dict(self) -> dict:
         """Return the record as plain JSON-ready values."""
@@ -94,6 +123,55 @@ class SpatialIndex:
                     if d[0] * d[0] + d[1] * d[1] < limit:
                         found.append(node_id)
         return sorted(found)
+
+
+def consistency_limit(path_length: float, params) -> tuple[float, float]:
+    """Return the largest loop correction (m, rad) drift over a graph path can explain."""
+    return (params.loop_consistency_distance + params.loop_consistency_drift * path_length,
+            params.loop_consistency_angle + params.loop_consistency_angle_drift * path_length)
+
+
+def path_needed(correction: tuple[float, float], params) -> float:
+    """Return the shortest graph path (m) over which a correction (m, rad) is plausible."""
+    need = 0.0
+    for value, base, rate in ((correction[0], params.loop_consistency_distance,
+                               params.loop_consistency_drift),
+                              (correction[1], params.loop_consistency_angle,
+                               params.loop_consistency_angle_drift)):
+        if value > base:
+            need = max(need, (value - base) / rate if rate > 0 else math.inf)
+    return need
+
+
+def graph_path_at_least(start: int, goal: int, adjacency: dict[int, set[int]],
+                        positions: np.ndarray, limit: float) -> float:
+    """
+    Return the shortest path length (m) from start to goal through the graph's edges.
+
+    Dijkstra over the edges, each as long as the distance between its nodes; the search
+    stops once every open path is longer than limit and returns that bound instead, so its
+    cost depends on the neighbourhood within limit, not on the size of the graph. A goal
+    that cannot be reached gives inf.
+    """
+    if start == goal:
+        return 0.0
+    best = {start: 0.0}
+    heap = [(0.0, start)]
+    while heap:
+        d, node = heapq.heappop(heap)
+        if node == goal:
+            return d
+        if d > limit:
+            return d  # every open path is longer than the limit: a lower bound
+        if d > best.get(node, math.inf):
+            continue
+        for other in adjacency.get(node, ()):
+            step = positions[other] - positions[node]
+            nd = d + math.hypot(step[0], step[1])
+            if nd < best.get(other, math.inf):
+                best[other] = nd
+                heapq.heappush(heap, (nd, other))
+    return math.inf
 
 
 def near_linked(start: int, adjacency: dict[int, set[int]], positions: np.ndarray,

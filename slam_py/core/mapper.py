@@ -26,12 +26,13 @@ from slam_py.core.filter import ScanFilter
 from slam_py.core.grid import GridMap, MapBuilder, OccupancyGrid
 from slam_py.core.kernels import facing_points_mask
 from slam_py.core.loop import (
-    candidate_chains, gate_coarse, LoopRecord, near_chains, REJECT_FINE_RESPONSE,
+    candidate_chains, consistency_limit, gate_coarse, graph_path_at_least, LoopRecord,
+    near_chains, path_needed, REJECT_AMBIGUOUS, REJECT_FINE_RESPONSE, REJECT_INCONSISTENT,
     REJECT_TOO_FAR, SpatialIndex)
 from slam_py.core.matcher import CorrelativeScanMatcher, MatcherConfig, MatchResult
 from slam_py.core.scan import (
     LaserMount, scan_to_points, ScanGeometry, ScanPoints, ScanRejected)
-from slam_py.core.se2 import compose, inverse, relative, transform_points
+from slam_py.core.se2 import compose, inverse, relative, transform_points, wrap_angle
 from slam_py.graph import EDGE_LINK, EDGE_LOOP, EDGE_SEQUENTIAL, PoseGraph
 from slam_py.params import SlamParams
 
@@ -76,6 +77,7 @@ class ProcessResult:
     loop_closures: tuple[LoopRecord, ...] = field(default_factory=tuple)
     odom_pose: np.ndarray | None = None
     loop_candidates: tuple[LoopRecord, ...] = field(default_factory=tuple)  # all evaluated
+    pruned_loops: tuple[dict, ...] = field(default_factory=tuple)  # switched off by the back-end
 
 
 def weighted_mean(means: list[np.ndarray], covariances: list[np.ndarray]) -> np.ndarray:
@@ -118,6 +120,7 @@ class Mapper:
         self.nodes: list[Node] = []
         self.adjacency: dict[int, set[int]] = defaultdict(set)
         self.loop_records: list[LoopRecord] = []
+        self.pruned_loops: list[dict] = []  # loop edges the back-end switched off, why
         self.stats: Counter = Counter()
         self.timing: dict[str, list[float]] = defaultdict(list)
         self.map_to_odom = np.zeros(3)
@@ -189,12 +192,14 @@ class Mapper:
             self.stats[f'skipped_{SKIP_NO_HITS}'] += 1
             return self._skipped(SKIP_NO_HITS)
         records_before = len(self.loop_records)
+        pruned_before = len(self.pruned_loops)
         node, closures = self._add_node(scan, odom_pose, stamp, threshold, matched)
         self.timing['process'].append(time.perf_counter() - started)
         return ProcessResult(True, None, node.node_id, self.nodes[-1].pose.copy(),
                              self.map_to_odom.copy(), node.response, node.covariance,
                              tuple(closures), odom_pose,
-                             tuple(self.loop_records[records_before:]))
+                             tuple(self.loop_records[records_before:]),
+                             tuple(self.pruned_loops[pruned_before:]))
 
     def _add_node(self, scan, odom_pose, stamp, threshold, matched: MatchResult | None):
         restarted = self._anchor is not None
@@ -330,30 +335,42 @@ class Mapper:
             if record.accepted:
                 accepted.append(record)
                 self.stats['loop_closures'] += 1
-                self._apply_poses(self.graph.optimize())
+                self.apply_poses(self.graph.optimize())
+                if p.loop_verification:
+                    self.prune_loops(node_id)
             else:
                 self.stats[f'loop_rejected_{record.rejected_by}'] += 1
         return accepted
 
     def _try_chain(self, node_id: int, chain: list[int], threshold: float) -> LoopRecord:
-        """Match one candidate chain through Karto's gates and link it if it passes."""
+        """Match one candidate chain through the gates and link it if it passes them all."""
         p = self.params
+        verify = p.loop_verification
         node = self.nodes[node_id]
         started = time.perf_counter()
         reference = self._reference(chain, node.pose[:2])
+        distinct = (p.loop_match_ambiguity_distance, p.loop_match_ambiguity_angle)
         coarse = self._matcher('loop', threshold).match(
             node.scan.hits, node.pose, reference, penalize=False, refine=False,
-            branch_and_bound=self.branch_and_bound)
+            branch_and_bound=self.branch_and_bound, distinct=distinct if verify else None)
         search_ms = (time.perf_counter() - started) * 1e3
         rejected = gate_coarse(coarse.response, coarse.covariance,
                                p.loop_match_minimum_response_coarse,
                                p.loop_maximum_variance_coarse)
+        if (rejected is None and verify
+                and coarse.runner_up >= p.loop_match_ambiguity_ratio * coarse.response):
+            rejected = REJECT_AMBIGUOUS
         fine = None
         if rejected is None:
             fine = self._matcher('sequential', threshold).match(
                 node.scan.hits, coarse.pose, reference, penalize=False)
             if fine.response < p.loop_match_minimum_response_fine:
                 rejected = REJECT_FINE_RESPONSE
+        consistency = {}
+        if rejected is None and verify:
+            consistency = self._consistency(node_id, chain, fine.pose)
+            if not consistency['consistent']:
+                rejected = REJECT_INCONSISTENT
         if rejected is None:
             # Karto moves the scan to the loop match before linking the chain to it.
             self.nodes[node_id] = replace(node, pose=fine.pose)
@@ -371,9 +388,63 @@ class Mapper:
             min_fine_response=p.loop_match_minimum_response_fine,
             accepted=rejected is None, rejected_by=rejected,
             pose=None if fine is None else tuple(float(v) for v in fine.pose),
-            search_ms=search_ms)
+            search_ms=search_ms,
+            runner_up=float(coarse.runner_up) if verify else None,
+            max_ambiguity_ratio=p.loop_match_ambiguity_ratio if verify else None,
+            correction=consistency.get('correction'),
+            allowed_correction=consistency.get('allowed'),
+            path_length=consistency.get('path_length'))
 
-    def _apply_poses(self, poses: np.ndarray) -> None:
+    def _consistency(self, node_id: int, chain: list[int], pose: np.ndarray) -> dict:
+        """
+        Test a loop's correction of its scan against the drift the graph path allows.
+
+        The loop would move the scan from its pose (sequential matching) to pose; drift
+        builds up with the graph path between the scan and the chain's closest node, so
+        the correction must stay within consistency_limit of that path's length.
+        """
+        step = relative(self.nodes[node_id].pose, pose)
+        correction = (float(np.hypot(step[0], step[1])), float(abs(wrap_angle(step[2]))))
+        closest, _ = self._closest(chain, node_id, pose)
+        need = path_needed(correction, self.params)
+        length = graph_path_at_least(node_id, closest, self.adjacency, self.positions(),
+                                     need)
+        allowed = consistency_limit(min(length, 1e9), self.params)
+        return {'consistent': length >= need, 'correction': correction,
+                'allowed': tuple(float(a) for a in allowed), 'path_length': float(length)}
+
+    def prune_loops(self, node_id: int) -> None:
+        """
+        Switch off the loop edges the optimised graph contradicts, worst first, re-solving.
+
+        A true loop agrees with the rest of the graph once it is solved; a false one that
+        conflicts with other loops and links keeps a residual of decimetres or degrees.
+        """
+        p = self.params
+        while True:
+            poses = self.poses()
+            worst, worst_score, worst_residual = None, 1.0, None
+            for edge in self.graph.edges:
+                if edge.kind != EDGE_LOOP:
+                    continue
+                residual = self.graph.residual(edge, poses)
+                score = max(residual[0] / p.loop_prune_residual_distance,
+                            residual[1] / p.loop_prune_residual_angle)
+                if score > worst_score:
+                    worst, worst_score, worst_residual = edge, score, residual
+            if worst is None:
+                return
+            self.graph.remove_edge(worst)
+            self.adjacency[worst.a].discard(worst.b)
+            self.adjacency[worst.b].discard(worst.a)
+            self.stats['loop_pruned'] += 1
+            self.pruned_loops.append({'from': worst.a, 'to': worst.b, 'at_node': node_id,
+                                      'residual': list(worst_residual)})
+            _LOG.info('loop edge %d -> %d switched off: residual %.3f m, %.3f rad',
+                      worst.a, worst.b, *worst_residual)
+            self.apply_poses(self.graph.optimize())
+
+    def apply_poses(self, poses: np.ndarray) -> None:
         """Move every node to its optimised pose; refresh the chain, index and map state."""
         for i, pose in enumerate(poses):
             self.nodes[i] = replace(self.nodes[i], pose=pose)

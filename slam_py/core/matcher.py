@@ -41,6 +41,7 @@ ANGLE_PENALTY_GAIN = 0.2
 TOLERANCE = 1e-6  # Karto's KT_TOLERANCE, for "equal" responses
 EXPANSION_STEP = math.radians(20.0)
 EXPANSION_TRIES = 3
+NEAR_BEST = 0.1  # Karto keeps coarse responses within 0.1 of the best for its covariance
 
 
 @dataclass(frozen=True)
@@ -102,6 +103,8 @@ class MatchResult:
     covariance: np.ndarray
     response: float
     coarse_response: float
+    # The best coarse response of a pose distinct from the optimum (see runner_up), 0 if none.
+    runner_up: float = 0.0
 
 
 def smear_kernel(smear_deviation: float, resolution: float) -> np.ndarray:
@@ -168,7 +171,8 @@ class CorrelativeScanMatcher:
 
     def match(self, hits: np.ndarray, predicted_pose: np.ndarray, reference: np.ndarray, *,
               penalize: bool = True, refine: bool = True,
-              branch_and_bound: bool = False) -> MatchResult:
+              branch_and_bound: bool = False,
+              distinct: tuple[float, float] | None = None) -> MatchResult:
         """
         Find the pose of a scan against reference points.
 
@@ -179,6 +183,8 @@ class CorrelativeScanMatcher:
         :param refine: run the fine pass (Karto's doRefineMatch).
         :param branch_and_bound: run the coarse pass as an exact branch-and-bound search
             (only without penalties, whose bound it does not model).
+        :param distinct: (metres, radians): report as runner_up the best coarse response of
+            a pose further than this from the optimum (the second peak; see runner_up).
         """
         if branch_and_bound and penalize:
             msg = 'branch_and_bound searches without motion penalties only'
@@ -202,12 +208,14 @@ class CorrelativeScanMatcher:
             if coarse[2] > TOLERANCE or attempt == tries:
                 break
             angle_offset += EXPANSION_STEP
-        mean, covariance, response = coarse
+        mean, covariance, response, near_best = coarse
         coarse_response = response
+        second = 0.0 if distinct is None else runner_up(*near_best, mean, *distinct)
         if refine:
             mean, angular_variance, response = self._fine(lookup, hits, mean, penalize)
             covariance[2, 2] = angular_variance
-        return MatchResult(mean, covariance, min(response, 1.0), min(coarse_response, 1.0))
+        return MatchResult(mean, covariance, min(response, 1.0), min(coarse_response, 1.0),
+                           min(second, 1.0))
 
     def _lookup(self, reference, centre, rows, cols) -> LookupGrid:
         """Build the grid over every cell the rotated scan can reach from the window."""
@@ -241,7 +249,10 @@ class CorrelativeScanMatcher:
         mean, best = _mean_of_best(response, centre[0] + dxy, centre[1] + dxy, centre[2] + dth)
         covariance = self._positional_covariance(response.max(axis=0), best, mean, centre, dxy,
                                                  step)
-        return mean, covariance, best
+        a_idx, y_idx, x_idx = np.nonzero(response >= best - NEAR_BEST)
+        near_best = (centre[0] + dxy[x_idx], centre[1] + dxy[y_idx], centre[2] + dth[a_idx],
+                     response[a_idx, y_idx, x_idx])
+        return mean, covariance, best, near_best
 
     def _coarse_bnb(self, lookup, rows, cols, centre, dth):
         """Run the coarse pass by branch and bound: the same result as _coarse unpenalised."""
@@ -266,7 +277,10 @@ class CorrelativeScanMatcher:
         surface = np.zeros((n_pos, n_pos))
         np.maximum.at(surface, (y_idx, x_idx), response)
         covariance = self._positional_covariance(surface, best, mean, centre, dxy, step)
-        return mean, covariance, best
+        near = response >= best - NEAR_BEST
+        near_best = (centre[0] + dxy[x_idx[near]], centre[1] + dxy[y_idx[near]],
+                     centre[2] + dth[a_idx[near]], response[near])
+        return mean, covariance, best, near_best
 
     def _positional_covariance(self, surface, best, mean, centre, dxy, step):
         """Karto's ComputePositionalCovariance over the coarse response surface."""
@@ -348,6 +362,23 @@ def pooled_levels(grid: np.ndarray, step: int, levels: int) -> np.ndarray:
             np.maximum(level[:height - shift], wide[shift:], out=level[:height - shift])
         pyramid[h] = level
     return pyramid
+
+
+def runner_up(xs, ys, thetas, responses, optimum: np.ndarray, distance: float,
+              angle: float) -> float:
+    """
+    Return the best response among poses distinct from the optimum, or 0.0 if none.
+
+    A pose is distinct when it lies further than distance from the optimum's position or
+    differs from its heading by more than angle. Only the poses within NEAR_BEST of the best
+    response are given (all that branch and bound keeps), so a runner-up below that reads
+    as 0.0, the same for both searches. A runner-up nearly as good as the best is the mark
+    of an ambiguous match: the second door of a periodic corridor, a pose slid along a
+    featureless corridor, the twin of an identical room.
+    """
+    far = (np.hypot(np.asarray(xs) - optimum[0], np.asarray(ys) - optimum[1]) > distance) | (
+        np.abs(wrap_angle(np.asarray(thetas) - optimum[2])) > angle)
+    return float(np.max(np.asarray(responses)[far])) if np.any(far) else 0.0
 
 
 def _mean_of_best(response: np.ndarray, xs: np.ndarray, ys: np.ndarray, angles: np.ndarray):

@@ -269,6 +269,8 @@ class SlamToolboxNode(Node):
             p.position_covariance_scale, p.yaw_covariance_scale))
         for record in result.loop_candidates:  # accepted and rejected, with the gate
             self.loop_pub.publish(String(data=json.dumps(record.as_dict())))
+        for pruned in result.pruned_loops:  # loop edges the back-end switched off
+            self.loop_pub.publish(String(data=json.dumps({'pruned_loop_edge': pruned})))
         if not p.use_odometry:
             self.tf_pub.publish(TFMessage(transforms=[conv.make_transform(
                 p.odom_frame, p.base_frame, result.odom_pose, ros_stamp)]))

@@ -23,3 +23,65 @@ def ate_rmse(estimate: np.ndarray, truth: np.ndarray) -> float:
     rot, trans = align_rigid(est, ref)
     residual = est @ rot.T + trans - ref
     return float(np.sqrt((residual ** 2).sum(axis=1).mean()))
+
+
+FALSE_EDGE_TRANSLATION = 0.3  # m: a loop edge further than this from the truth is false
+FALSE_EDGE_ROTATION = np.radians(5.0)
+
+
+def edge_errors(edges, measurements, truth: np.ndarray) -> np.ndarray:
+    """
+    Return each edge's (translation m, rotation rad) error against the true relative pose.
+
+    :param edges: (K, 2) node index pairs (a, b); the measurement is b's pose in a's frame.
+    :param measurements: (K, 3) the edges' measured relative poses.
+    :param truth: (N, 3) the nodes' true poses.
+    """
+    from slam_py.core.se2 import relative, wrap_angle
+    edges = np.asarray(edges, dtype=int).reshape(-1, 2)
+    if len(edges) == 0:
+        return np.zeros((0, 2))
+    true_rel = relative(truth[edges[:, 0]], truth[edges[:, 1]])
+    diff = np.asarray(measurements, dtype=float).reshape(-1, 3) - true_rel
+    return np.stack([np.hypot(diff[:, 0], diff[:, 1]), np.abs(wrap_angle(diff[:, 2]))], axis=1)
+
+
+def false_edges(errors: np.ndarray) -> np.ndarray:
+    """Return which edges are false: off by more than 0.3 m or 5 degrees (a boolean mask)."""
+    errors = np.asarray(errors).reshape(-1, 2)
+    return (errors[:, 0] > FALSE_EDGE_TRANSLATION) | (errors[:, 1] > FALSE_EDGE_ROTATION)
+
+
+def revisits(truth: np.ndarray, *, radius: float = 1.0, separation: float = 10.0,
+             gap: int = 3) -> list[tuple[int, int]]:
+    """
+    Return the revisits of a true trajectory as (first, last) node ranges.
+
+    A node revisits when an older node lies within radius of it and more than separation
+    metres of path before it; consecutive revisiting nodes (at most gap apart) form one
+    revisit, which a loop closure anywhere in it closes.
+    """
+    xy = np.asarray(truth)[:, :2]
+    path = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(xy, axis=0).T))])
+    found = []
+    for n in range(len(xy)):
+        older = np.nonzero(path[n] - path[:n] > separation)[0]
+        if len(older) and np.min(np.hypot(*(xy[older] - xy[n]).T)) < radius:
+            found.append(n)
+    runs: list[tuple[int, int]] = []
+    for n in found:
+        if runs and n - runs[-1][1] <= gap:
+            runs[-1] = (runs[-1][0], n)
+        else:
+            runs.append((n, n))
+    return runs
+
+
+def unclosed(revisit_runs, loop_nodes, margin: int = 3) -> int:
+    """Return how many revisits have no loop closure at any of their nodes (within margin)."""
+    loop_nodes = np.asarray(sorted({int(n) for n in loop_nodes}), dtype=int)
+    count = 0
+    for first, last in revisit_runs:
+        hit = loop_nodes[(loop_nodes >= first - margin) & (loop_nodes <= last + margin)]
+        count += len(hit) == 0
+    return count

@@ -43,6 +43,8 @@ class OdometryError:
     heading_bias: float = 0.0
     translation_noise: float = 0.0  # std of translation error per step, as a fraction
     rotation_noise: float = 0.0  # std of rotation error per step, rad
+    rotation_noise_per_m: float = 0.0  # std of rotation error per metre of the step, rad
+    turn_noise: float = 0.0  # std of rotation error as a fraction of the step's rotation
 
 
 def drift_odometry(true_poses: np.ndarray, error: OdometryError,
@@ -55,6 +57,10 @@ def drift_odometry(true_poses: np.ndarray, error: OdometryError,
         1.0 + error.translation_noise * rng.standard_normal((len(steps), 1)))
     noisy[:, 2] += error.heading_bias * dist + error.rotation_noise * rng.standard_normal(
         len(steps))
+    if error.rotation_noise_per_m or error.turn_noise:
+        # noise that grows with the step: with its length and with its rotation
+        spread = error.rotation_noise_per_m * dist + error.turn_noise * np.abs(steps[:, 2])
+        noisy[:, 2] += spread * rng.standard_normal(len(steps))
     odom = [true_poses[0]]
     for motion in noisy:
         odom.append(compose(odom[-1], motion))

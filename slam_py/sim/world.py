@@ -81,3 +81,75 @@ def identical_rooms(width: float = 6.0, height: float = 5.0, gap: float = 6.0) -
     hall = np.vstack([polyline([(width, 2.0), (width + gap, 2.0)]),
                       polyline([(width, 3.0), (width + gap, 3.0)])])
     return World(np.vstack([left, right, hall]), 'identical_rooms')
+
+
+def _furnish(x0: float, y0: float, width: float, depth: float) -> list[np.ndarray]:
+    """Return the same furniture for every room: a pillar, a desk and a cabinet."""
+    return [box(x0 + 0.3 * width, y0 + 0.6 * depth, 0.4, 0.4),
+            polyline([(x0 + 0.7 * width, y0 + 0.25 * depth), (x0 + 0.7 * width, y0 + 0.5 * depth),
+                      (x0 + 0.85 * width, y0 + 0.5 * depth)]),
+            box(x0 + 0.15 * width, y0 + depth - 0.3, 0.6, 0.4)]
+
+
+def rooms_off_corridor(n_rooms: int = 4, width: float = 4.0, depth: float = 4.0,
+                       hall: float = 2.0, door: float = 1.0) -> World:
+    """
+    Return a corridor along x with n identical furnished rooms off its north side (aliasing).
+
+    Room k spans x in [1 + k * width, 1 + (k + 1) * width], y in [hall, hall + depth], with a
+    door of the given width in the middle of its corridor wall; the corridor runs from x = 0
+    to x = 2 + n * width at y in [0, hall]. Every room is the same, furniture included, so a
+    scan taken in one matches every other one as well: the case that folds maps.
+    """
+    length = 2.0 + n_rooms * width
+    segments = [polyline([(0.0, hall), (0.0, 0.0), (length, 0.0), (length, hall)])]
+    north = [(0.0, hall)]
+    for k in range(n_rooms):
+        x0 = 1.0 + k * width
+        mid = x0 + width / 2
+        north += [(mid - door / 2, hall)]
+        segments.append(polyline(north))
+        north = [(mid + door / 2, hall)]
+        segments.append(polyline([(x0, hall), (x0, hall + depth), (x0 + width, hall + depth),
+                                  (x0 + width, hall)]))
+        segments.extend(_furnish(x0, hall, width, depth))
+    north.append((length, hall))
+    segments.append(polyline(north))
+    return World(np.vstack(segments), 'rooms_off_corridor')
+
+
+def periodic_corridor(length: float = 36.0, width: float = 2.0, spacing: float = 3.0) -> World:
+    """
+    Return a long corridor with identical door recesses every spacing metres on both sides.
+
+    Away from its two ends the corridor looks the same every spacing metres: a loop match
+    along it has one peak per door, and only the ends tell them apart.
+    """
+    segments = [polyline([(0, 0), (length, 0)]), polyline([(0, width), (length, width)]),
+                polyline([(0, 0), (0, width)]), polyline([(length, 0), (length, width)])]
+    for x in np.arange(spacing, length - spacing / 2, spacing):
+        segments.append(polyline([(x, 0.0), (x, -0.5), (x + 1.0, -0.5), (x + 1.0, 0.0)]))
+        segments.append(polyline([(x, width), (x, width + 0.5), (x + 1.0, width + 0.5),
+                                  (x + 1.0, width)]))
+    return World(np.vstack(segments), 'periodic_corridor')
+
+
+def shelf_warehouse(rows: int = 4, length: float = 16.0, aisle: float = 2.4,
+                    shelf: float = 1.0, upright: float = 2.0) -> World:
+    """
+    Return a hall of identical shelf rows along x, uprights every few metres (aliasing).
+
+    Row k is a shelf of the given depth at y from k * (aisle + shelf) + aisle, from x = 2 to
+    x = 2 + length, with upright posts standing out of both faces; the hall's walls enclose
+    the rows with 2 m of cross aisle at each end.
+    """
+    pitch = aisle + shelf
+    height = rows * pitch + aisle
+    segments = [box((length + 4.0) / 2, height / 2, length + 4.0, height)]
+    for k in range(rows):
+        y0 = aisle + k * pitch
+        segments.append(box(2.0 + length / 2, y0 + shelf / 2, length, shelf))
+        for x in np.arange(2.0, 2.0 + length + 1e-9, upright):
+            segments.append(box(x, y0 - 0.05, 0.1, 0.1))
+            segments.append(box(x, y0 + shelf + 0.05, 0.1, 0.1))
+    return World(np.vstack(segments), 'shelf_warehouse')

@@ -1,0 +1,271 @@
+"""Loop verification: ambiguity, graph consistency and back-end pruning of loop edges."""
+
+import math
+
+import numpy as np
+import pytest
+from slam_py.core.loop import (
+    consistency_limit, graph_path_at_least, path_needed, REJECT_AMBIGUOUS,
+    REJECT_INCONSISTENT)
+from slam_py.core.mapper import Mapper
+from slam_py.core.matcher import CorrelativeScanMatcher, MatcherConfig, runner_up
+from slam_py.graph import EDGE_LOOP, EDGE_SEQUENTIAL, PoseGraph
+from slam_py.params import SlamParams
+from slam_py.sim.lidar import cast, SCAN_360
+from slam_py.sim.metrics import ate_rmse, edge_errors, false_edges, revisits, unclosed
+from slam_py.sim.scenarios import aliasing_runs, building_loop, geometry_of, STRONG_DRIFT
+from slam_py.sim.world import periodic_corridor, room
+from test_matcher import reference_at, scan_at
+
+LOOP_CONFIG = MatcherConfig.loop(SlamParams(), 12.0)
+DISTINCT = (0.3, math.radians(5.0))
+
+
+def run(mapper, seq):
+    """Feed a simulated run to a mapper; return the indices of the scans it took."""
+    geometry = geometry_of(seq.model)
+    taken = []
+    for i, (stamp, odom, ranges) in enumerate(zip(seq.stamps, seq.odom_poses, seq.ranges)):
+        if mapper.process_ranges(ranges, geometry, odom, float(stamp)).accepted:
+            taken.append(i)
+    return np.array(taken)
+
+
+def false_loop_count(mapper, truth) -> int:
+    """Return how many loop edges of the mapper's graph disagree with the truth."""
+    loops = [e for e in mapper.graph.edges if e.kind == EDGE_LOOP]
+    errors = edge_errors([(e.a, e.b) for e in loops], [e.measurement for e in loops], truth)
+    return int(false_edges(errors).sum())
+
+
+# -- the runner-up: the second peak of the loop search ---------------------------------------
+
+def test_runner_up_numpy_semantics():
+    """The best response of the poses far enough from the optimum in position or heading."""
+    xs = np.array([0.0, 0.1, 1.0, 0.0])
+    ys = np.zeros(4)
+    thetas = np.array([0.0, 0.0, 0.0, 0.2])
+    responses = np.array([0.9, 0.85, 0.6, 0.7])
+    optimum = np.zeros(3)
+    assert runner_up(xs, ys, thetas, responses, optimum, 0.3, 0.1) == 0.7
+    assert runner_up(xs, ys, thetas, responses, optimum, 0.3, 0.5) == 0.6
+    assert runner_up(xs, ys, thetas, responses, optimum, 2.0, 0.5) == 0.0
+
+
+@pytest.mark.parametrize('seed', range(3))
+def test_branch_and_bound_reports_the_exhaustive_runner_up(seed):
+    """Both searches see the same second peak, so the ambiguity gate gives one verdict."""
+    rng = np.random.default_rng(seed)
+    truth = np.array([4.0 + rng.uniform(-1, 1), 1.0, rng.uniform(-0.2, 0.2)])
+    hits = scan_at(truth) + rng.normal(0, 0.01, (len(scan_at(truth)), 2))
+    reference = reference_at(*(truth + np.array([dx, 0.0, 0.0])
+                               for dx in np.linspace(-1.5, 1.5, 6)))
+    predicted = truth + np.array([rng.uniform(-2, 2), rng.uniform(-0.3, 0.3), 0.0])
+    matcher = CorrelativeScanMatcher(LOOP_CONFIG)
+    exhaustive = matcher.match(hits, predicted, reference, penalize=False, refine=False,
+                               distinct=DISTINCT)
+    bnb = matcher.match(hits, predicted, reference, penalize=False, refine=False,
+                        branch_and_bound=True, distinct=DISTINCT)
+    assert bnb.runner_up == exhaustive.runner_up
+    assert bnb.response == exhaustive.response
+
+
+def _match_in(world, pose, predicted):
+    """Loop-match a scan taken at pose against scans of the same world around it."""
+    rng = np.random.default_rng(1)
+    model = SCAN_360
+    angles = model.angle_min + model.angle_increment * np.arange(model.n_beams)
+
+    def points(at):
+        r = cast(world, at, model, rng)
+        ok = np.isfinite(r)
+        return np.stack([r[ok] * np.cos(angles[ok]), r[ok] * np.sin(angles[ok])], axis=1)
+
+    reference = []
+    for dx in np.linspace(-1.0, 1.0, 5):
+        at = pose + np.array([dx, 0.0, 0.0])
+        c, s = math.cos(at[2]), math.sin(at[2])
+        local = points(at)
+        reference.append(local @ np.array([[c, s], [-s, c]]) + at[:2])
+    matcher = CorrelativeScanMatcher(LOOP_CONFIG)
+    return matcher.match(points(pose), predicted, np.vstack(reference), penalize=False,
+                         refine=False, branch_and_bound=True, distinct=DISTINCT)
+
+
+def test_periodic_corridor_match_is_ambiguous_and_a_room_is_not():
+    """Doors every 3 m give a second peak as high as the first; a furnished room does not."""
+    corridor = _match_in(periodic_corridor(), np.array([18.0, 1.0, 0.0]),
+                         np.array([18.6, 1.1, 0.02]))
+    assert corridor.runner_up >= 0.9 * corridor.response
+    office = _match_in(room(8.0, 6.0), np.array([4.0, 3.0, 0.0]), np.array([4.5, 3.2, 0.05]))
+    assert office.response > 0.5
+    assert office.runner_up < 0.9 * office.response
+
+
+# -- graph consistency -----------------------------------------------------------------------
+
+def _dijkstra_all(adjacency, positions, start):
+    """Plain Dijkstra to every node: the reference for graph_path_at_least."""
+    dist = {start: 0.0}
+    todo = set(adjacency)
+    while todo:
+        node = min(todo, key=lambda n: dist.get(n, math.inf))
+        todo.discard(node)
+        if node not in dist:
+            break
+        for other in adjacency[node]:
+            d = dist[node] + float(np.hypot(*(positions[other] - positions[node])))
+            if d < dist.get(other, math.inf):
+                dist[other] = d
+    return dist
+
+
+def test_graph_path_matches_dijkstra_and_stops_at_the_limit():
+    """Shortest paths agree with a plain search; past the limit it returns a lower bound."""
+    rng = np.random.default_rng(0)
+    positions = rng.uniform(0, 20, (60, 2))
+    adjacency = {i: set() for i in range(60)}
+    for i in range(59):  # a chain, plus random shortcuts
+        adjacency[i].add(i + 1)
+        adjacency[i + 1].add(i)
+    for a, b in rng.integers(0, 60, (15, 2)):
+        if a != b:
+            adjacency[int(a)].add(int(b))
+            adjacency[int(b)].add(int(a))
+    want = _dijkstra_all(adjacency, positions, 0)
+    for goal in (5, 30, 59):
+        assert graph_path_at_least(0, goal, adjacency, positions, math.inf) == pytest.approx(
+            want[goal])
+        limit = want[goal] / 2
+        bound = graph_path_at_least(0, goal, adjacency, positions, limit)
+        assert limit < bound <= want[goal] + 1e-9
+    adjacency[60] = set()
+    assert graph_path_at_least(0, 60, adjacency, np.vstack([positions, [[0, 0]]]),
+                               math.inf) == math.inf
+
+
+def test_consistency_limit_and_the_path_it_needs_agree():
+    """path_needed is the inverse of consistency_limit for each of its two terms."""
+    params = SlamParams()
+    for correction in ((0.2, 0.05), (3.0, 0.1), (0.4, 1.0), (5.0, 2.0)):
+        need = path_needed(correction, params)
+        allowed = consistency_limit(need, params)
+        assert correction[0] <= allowed[0] + 1e-9 and correction[1] <= allowed[1] + 1e-9
+        if need > 0:
+            tighter = consistency_limit(need * 0.99, params)
+            assert correction[0] > tighter[0] or correction[1] > tighter[1]
+
+
+# -- the back-end: an accepted edge switched off ---------------------------------------------
+
+@pytest.mark.parametrize('solver', ['isam2', 'batch'])
+def test_removed_edge_leaves_the_solution(solver):
+    """After remove_edge the graph solves as if the edge had never been added."""
+    def build():
+        graph = PoseGraph(solver=solver)
+        poses = [np.array([float(i), 0.0, 0.0]) for i in range(6)]
+        for i, pose in enumerate(poses):
+            graph.add_node(i, pose)
+            if i:
+                graph.add_edge(i - 1, i, poses[i - 1], pose, np.diag([1e-3, 1e-3, 1e-4]),
+                               EDGE_SEQUENTIAL)
+        graph.update()
+        return graph, poses
+    clean, _ = build()
+    want = clean.optimize()
+    graph, poses = build()
+    wrong = graph.add_edge(0, 5, poses[0], np.array([2.0, 1.5, 0.3]),
+                           np.diag([1e-3, 1e-3, 1e-4]), EDGE_LOOP)
+    bent = graph.optimize()
+    assert np.abs(bent - want).max() > 0.1  # the wrong edge bends the chain
+    assert graph.residual(wrong, want)[0] > 1.0
+    graph.remove_edge(wrong)
+    assert wrong not in graph.edges and graph.removed == [wrong]
+    np.testing.assert_allclose(graph.optimize(), want, atol=1e-6)
+
+
+def test_back_end_switches_off_a_contradicted_loop_edge():
+    """A false loop edge forced into a closed loop is found by its residual and dropped."""
+    seq = building_loop(SCAN_360)
+    mapper = Mapper(SlamParams())
+    taken = run(mapper, seq)
+    truth = seq.true_poses[taken]
+    loops_before = len(mapper.loop_edges())
+    assert loops_before >= 1
+    good = mapper.poses()
+    # Node 40 claimed to be 1 m and 11 degrees from where node 10 sees it, by a weak match
+    # (ten times the variance of a sequential match): the graph cannot bend to it.
+    a, b = 10, 40
+    claim = good[b] + np.array([1.0, 0.5, 0.2])
+    mapper.graph.add_edge(a, b, good[a], claim, np.diag([5e-2, 1e-2, 2e-3]), EDGE_LOOP)
+    mapper.adjacency[a].add(b)
+    mapper.adjacency[b].add(a)
+    mapper.apply_poses(mapper.graph.optimize())
+    assert ate_rmse(mapper.poses(), truth) > 0.1  # the map is folded
+    mapper.prune_loops(len(mapper.nodes) - 1)
+    assert mapper.stats['loop_pruned'] == 1
+    assert (mapper.pruned_loops[0]['from'], mapper.pruned_loops[0]['to']) == (a, b)
+    assert len(mapper.loop_edges()) == loops_before
+    assert b not in mapper.adjacency[a]
+    assert ate_rmse(mapper.poses(), truth) < 0.05
+
+
+# -- whole runs through aliased worlds ---------------------------------------------------------
+
+ALIASED = aliasing_runs(error=STRONG_DRIFT)
+
+
+@pytest.mark.parametrize('name', ['identical rooms off a corridor',
+                                  'corridor with periodic doors'])
+def test_aliased_worlds_close_no_false_loop(name):
+    """Karto's gates alone fold these maps; with verification no loop edge is false."""
+    seq = ALIASED[name]
+    karto = Mapper(SlamParams().replace(loop_verification=False))
+    taken = run(karto, seq)
+    assert false_loop_count(karto, seq.true_poses[taken]) > 0  # the world really aliases
+    mapper = Mapper(SlamParams())
+    taken = run(mapper, seq)
+    truth = seq.true_poses[taken]
+    assert false_loop_count(mapper, truth) == 0
+    gates = {r.rejected_by for r in mapper.loop_records}
+    assert gates & {REJECT_AMBIGUOUS, REJECT_INCONSISTENT}
+    for record in mapper.loop_records:
+        if record.rejected_by == REJECT_AMBIGUOUS:
+            assert record.runner_up >= record.max_ambiguity_ratio * record.coarse_response
+        if record.rejected_by == REJECT_INCONSISTENT:
+            assert any(c > a for c, a in zip(record.correction, record.allowed_correction))
+    no_loops = Mapper(SlamParams().replace(do_loop_closing=False))
+    run(no_loops, seq)
+    assert ate_rmse(mapper.poses(), truth) <= ate_rmse(no_loops.poses(), truth) + 0.02
+
+
+def test_true_loops_among_aliased_candidates_are_closed():
+    """In identical rooms the twin rooms are refused and every room's own revisit closes."""
+    seq = ALIASED['identical rooms off a corridor']
+    mapper = Mapper(SlamParams())
+    taken = run(mapper, seq)
+    truth = seq.true_poses[taken]
+    accepted = [r for r in mapper.loop_records if r.accepted]
+    refused = [r for r in mapper.loop_records
+               if r.rejected_by in (REJECT_AMBIGUOUS, REJECT_INCONSISTENT)]
+    assert refused and len(accepted) >= 4
+    # every revisit of the run (each room and the corridor, on the way back) is closed
+    assert revisits(truth) and unclosed(revisits(truth), [r.node_id for r in accepted]) == 0
+    assert false_loop_count(mapper, truth) == 0
+    assert ate_rmse(mapper.poses(), truth) < 0.05
+
+
+def test_records_carry_the_verification_values():
+    """Every record of a verified run names its ratio and, past the fine gate, the path."""
+    seq = building_loop(SCAN_360)
+    mapper = Mapper(SlamParams())
+    run(mapper, seq)
+    assert mapper.loop_records
+    for record in mapper.loop_records:
+        values = record.as_dict()
+        assert values['max_ambiguity_ratio'] == 0.85 and values['runner_up'] is not None
+        if record.accepted:
+            assert values['path_length'] > 0 and len(values['allowed_correction']) == 2
+    off = Mapper(SlamParams().replace(loop_verification=False))
+    run(off, seq)
+    assert all(r.runner_up is None and r.path_length is None for r in off.loop_records)
