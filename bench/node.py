@@ -29,7 +29,7 @@ import numpy as np
 import rclpy
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.parameter import Parameter
-from slam_py.ros.node import TF_QOS
+from slam_py.ros.common import TF_QOS
 from slam_py.ros.sim_publisher import SyntheticScanPublisher
 from tf2_msgs.msg import TFMessage
 

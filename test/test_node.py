@@ -19,8 +19,9 @@ import rclpy
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.parameter import Parameter
 from slam_py.core.se2 import compose, relative
+from slam_py.ros.common import MAP_QOS, TF_QOS
 from slam_py.ros.conversions import transform_pose2
-from slam_py.ros.node import MAP_QOS, SlamToolboxNode, TF_QOS
+from slam_py.ros.node import SlamToolboxNode
 from slam_py.ros.sim_publisher import SyntheticScanPublisher
 from std_msgs.msg import String
 from std_srvs.srv import SetBool, Trigger

@@ -4,17 +4,20 @@ from __future__ import annotations
 
 import array
 import math
+from typing import TYPE_CHECKING
 
 from builtin_interfaces.msg import Time
 from geometry_msgs.msg import (
     Point, Pose, PoseWithCovarianceStamped, Quaternion, TransformStamped)
 from nav_msgs.msg import MapMetaData, OccupancyGrid
 import numpy as np
-from slam_py.core.grid import GridMap
 from slam_py.core.scan import ScanGeometry
 from slam_py.core.se2 import yaw_of
 from std_msgs.msg import ColorRGBA, Header
 from visualization_msgs.msg import Marker, MarkerArray
+
+if TYPE_CHECKING:  # the grid module loads the numba kernels; play and the publisher need none
+    from slam_py.core.grid import GridMap
 
 
 def stamp_to_seconds(stamp) -> float:

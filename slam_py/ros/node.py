@@ -23,10 +23,8 @@ from nav_msgs.msg import MapMetaData, OccupancyGrid
 from nav_msgs.srv import GetMap
 import rclpy
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
-from rclpy.qos import (
-    DurabilityPolicy, HistoryPolicy, qos_profile_sensor_data, QoSProfile, ReliabilityPolicy)
+from rclpy.qos import qos_profile_sensor_data
 from sensor_msgs.msg import LaserScan
 from slam_py.core.grid import MapBuilder, OccupancyGrid as CoreGrid
 from slam_py.core.mapper import Mapper
@@ -37,6 +35,7 @@ from slam_py.fileio.outputs import (
     GraphFileError, read_pose_graph, write_map, write_pose_graph)
 from slam_py.params import DEFAULT_NODE_NAME, ParameterError
 from slam_py.ros import conversions as conv
+from slam_py.ros.common import MAP_QOS, spin_until_shutdown, TF_QOS, TF_STATIC_QOS
 from slam_py.ros.parameters import declare_slam_parameters, RosLogHandler
 from std_msgs.msg import String
 from std_srvs.srv import SetBool, Trigger
@@ -44,12 +43,6 @@ from tf2_msgs.msg import TFMessage
 from visualization_msgs.msg import MarkerArray
 
 PROCESSING_MODES = ('async', 'sync')
-TF_QOS = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
-TF_STATIC_QOS = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE,
-                           durability=DurabilityPolicy.TRANSIENT_LOCAL,
-                           history=HistoryPolicy.KEEP_LAST)
-MAP_QOS = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
-                     durability=DurabilityPolicy.TRANSIENT_LOCAL)
 SYNC_QUEUE_LIMIT = 10000  # a bound on memory if processing falls far behind
 QUEUE_REPORTS = (100, 1000, 5000)  # sync queue lengths that are reported
 WARN_PERIOD_S = 5.0
@@ -418,34 +411,6 @@ class SlamToolboxNode(Node):
                 thread.join(timeout=5.0)
         self._detach_log_handler()
         super().destroy_node()
-
-
-def spin_until_shutdown(make_node, args: list[str] | None = None) -> int:
-    """
-    Run one node the rclpy way (Humble to Jazzy) until shut down; return the exit status.
-
-    rclpy.init, spin, then destroy and try_shutdown whatever happened; a bad parameter ends
-    with its message and status 2. rclpy's MultiThreadedExecutor costs more than it gives
-    here: callbacks only store messages, and scans and maps have threads of their own.
-    """
-    rclpy.init(args=args)
-    node = None
-    status = 0
-    try:
-        node = make_node()
-        executor = SingleThreadedExecutor()
-        executor.add_node(node)
-        executor.spin()
-    except (ParameterError, ValueError) as err:
-        print(f'slam_py: refusing to start: {err}', file=sys.stderr)
-        status = 2
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
-    return status
 
 
 def main(args: list[str] | None = None, processing: str = 'async') -> int:

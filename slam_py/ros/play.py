@@ -18,8 +18,8 @@ from rclpy.qos import QoSProfile
 from rosbags.highlevel import AnyReader
 from rosgraph_msgs.msg import Clock
 from slam_py.fileio.bags import BagError, TYPESTORE
+from slam_py.ros.common import TF_QOS, TF_STATIC_QOS
 from slam_py.ros.conversions import seconds_to_stamp
-from slam_py.ros.node import TF_QOS, TF_STATIC_QOS
 
 _LOG = logging.getLogger(__name__)
 

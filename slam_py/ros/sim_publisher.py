@@ -20,7 +20,7 @@ from rclpy.node import Node
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import LaserScan
 from slam_py.ros import conversions as conv
-from slam_py.ros.node import spin_until_shutdown, TF_QOS, TF_STATIC_QOS
+from slam_py.ros.common import spin_until_shutdown, TF_QOS, TF_STATIC_QOS
 from slam_py.sim.lidar import SCAN_270, SCAN_360
 from slam_py.sim.scenarios import DRIFT, LOOP_WAYPOINTS
 from slam_py.sim.trajectory import OdometryError, simulate
