@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Create or refresh the project virtual environment .venv on a machine without a ROS install:
-# the pinned ROS 2 Jazzy wheels and libraries, tf2_msgs built from interfaces/tf2_msgs, and
-# slam_py itself (editable). Idempotent: when the stamp matches the inputs it exits at once.
+# the pinned ROS 2 Jazzy wheels and libraries, tf2_msgs and slam_toolbox's service types built
+# from interfaces/, and slam_py itself (editable). Idempotent: when the stamp matches the
+# inputs it exits at once.
 set -euo pipefail
 
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
@@ -9,11 +10,21 @@ venv="$root/.venv"
 stamp="$venv/.slam_py_setup_stamp"
 python="${PYTHON:-python3}"
 
+# Interface packages without wheels, built from interfaces/ in this order.
+interfaces=(tf2_msgs slam_toolbox)
+
+interface_files() {
+  # Every file of every interface package, in a fixed order (names have no spaces).
+  local pkg
+  for pkg in "${interfaces[@]}"; do
+    find "$root/interfaces/$pkg" -type f | LC_ALL=C sort
+  done
+}
+
 inputs_hash() {
   cat "$root/requirements.txt" "$root/constraints.txt" "$root/setup.py" "$root/setup.cfg" \
     "$root/tools/setup_env.sh" \
-    "$root"/interfaces/tf2_msgs/CMakeLists.txt "$root"/interfaces/tf2_msgs/package.xml \
-    "$root"/interfaces/tf2_msgs/msg/* "$root"/interfaces/tf2_msgs/srv/* | sha256sum | cut -d' ' -f1
+    $(interface_files) | sha256sum | cut -d' ' -f1
 }
 
 want="$(inputs_hash)"
@@ -21,7 +32,7 @@ if [[ -f "$stamp" && "$(cat "$stamp")" == "$want" && -x "$venv/bin/python" ]]; t
   exit 0
 fi
 
-# 1. System tools: a C/C++ compiler, cmake and make build tf2_msgs; install them if we can.
+# 1. System tools: a C/C++ compiler, cmake and make build the interfaces; install them if we can.
 missing=()
 for tool in gcc g++ cmake make; do
   command -v "$tool" >/dev/null 2>&1 || missing+=("$tool")
@@ -60,20 +71,23 @@ pip_install() {
 }
 pip_install -r "$root/requirements.txt" -c "$root/constraints.txt"
 
-# 3. tf2_msgs from its interface definitions (no wheel exists); the venv is the ament prefix.
-build="$venv/build/tf2_msgs"
-rm -rf "$build"
+# 3. tf2_msgs and slam_toolbox's service types from their interface definitions (no wheels
+# exist); the venv is the ament prefix.
 mkdir -p "$venv/build"
 export VIRTUAL_ENV="$venv"
-{
-  cmake -S "$root/interfaces/tf2_msgs" -B "$build" -DCMAKE_INSTALL_PREFIX="$venv" \
-    -DCMAKE_PREFIX_PATH="$venv" -DPython3_EXECUTABLE="$venv/bin/python" -DBUILD_TESTING=OFF \
-  && cmake --build "$build" -j "$(nproc)" && cmake --install "$build"
-} >"$venv/build/tf2_msgs.log" 2>&1 || {
-  echo "setup: building tf2_msgs failed; last lines of $venv/build/tf2_msgs.log:" >&2
-  tail -n 30 "$venv/build/tf2_msgs.log" >&2
-  exit 1
-}
+for pkg in "${interfaces[@]}"; do
+  build="$venv/build/$pkg"
+  rm -rf "$build"
+  {
+    cmake -S "$root/interfaces/$pkg" -B "$build" -DCMAKE_INSTALL_PREFIX="$venv" \
+      -DCMAKE_PREFIX_PATH="$venv" -DPython3_EXECUTABLE="$venv/bin/python" -DBUILD_TESTING=OFF \
+    && cmake --build "$build" -j "$(nproc)" && cmake --install "$build"
+  } >"$venv/build/$pkg.log" 2>&1 || {
+    echo "setup: building $pkg failed; last lines of $venv/build/$pkg.log:" >&2
+    tail -n 30 "$venv/build/$pkg.log" >&2
+    exit 1
+  }
+done
 
 # 4. slam_py itself, editable, so its console scripts run from this checkout.
 pip_install --no-deps --no-build-isolation -e "$root"
@@ -82,7 +96,8 @@ for exe in "$venv"/lib/slam_py/*; do
   ln -sf "$exe" "$venv/bin/$(basename "$exe")"
 done
 "$venv/bin/python" -m pip check >/dev/null
-"$venv/bin/python" -c 'import rclpy, tf2_msgs.msg, gtsam, numba, rosbags, slam_py.params'
+"$venv/bin/python" -c 'import rclpy, rclpy.lifecycle, tf2_msgs.msg, slam_toolbox.srv, gtsam, numba, rosbags'
+"$venv/bin/python" -c 'import slam_py.params'
 
 echo "$want" >"$stamp"
 echo "setup: done" >&2
