@@ -186,6 +186,8 @@ class SlamParams:
         length=3)
     map_start_at_dock: bool = _param(
         False, NODE, 'Continue map_file_name at its first node (the dock)')
+    use_lifecycle_manager: bool = _param(
+        False, NODE, "Leave the lifecycle transitions to Nav2's lifecycle manager (no bond here)")
 
     # -- scan filter and running chain ----------------------------------------------------------
     use_scan_matching: bool = _param(True, FILTER, 'Correct odometry by scan matching')
@@ -296,6 +298,9 @@ class SlamParams:
     # -- slam_py extensions (not in slam_toolbox) -------------------------------------------
     use_odometry: bool = _param(
         True, EXTENSION, 'Read odom -> base_frame; false: predict with constant velocity')
+    autostart: bool = _param(
+        True, EXTENSION, 'Configure and activate at start (unless use_lifecycle_manager); '
+        'false: stay unconfigured like slam_toolbox until a lifecycle transition')
     map_save_path: str = _param(
         'map', EXTENSION, 'Path stem save_map writes (<stem>.pgm, <stem>.yaml); settable live',
         runtime=True)
@@ -350,8 +355,9 @@ def make_params(values: Mapping[str, Any], *, source: str = 'parameters') -> Sla
     Validate parameter values and return them as SlamParams.
 
     Unknown names give one warning naming them; slam_toolbox's C++-only options give one info
-    line; a wrong type or a value out of range raises ParameterError naming the parameter,
-    the value and the allowed range (every such problem at once).
+    line; the lifelong parameters, accepted and not used, give one warning naming them; a
+    wrong type or a value out of range raises ParameterError naming the parameter, the value
+    and the allowed range (every such problem at once).
 
     :param values: parameter name to value; names missing keep their defaults.
     :param source: what the values came from, for messages (a file name).
@@ -363,6 +369,10 @@ def make_params(values: Mapping[str, Any], *, source: str = 'parameters') -> Sla
     if cpp_only:
         _LOG.info('%s: slam_toolbox C++ options accepted with no effect in slam_py: %s',
                   source, ', '.join(cpp_only))
+    lifelong = sorted(k for k in values if k in SPEC_BY_NAME and SPEC_BY_NAME[k].group == LIFELONG)
+    if lifelong:
+        _LOG.warning('%s: accepted and not used (lifelong mapping is not implemented in '
+                     'slam_py): %s', source, ', '.join(lifelong))
     checked: dict[str, Any] = {}
     errors: list[str] = []
     for name, value in values.items():

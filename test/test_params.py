@@ -18,7 +18,7 @@ SLAM_TOOLBOX_DEFAULTS = {
     'transform_timeout': 0.2, 'tf_buffer_duration': 30.0, 'stack_size_to_use': 40000000,
     'enable_interactive_mode': True, 'position_covariance_scale': 1.0,
     'yaw_covariance_scale': 1.0, 'map_file_name': '', 'map_start_pose': (0.0, 0.0, 0.0),
-    'map_start_at_dock': False,
+    'map_start_at_dock': False, 'use_lifecycle_manager': False,
     'solver_plugin': 'solver_plugins::CeresSolver',
     'ceres_linear_solver': 'SPARSE_NORMAL_CHOLESKY',
     'ceres_preconditioner': 'SCHUR_JACOBI', 'ceres_trust_strategy': 'LEVENBERG_MARQUARDT',
@@ -43,7 +43,7 @@ SLAM_TOOLBOX_DEFAULTS = {
     'lifelong_candidates_scale': 0.03,
 }
 SLAM_PY_EXTENSIONS = {'use_odometry': True, 'map_save_path': 'map',
-                      'posegraph_path': 'posegraph'}
+                      'posegraph_path': 'posegraph', 'autostart': True}
 
 
 def test_every_slam_toolbox_parameter_has_its_default():
@@ -151,6 +151,21 @@ def test_cpp_only_options_give_one_info_line(caplog):
     assert len(infos) == 1
     names = ('stack_size_to_use', 'solver_plugin', 'ceres_linear_solver')
     assert all(k in infos[0] for k in names)
+
+
+def test_lifelong_parameters_give_one_warning(caplog):
+    """The lifelong parameters are accepted with one warning naming those given."""
+    with caplog.at_level(logging.INFO, logger='slam_py'):
+        params = make_params({'lifelong_iou_match': 0.5, 'lifelong_minimum_score': 0.2,
+                              'resolution': 0.1})
+    assert params.lifelong_iou_match == 0.5
+    warnings = [r.getMessage() for r in caplog.records if r.levelno == logging.WARNING]
+    assert len(warnings) == 1 and 'not used' in warnings[0]
+    assert 'lifelong_iou_match' in warnings[0] and 'lifelong_minimum_score' in warnings[0]
+    caplog.clear()
+    with caplog.at_level(logging.INFO, logger='slam_py'):
+        make_params({'resolution': 0.1})
+    assert not caplog.records
 
 
 def test_wildcard_and_node_sections_merge():
