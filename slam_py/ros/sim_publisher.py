@@ -6,7 +6,7 @@ base_footprint -> laser, /clock (simulated time) and ground_truth (PoseStamped i
 frame) from the synthetic worlds, at a configurable rate and time scale: the robot-free way
 to test an integration. Parameters: lidar (360 | 270), rate_hz, speed (m/s), time_scale, drift,
 seed, odom_gap (start and end of a stretch without odometry, s), publish_odom, loop
-(repeat the run).
+(repeat the run), mount_on_tf and child_base_frame (TF variants).
 """
 
 from __future__ import annotations
@@ -48,6 +48,10 @@ class SyntheticScanPublisher(Node):
         self.laser_frame = self.declare_parameter('laser_frame', 'laser').value
         self.base_frame = self.declare_parameter('base_frame', 'base_footprint').value
         self.odom_frame = self.declare_parameter('odom_frame', 'odom').value
+        # TF variants: the laser mount on /tf with every scan instead of once on /tf_static,
+        # and a frame between base_frame and the laser, published on /tf (none: '').
+        self.mount_on_tf = bool(self.declare_parameter('mount_on_tf', False).value)
+        self.child_base = self.declare_parameter('child_base_frame', '').value
         if lidar not in LIDARS:
             msg = f"parameter 'lidar': {lidar!r} is not one of {sorted(LIDARS)}"
             raise ValueError(msg)
@@ -62,12 +66,20 @@ class SyntheticScanPublisher(Node):
         self.static_pub = self.create_publisher(TFMessage, '/tf_static', TF_STATIC_QOS)
         self.clock_pub = self.create_publisher(Clock, '/clock', 10)
         self.truth_pub = self.create_publisher(PoseStamped, 'ground_truth', 10)
-        stamp = conv.seconds_to_stamp(self.start)
-        self.static_pub.publish(TFMessage(transforms=[conv.make_transform(
-            self.base_frame, self.laser_frame, (0.0, 0.0, 0.0), stamp)]))
+        if not self.mount_on_tf:
+            self.static_pub.publish(TFMessage(transforms=self._mount(
+                conv.seconds_to_stamp(self.start))))
         self.published: list[tuple[float, np.ndarray]] = []  # (stamp, true pose)
         self.wall_times: dict[float, float] = {}  # stamp -> wall time it was published
         self.create_timer(1.0 / (rate * scale), self.step)
+
+    def _mount(self, stamp) -> list:
+        """Return base_frame -> laser, through child_base_frame if it is set."""
+        if not self.child_base:
+            return [conv.make_transform(self.base_frame, self.laser_frame, (0.0, 0.0, 0.0),
+                                        stamp)]
+        return [conv.make_transform(self.base_frame, self.child_base, (0.0, 0.0, 0.0), stamp),
+                conv.make_transform(self.child_base, self.laser_frame, (0.0, 0.0, 0.0), stamp)]
 
     @property
     def done(self) -> bool:
@@ -86,9 +98,12 @@ class SyntheticScanPublisher(Node):
         t = self.start + float(self.run.stamps[k])
         stamp = conv.seconds_to_stamp(t)
         self.clock_pub.publish(Clock(clock=stamp))
+        transforms = self._mount(stamp) if self.mount_on_tf else []
         if self.publish_odom and not (self.odom_gap[0] <= t - self.start < self.odom_gap[1]):
-            self.tf_pub.publish(TFMessage(transforms=[conv.make_transform(
-                self.odom_frame, self.base_frame, self.run.odom_poses[k], stamp)]))
+            transforms.append(conv.make_transform(
+                self.odom_frame, self.base_frame, self.run.odom_poses[k], stamp))
+        if transforms:
+            self.tf_pub.publish(TFMessage(transforms=transforms))
         m = self.model
         ranges = np.where(np.isfinite(self.run.ranges[k]), self.run.ranges[k], np.inf)
         scan = LaserScan(header=Header(stamp=stamp, frame_id=self.laser_frame),
