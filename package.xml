@@ -18,7 +18,10 @@
   <exec_depend>std_msgs</exec_depend>
   <exec_depend>tf2_msgs</exec_depend>
   <exec_depend>visualization_msgs</exec_depend>
-  <exec_depend>std_srvs</exec_depend>
+  <!-- slam_toolbox's service types: slam_toolbox's own package where it is installed, else
+       slam_py's copy in interfaces/slam_toolbox (see README, "On a robot"). -->
+  <exec_depend>slam_toolbox</exec_depend>
+  <exec_depend>lifecycle_msgs</exec_depend>
   <exec_depend>builtin_interfaces</exec_depend>
   <exec_depend>rosgraph_msgs</exec_depend>
   <exec_depend>python3-numpy</exec_depend>

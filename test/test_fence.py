@@ -6,7 +6,8 @@ import sys
 from conftest import ROOT
 
 BLOCKED = ('rclpy', 'sensor_msgs', 'nav_msgs', 'geometry_msgs', 'tf2_msgs', 'std_msgs',
-           'visualization_msgs', 'std_srvs', 'rcl_interfaces', 'builtin_interfaces')
+           'visualization_msgs', 'std_srvs', 'rcl_interfaces', 'builtin_interfaces',
+           'lifecycle_msgs', 'slam_toolbox')
 
 
 def test_core_imports_without_ros():

@@ -11,8 +11,11 @@ import threading
 import time
 
 from conftest import CONFIG_DIR
-from geometry_msgs.msg import PoseWithCovarianceStamped
+from geometry_msgs.msg import Pose2D, PoseWithCovarianceStamped
+from lifecycle_msgs.msg import Transition
+from lifecycle_msgs.srv import ChangeState, GetState
 from nav_msgs.msg import OccupancyGrid
+from nav_msgs.srv import GetMap
 import numpy as np
 import pytest
 import rclpy
@@ -23,8 +26,10 @@ from slam_py.ros.common import MAP_QOS, TF_QOS
 from slam_py.ros.conversions import transform_pose2
 from slam_py.ros.node import SlamToolboxNode
 from slam_py.ros.sim_publisher import SyntheticScanPublisher
+from slam_toolbox.srv import (
+    Clear, ClearQueue, DeserializePoseGraph, LoopClosure, Pause, Reset, SaveMap,
+    SerializePoseGraph, ToggleInteractive)
 from std_msgs.msg import String
-from std_srvs.srv import SetBool, Trigger
 from tf2_msgs.msg import TFMessage
 
 TIME_SCALE = 5.0  # simulated seconds per wall second
@@ -184,40 +189,153 @@ def test_late_subscriber_receives_the_map(loop_session):
 
 
 def test_serialize_reset_and_deserialize(loop_session, tmp_path):
-    """The graph saved by serialize_map comes back after reset; a bad file is refused."""
+    """serialize_map writes filename, reset honours pause, deserialize honours match_type."""
     session, _, slam = loop_session
     nodes = len(slam.mapper.nodes)
-    slam.set_parameters([Parameter('posegraph_path', value=str(tmp_path / 'graph'))])
-    saved = session.call(Trigger, '/slam_toolbox/serialize_map', Trigger.Request())
-    assert saved.success and (tmp_path / 'graph.npz').exists(), saved.message
-    assert session.call(Trigger, '/slam_toolbox/reset', Trigger.Request()).success
-    assert len(slam.mapper.nodes) == 0
-    restored = session.call(Trigger, '/slam_toolbox/deserialize_map', Trigger.Request())
-    assert restored.success, restored.message
+    saved = session.call(SerializePoseGraph, '/slam_toolbox/serialize_map',
+                         SerializePoseGraph.Request(filename=str(tmp_path / 'graph')))
+    assert saved.result == SerializePoseGraph.Response.RESULT_SUCCESS
+    assert (tmp_path / 'graph.npz').stat().st_size > 0
+    unwritable = session.call(SerializePoseGraph, '/slam_toolbox/serialize_map',
+                              SerializePoseGraph.Request(filename=str(tmp_path / 'no' / 'g')))
+    assert unwritable.result == SerializePoseGraph.Response.RESULT_FAILED_TO_WRITE_FILE
+    reset = session.call(Reset, '/slam_toolbox/reset', Reset.Request(pause_new_measurements=True))
+    assert reset.result == Reset.Response.RESULT_SUCCESS
+    assert len(slam.mapper.nodes) == 0 and slam._paused  # set, not toggled
+    deserialize = DeserializePoseGraph.Request
+    for refused in (deserialize(filename=str(tmp_path / 'graph'),
+                                match_type=deserialize.LOCALIZE_AT_POSE),
+                    deserialize(filename=str(tmp_path / 'graph'), match_type=deserialize.UNSET)):
+        session.call(DeserializePoseGraph, '/slam_toolbox/deserialize_map', refused)
+        assert len(slam.mapper.nodes) == 0  # not implemented / undefined: nothing loaded
+    session.call(DeserializePoseGraph, '/slam_toolbox/deserialize_map', deserialize(
+        filename=str(tmp_path / 'graph'), match_type=deserialize.START_AT_FIRST_NODE))
     assert len(slam.mapper.nodes) == nodes
+    np.testing.assert_allclose(slam.mapper._anchor, slam.mapper.nodes[0].pose)
+    session.call(DeserializePoseGraph, '/slam_toolbox/deserialize_map', deserialize(
+        filename=str(tmp_path / 'graph'), match_type=deserialize.START_AT_GIVEN_POSE,
+        initial_pose=Pose2D(x=1.5, y=-2.0, theta=0.25)))
+    assert len(slam.mapper.nodes) == nodes
+    np.testing.assert_allclose(slam.mapper._anchor, [1.5, -2.0, 0.25])
     (tmp_path / 'bad.npz').write_bytes(b'garbage')
-    slam.set_parameters([Parameter('posegraph_path', value=str(tmp_path / 'bad'))])
-    refused = session.call(Trigger, '/slam_toolbox/deserialize_map', Trigger.Request())
-    assert not refused.success and 'bad.npz' in refused.message
-    assert len(slam.mapper.nodes) == nodes  # the running session is untouched
+    before = slam.mapper
+    session.call(DeserializePoseGraph, '/slam_toolbox/deserialize_map', deserialize(
+        filename=str(tmp_path / 'bad'), match_type=deserialize.START_AT_FIRST_NODE))
+    assert slam.mapper is before  # the running session is untouched
+    reset = session.call(Reset, '/slam_toolbox/reset', Reset.Request())
+    assert not slam._paused and len(slam.mapper.nodes) == 0
+    session.call(DeserializePoseGraph, '/slam_toolbox/deserialize_map', deserialize(
+        filename=str(tmp_path / 'graph'), match_type=deserialize.START_AT_FIRST_NODE))
+    assert len(slam.mapper.nodes) == nodes
 
 
-def test_save_map_and_pause(loop_session, tmp_path):
-    """save_map writes the map files; while paused, scans are not processed."""
+def test_save_map_pause_and_the_other_services(loop_session, tmp_path):
+    """save_map writes name; pause toggles and reports; clear_queue; dynamic_map; the rest."""
     session, pub, slam = loop_session
     stem = tmp_path / 'saved'
-    slam.set_parameters([Parameter('map_save_path', value=str(stem))])
-    result = session.call(Trigger, '/slam_toolbox/save_map', Trigger.Request())
-    assert result.success, result.message
+    result = session.call(SaveMap, '/slam_toolbox/save_map',
+                          SaveMap.Request(name=String(data=str(stem))))
+    assert result.result == SaveMap.Response.RESULT_SUCCESS
     assert stem.with_suffix('.pgm').stat().st_size > 0
     assert 'image: saved.pgm' in stem.with_suffix('.yaml').read_text()
-    assert session.call(SetBool, '/slam_toolbox/pause_new_measurements',
-                        SetBool.Request(data=True)).success
+    grid = session.call(GetMap, '/slam_toolbox/dynamic_map', GetMap.Request()).map
+    assert grid.info.width > 0 and len(grid.data) == grid.info.width * grid.info.height
+    assert session.call(Pause, '/slam_toolbox/pause_new_measurements', Pause.Request()).status
     processed = slam.stats['scans_processed']
     pub.index = 0  # drive again while paused
     assert wait_until(lambda: slam.stats['scans_paused'] > 20, 20.0)
     assert slam.stats['scans_processed'] == processed
-    session.call(SetBool, '/slam_toolbox/pause_new_measurements', SetBool.Request(data=False))
+    assert session.call(ClearQueue, '/slam_toolbox/clear_queue', ClearQueue.Request()).status
+    assert not session.call(Pause, '/slam_toolbox/pause_new_measurements',
+                            Pause.Request()).status  # toggled back
+    assert wait_until(lambda: slam.stats['scans_processed'] > processed, 20.0)
+    for name, kind in (('toggle_interactive_mode', ToggleInteractive),
+                       ('clear_changes', Clear), ('manual_loop_closure', LoopClosure)):
+        assert session.call(kind, f'/slam_toolbox/{name}', kind.Request()) is not None
+    names = dict(slam.get_service_names_and_types())
+    assert names['/slam_toolbox/save_map'] == ['slam_toolbox/srv/SaveMap']
+    assert names['/slam_toolbox/reset'] == ['slam_toolbox/srv/Reset']
+    assert not any('std_srvs' in t for types in names.values() for t in types)
+
+
+def service_names(session, timeout=5.0):
+    """Wait briefly for discovery; return the service names the graph shows."""
+    time.sleep(0.5)
+    return {name for name, _ in session.listener.get_service_names_and_types()}
+
+
+def change_state(session, transition=0, label=''):
+    request = ChangeState.Request(transition=Transition(id=transition, label=label))
+    return session.call(ChangeState, '/slam_toolbox/change_state', request).success
+
+
+def state_of(session):
+    answer = session.call(GetState, '/slam_toolbox/get_state', GetState.Request())
+    return answer.current_state.label
+
+
+def map_to_odom_count(session):
+    return len(session.tf.seen.get(('map', 'odom'), []))
+
+
+def test_lifecycle_transitions_as_a_launch_file_drives_them():
+    """Unconfigured until configure; map -> odom only while active; cleanup; shutdown."""
+    session = Session()
+    try:
+        slam = slam_node(session, 'async', autostart=False)
+        publisher(session, loop=True)
+        assert state_of(session) == 'unconfigured'
+        time.sleep(1.0)
+        assert map_to_odom_count(session) == 0 and slam.stats['scans_received'] == 0
+        assert change_state(session, Transition.TRANSITION_CONFIGURE)  # the launch file's event
+        assert state_of(session) == 'inactive'
+        assert '/slam_toolbox/serialize_map' in service_names(session)
+        time.sleep(1.0)
+        assert map_to_odom_count(session) == 0 and slam.stats['scans_received'] == 0
+        assert change_state(session, Transition.TRANSITION_ACTIVATE)  # on reaching inactive
+        assert state_of(session) == 'active'
+        assert wait_until(lambda: map_to_odom_count(session) > 5, 30.0), 'no map -> odom'
+        assert change_state(session, Transition.TRANSITION_DEACTIVATE)
+        time.sleep(0.3)
+        seen = map_to_odom_count(session)
+        time.sleep(1.0)
+        assert map_to_odom_count(session) == seen  # an inactive node publishes no map -> odom
+        assert change_state(session, Transition.TRANSITION_CLEANUP)
+        assert state_of(session) == 'unconfigured' and slam.mapper is None
+        assert wait_until(lambda: '/slam_toolbox/serialize_map' not in service_names(session), 5)
+        assert change_state(session, label='shutdown')
+        assert state_of(session) == 'finalized'
+    finally:
+        session.close()
+
+
+def test_autostart_answers_the_launch_files_events():
+    """Autostarted, the node answers configure and activate as done; a wrong call is refused."""
+    session = Session()
+    try:
+        slam_node(session, 'sync')
+        assert state_of(session) == 'active'
+        assert change_state(session, Transition.TRANSITION_CONFIGURE)
+        assert change_state(session, Transition.TRANSITION_ACTIVATE)
+        assert not change_state(session, Transition.TRANSITION_CLEANUP)  # not from active
+        assert not change_state(session, label='no_such_transition')
+        assert state_of(session) == 'active'
+        names = service_names(session)
+        assert '/slam_toolbox/clear_queue' in names and '/slam_toolbox/save_map' in names
+    finally:
+        session.close()
+    session = Session()
+    try:
+        slam_node(session, 'async', use_lifecycle_manager=True, use_map_saver=False)
+        assert state_of(session) == 'unconfigured'  # waits for Nav2's lifecycle manager
+        assert change_state(session, Transition.TRANSITION_CONFIGURE)
+        names = service_names(session)
+        assert '/slam_toolbox/reset' in names
+        assert '/slam_toolbox/save_map' not in names  # use_map_saver false
+        assert '/slam_toolbox/clear_queue' not in names  # sync node only
+        assert not change_state(session, Transition.TRANSITION_CONFIGURE)  # not autostarted
+    finally:
+        session.close()
 
 
 def test_odometry_gap_is_counted_and_recovered():
@@ -295,5 +413,20 @@ def test_namespace_and_sim_time():
         assert wait_until(lambda: maps[-1].header.stamp.sec > 0, 20.0)
         assert maps[-1].header.stamp.sec < 10000  # simulated seconds, not wall time
         assert slam.stats['scans_accepted'] > 0 and pub.index > 0
+    finally:
+        session.close()
+
+
+def test_tf_chain_and_a_mount_only_on_tf():
+    """base_link under base_footprint under odom, and the laser mount only on /tf."""
+    session = Session()
+    try:
+        pub = publisher(session, mount_on_tf=True, child_base_frame='base_link', drift=False)
+        slam = slam_node(session, 'sync', base_frame='base_link')
+        assert wait_until(lambda: slam.stats['scans_accepted'] > 15, 60.0), dict(slam.stats)
+        assert wait_until(lambda: ('map', 'odom') in session.tf.seen, 5.0)
+        assert slam.stats['scans_dropped_no_odometry'] <= 2
+        assert slam.stats['scans_dropped_no_mount'] <= 2  # the first scan asks for its frame
+        assert pub.index > 0
     finally:
         session.close()

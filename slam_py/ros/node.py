@@ -1,16 +1,18 @@
 """
 The slam_toolbox-compatible node: async_slam_toolbox_node and sync_slam_toolbox_node.
 
-Threads: rclpy callbacks only store messages (scans into the queue, transforms into the
-TF buffer); one worker thread runs the Mapper on queued scans; a timer publishes map -> odom;
-a map thread, woken every map_update_interval, builds the map from a snapshot taken under a
-short lock and publishes it, so a large map never stalls scan processing. The numba kernels
-release the GIL.
+A lifecycle node, as slam_toolbox's are on Jazzy (see SlamToolboxNode), serving
+slam_toolbox's service types. Threads: rclpy callbacks only store messages (scans into the
+queue, transforms into the TF buffer); one worker thread runs the Mapper on queued scans; a
+timer publishes map -> odom; a map thread, woken every map_update_interval, builds the map
+from a snapshot taken under a short lock and publishes it, so a large map never stalls scan
+processing. The numba kernels release the GIL.
 """
 
 from __future__ import annotations
 
 from collections import Counter, deque
+import dataclasses
 import json
 import logging
 from pathlib import Path
@@ -19,11 +21,12 @@ import threading
 import time
 
 from geometry_msgs.msg import PoseWithCovarianceStamped
+from lifecycle_msgs.msg import Transition
 from nav_msgs.msg import MapMetaData, OccupancyGrid
 from nav_msgs.srv import GetMap
 import rclpy
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
-from rclpy.node import Node
+from rclpy.lifecycle import LifecycleNode, TransitionCallbackReturn
 from rclpy.qos import qos_profile_sensor_data
 from sensor_msgs.msg import LaserScan
 from slam_py.core.grid import MapBuilder, OccupancyGrid as CoreGrid
@@ -37,8 +40,10 @@ from slam_py.params import DEFAULT_NODE_NAME, ParameterError
 from slam_py.ros import conversions as conv
 from slam_py.ros.common import MAP_QOS, spin_until_shutdown, TF_QOS, TF_STATIC_QOS
 from slam_py.ros.parameters import declare_slam_parameters, RosLogHandler
+from slam_toolbox.srv import (
+    Clear, ClearQueue, DeserializePoseGraph, LoopClosure, Pause, Reset, SaveMap,
+    SerializePoseGraph, ToggleInteractive)
 from std_msgs.msg import String
-from std_srvs.srv import SetBool, Trigger
 from tf2_msgs.msg import TFMessage
 from visualization_msgs.msg import MarkerArray
 
@@ -46,6 +51,12 @@ PROCESSING_MODES = ('async', 'sync')
 SYNC_QUEUE_LIMIT = 10000  # a bound on memory if processing falls far behind
 QUEUE_REPORTS = (100, 1000, 5000)  # sync queue lengths that are reported
 WARN_PERIOD_S = 5.0
+# Lifecycle transitions by label (lifecycle_msgs/Transition), for requests that name one.
+TRANSITION_IDS = {
+    'configure': Transition.TRANSITION_CONFIGURE, 'cleanup': Transition.TRANSITION_CLEANUP,
+    'activate': Transition.TRANSITION_ACTIVATE, 'deactivate': Transition.TRANSITION_DEACTIVATE,
+    'shutdown': Transition.TRANSITION_ACTIVE_SHUTDOWN}
+TRANSITION_LABELS = {v: k for k, v in TRANSITION_IDS.items()}
 
 
 def _npz(stem: str) -> Path:
@@ -53,11 +64,19 @@ def _npz(stem: str) -> Path:
     return Path(stem if stem.endswith('.npz') else stem + '.npz')
 
 
-class SlamToolboxNode(Node):
+class SlamToolboxNode(LifecycleNode):
     """
     The node, named slam_toolbox by default so slam_toolbox's YAML files apply unchanged.
 
-    :param processing: 'async' (newest scan, drop the rest) or 'sync' (every scan in order).
+    A lifecycle node as slam_toolbox's are on Jazzy: configure makes the mapper, the TF
+    buffer, publishers, services and worker threads; activate starts scan processing and
+    the map -> odom and map publications; deactivate stops them; cleanup frees the mapper;
+    shutdown cleans up from any state. With ``autostart`` (a slam_py extension, default
+    true) and without ``use_lifecycle_manager`` the node configures and activates itself
+    at start, so ``ros2 run`` maps at once; a configure or activate request that finds it
+    already there (slam_toolbox's launch files send both) is answered as done.
+
+    :param processing: 'async' (newest scans, drop the rest) or 'sync' (every scan in order).
     """
 
     def __init__(self, processing: str = 'async', **kwargs) -> None:
@@ -78,18 +97,84 @@ class SlamToolboxNode(Node):
         if p.debug_logging:
             self.get_logger().set_level(rclpy.logging.LoggingSeverity.DEBUG)
         self.stats: Counter = Counter()
+        self._configured = False
+        self._active = False
+        self._autostarted = False
+        self._entities: list = []  # what configure made and cleanup destroys
+        self._scan_sub = None
+        self._running = False
+        self._worker = self._mapper_thread = None
+        self._paused = False
+        change_state = self._service_change_state
+        self._answer_transition = change_state.callback
+        change_state.callback = self._on_change_state
+        if p.mode == 'localization':
+            self.get_logger().warning(
+                'mode localization is not implemented in slam_py yet: the node maps')
+        if p.use_lifecycle_manager:
+            self.get_logger().info(
+                "use_lifecycle_manager: waiting unconfigured for Nav2's lifecycle manager. "
+                'slam_py creates no bond (no bond package here): give the manager '
+                'bond_timeout 0.0, or it gives up on this node')
+        elif p.autostart:
+            self._autostarted = True
+            if self.trigger_configure() == TransitionCallbackReturn.SUCCESS:
+                self.trigger_activate()
+        else:
+            self.get_logger().info(
+                'autostart false: unconfigured until a lifecycle transition '
+                f'(ros2 lifecycle set {self.get_fully_qualified_name()} configure)')
+
+    # -- lifecycle ---------------------------------------------------------------------------
+
+    @property
+    def lifecycle_state(self) -> str:
+        """Return the current lifecycle state's label: unconfigured, inactive, active..."""
+        return self._state_machine.current_state[1]
+
+    def _on_change_state(self, request, response):
+        """
+        Answer a change_state request, which rclpy would raise on if it is not available.
+
+        A configure or activate that finds the node already past it because it started
+        itself (autostart) is answered as done; any other unavailable transition is refused
+        with a warning, and the node keeps running.
+        """
+        available = {t[0]: t for t in self._state_machine.available_transitions}
+        by_label = {t[1]: t[0] for t in available.values()}
+        label = request.transition.label
+        wanted = by_label.get(label, TRANSITION_IDS.get(label)) if label else \
+            request.transition.id
+        if wanted in available:
+            return self._answer_transition(request, response)
+        state = self.lifecycle_state
+        name = label or TRANSITION_LABELS.get(wanted, str(wanted))
+        done = ((wanted == Transition.TRANSITION_CONFIGURE and state in ('inactive', 'active'))
+                or (wanted == Transition.TRANSITION_ACTIVATE and state == 'active'))
+        if done and self._autostarted:
+            self.get_logger().info(f'{name}: already {state} (autostart); answered as done')
+            response.success = True
+        else:
+            self.get_logger().warning(f'lifecycle transition {name} is not available from '
+                                      f'state {state}; refused')
+            response.success = False
+        return response
+
+    def on_configure(self, state) -> TransitionCallbackReturn:
+        """Make the mapper, TF buffer, publishers, services and worker threads."""
+        p = self.params
         self.tf_buffer = TfBuffer(p.odom_frame, p.base_frame, p.tf_buffer_duration)
         self.mapper = Mapper(p)
         self._mapper_lock = threading.Lock()
         self._map_builder = MapBuilder(CoreGrid.from_params(p))
         self._map_lock = threading.Lock()
         self._map_msg: OccupancyGrid | None = None
-        self._grid_map = None
-        self._published_snapshot = None
-        self._queue: deque = deque(maxlen=1 if processing == 'async' else SYNC_QUEUE_LIMIT)
+        self._map_info = self._grid_map = None
+        self._published_snapshot = self._built_snapshot = None
+        self._queue: deque = deque(
+            maxlen=p.scan_queue_size if self.processing == 'async' else SYNC_QUEUE_LIMIT)
         self._wake = threading.Condition()
         self._running = True
-        self._paused = False
         self._last_scan_stamp: float | None = None
         self._newest_scan_stamp = float('-inf')
         self._last_warn: dict[str, float] = {}
@@ -101,43 +186,117 @@ class SlamToolboxNode(Node):
         self._mapper_thread = threading.Thread(target=self._map_work, name='slam_py_map',
                                                daemon=True)
         self._mapper_thread.start()
+        self._configured = True
         self.get_logger().info(
-            f'slam_py {processing} node up: mode {p.mode}, scans from {p.scan_topic}, frames '
-            f'{p.map_frame} -> {p.odom_frame} -> {p.base_frame}'
+            f'slam_py {self.processing} node configured: mode {p.mode}, scans from '
+            f'{p.scan_topic}, frames {p.map_frame} -> {p.odom_frame} -> {p.base_frame}'
             + ('' if p.use_odometry else ' (no odometry: slam_py publishes odom -> base)'))
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_activate(self, state) -> TransitionCallbackReturn:
+        """Start taking scans and publishing map -> odom and the map."""
+        result = super().on_activate(state)
+        self._scan_sub = self.create_subscription(
+            LaserScan, self.params.scan_topic, self._on_scan, qos_profile_sensor_data,
+            callback_group=self._inputs)
+        self._active = True
+        self._map_due.set()
+        self.get_logger().info(f'slam_py {self.processing} node up (active)')
+        return result
+
+    def on_deactivate(self, state) -> TransitionCallbackReturn:
+        """Stop taking scans and publishing; the map is kept."""
+        self._active = False
+        if self._scan_sub is not None:
+            self.destroy_subscription(self._scan_sub)
+            self._scan_sub = None
+        with self._wake:
+            self._queue.clear()
+        self.get_logger().info('deactivated: scans and map -> odom stopped, map kept')
+        return super().on_deactivate(state)
+
+    def on_cleanup(self, state) -> TransitionCallbackReturn:
+        """Free the mapper and everything configure made."""
+        self._teardown()
+        self.get_logger().info('cleaned up: unconfigured')
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_shutdown(self, state) -> TransitionCallbackReturn:
+        """Clean up from any state."""
+        if self._active:
+            self.on_deactivate(state)
+        self._teardown()
+        return TransitionCallbackReturn.SUCCESS
+
+    def _teardown(self) -> None:
+        self._active = False
+        self._stop_threads()
+        for kind, entity in reversed(self._entities):
+            getattr(self, f'destroy_{kind}')(entity)
+        self._entities.clear()
+        if self._configured:
+            self.mapper = None
+            self._map_builder = self._map_msg = self._grid_map = None
+        self._configured = False
+
+    def _stop_threads(self) -> None:
+        self._running = False
+        if self._configured:
+            with self._wake:
+                self._wake.notify_all()
+        for thread in (self._worker, self._mapper_thread):
+            if thread is not None:
+                thread.join(timeout=5.0)
+        self._worker = self._mapper_thread = None
 
     # -- set-up ------------------------------------------------------------------------------
 
+    def _keep(self, kind: str, entity):
+        self._entities.append((kind, entity))
+        return entity
+
     def _make_interfaces(self) -> None:
         p = self.params
-        inputs = MutuallyExclusiveCallbackGroup()
-        self.create_subscription(LaserScan, p.scan_topic, self._on_scan, qos_profile_sensor_data,
-                                 callback_group=inputs)
-        self.create_subscription(TFMessage, '/tf', self._on_tf, TF_QOS, callback_group=inputs)
-        self.create_subscription(TFMessage, '/tf_static', self._on_tf_static, TF_STATIC_QOS,
-                                 callback_group=inputs)
-        self.tf_pub = self.create_publisher(TFMessage, '/tf', TF_QOS)
-        self.map_pub = self.create_publisher(OccupancyGrid, p.map_name, MAP_QOS)
-        self.meta_pub = self.create_publisher(MapMetaData, p.map_name + '_metadata', MAP_QOS)
-        self.pose_pub = self.create_publisher(PoseWithCovarianceStamped, 'pose', 10)
-        self.graph_pub = self.create_publisher(MarkerArray, 'slam_toolbox/graph_visualization',
-                                               1)
-        self.loop_pub = self.create_publisher(String, 'slam_toolbox/loop_closure_diagnostics', 50)
+        self._inputs = MutuallyExclusiveCallbackGroup()
+        for topic, handler, qos in (('/tf', self._on_tf, TF_QOS),
+                                    ('/tf_static', self._on_tf_static, TF_STATIC_QOS)):
+            self._keep('subscription', self.create_subscription(
+                TFMessage, topic, handler, qos, callback_group=self._inputs))
+
+        def publisher(kind, topic, qos):
+            return self._keep('lifecycle_publisher',
+                              self.create_lifecycle_publisher(kind, topic, qos))
+
+        self.tf_pub = publisher(TFMessage, '/tf', TF_QOS)
+        self.map_pub = publisher(OccupancyGrid, p.map_name, MAP_QOS)
+        self.meta_pub = publisher(MapMetaData, p.map_name + '_metadata', MAP_QOS)
+        self.pose_pub = publisher(PoseWithCovarianceStamped, 'pose', 10)
+        self.graph_pub = publisher(MarkerArray, 'slam_toolbox/graph_visualization', 1)
+        self.loop_pub = publisher(String, 'slam_toolbox/loop_closure_diagnostics', 50)
         services = MutuallyExclusiveCallbackGroup()
-        for name, kind, handler in (
-                ('pause_new_measurements', SetBool, self._srv_pause),
-                ('save_map', Trigger, self._srv_save_map),
-                ('serialize_map', Trigger, self._srv_serialize),
-                ('deserialize_map', Trigger, self._srv_deserialize),
-                ('dynamic_map', GetMap, self._srv_dynamic_map),
-                ('reset', Trigger, self._srv_reset),
-                ('clear_queue', Trigger, self._srv_clear_queue)):
-            self.create_service(kind, f'slam_toolbox/{name}', handler, callback_group=services)
+        offered = [
+            ('pause_new_measurements', Pause, self._srv_pause),
+            ('serialize_map', SerializePoseGraph, self._srv_serialize),
+            ('deserialize_map', DeserializePoseGraph, self._srv_deserialize),
+            ('dynamic_map', GetMap, self._srv_dynamic_map),
+            ('reset', Reset, self._srv_reset),
+            ('toggle_interactive_mode', ToggleInteractive, self._srv_not_interactive)]
+        if p.use_map_saver:
+            offered.append(('save_map', SaveMap, self._srv_save_map))
+        if p.enable_interactive_mode:
+            offered += [('clear_changes', Clear, self._srv_not_interactive),
+                        ('manual_loop_closure', LoopClosure, self._srv_not_interactive)]
+        if self.processing == 'sync':
+            offered.append(('clear_queue', ClearQueue, self._srv_clear_queue))
+        for name, kind, handler in offered:
+            self._keep('service', self.create_service(
+                kind, f'slam_toolbox/{name}', handler, callback_group=services))
         if p.transform_publish_period > 0:
-            self.create_timer(p.transform_publish_period, self._publish_map_to_odom,
-                              callback_group=MutuallyExclusiveCallbackGroup())
-        self.create_timer(p.map_update_interval, self._map_due.set,
-                          callback_group=MutuallyExclusiveCallbackGroup())
+            self._keep('timer', self.create_timer(
+                p.transform_publish_period, self._publish_map_to_odom,
+                callback_group=MutuallyExclusiveCallbackGroup()))
+        self._keep('timer', self.create_timer(p.map_update_interval, self._map_due.set,
+                                              callback_group=MutuallyExclusiveCallbackGroup()))
 
     def _load_start_map(self) -> None:
         """Continue a serialized map named by map_file_name, if any."""
@@ -145,7 +304,7 @@ class SlamToolboxNode(Node):
             return
         path = _npz(self.params.map_file_name)
         try:
-            self._restore(path)
+            self._restore(path, self.params)
             self.get_logger().info(f'continuing the map in {path}')
         except (GraphFileError, OSError) as err:
             self.get_logger().error(f'map_file_name: {err}; starting a new map')
@@ -173,7 +332,8 @@ class SlamToolboxNode(Node):
         for t in msg.transforms:
             stamp = conv.stamp_to_seconds(t.header.stamp)
             if self.tf_buffer.add(stamp, t.header.frame_id, t.child_frame_id,
-                                  conv.transform_pose2(t.transform)):
+                                  conv.transform_pose2(t.transform),
+                                  z_down(t.transform.rotation)):
                 self.get_logger().warning(
                     'time went backwards on /tf (a restarted recording?): TF buffer cleared')
 
@@ -228,12 +388,13 @@ class SlamToolboxNode(Node):
             self.get_logger().warning('time went backwards on the scans: filter clock restarted')
             with self._mapper_lock:
                 self.mapper.filter.restart_clock(stamp)
-        mount = self._wait_for(lambda: self.tf_buffer.mount(msg.header.frame_id), stamp,
-                               p.transform_timeout)
+        mount = self._wait_for(
+            lambda: self.tf_buffer.mount(msg.header.frame_id, stamp, p.transform_timeout),
+            stamp, p.transform_timeout)
         if mount is None:
             self.stats['scans_dropped_no_mount'] += 1
-            self._warn('mount', f'dropping scans: no static transform {p.base_frame} -> '
-                                f'{msg.header.frame_id} on /tf_static')
+            self._warn('mount', f'dropping scans: no transform {p.base_frame} -> '
+                                f'{msg.header.frame_id} (/tf_static or /tf) at {stamp:.3f}')
             return
         odom = None
         if p.use_odometry:
@@ -274,8 +435,8 @@ class SlamToolboxNode(Node):
     # -- timers: TF and map ------------------------------------------------------------------
 
     def _publish_map_to_odom(self) -> None:
-        if self._last_scan_stamp is None:
-            return  # nothing before the first scan
+        if not self._active or self._last_scan_stamp is None:
+            return  # nothing while inactive or before the first scan
         stamp = conv.seconds_to_stamp(self._last_scan_stamp + self.params.transform_timeout)
         self.tf_pub.publish(TFMessage(transforms=[conv.make_transform(
             self.params.map_frame, self.params.odom_frame, self.mapper.map_to_odom, stamp)]))
@@ -285,86 +446,139 @@ class SlamToolboxNode(Node):
         while self._running:
             if self._map_due.wait(0.2):
                 self._map_due.clear()
+                if not self._active:
+                    continue
                 try:
                     self.publish_map()
                 except Exception as err:  # keep the node alive
                     self.get_logger().error(f'map update failed: {err!r}')
 
     def publish_map(self) -> OccupancyGrid | None:
-        """Build the map from a snapshot (off the scan path) and publish it if it changed."""
+        """
+        Return the current map, built from a snapshot (off the scan path) if it changed.
+
+        While active, a map not published yet is published (with its metadata and the graph
+        markers); an inactive node only builds it (dynamic_map, save_map).
+        """
         with self._mapper_lock:
             snapshot = self.mapper.map_snapshot()
             edges = [(e.a, e.b, e.kind) for e in self.mapper.graph.edges]
-        key = (snapshot[0], len(snapshot[2]))
-        if not snapshot[2] or key == self._published_snapshot:
+        if not snapshot[2]:
             return self._map_msg
+        key = (snapshot[0], len(snapshot[2]))
         with self._map_lock:
-            grid_map = self._map_builder.update(*snapshot)
-            stamp = self.get_clock().now().to_msg()
-            msg, info = conv.map_messages(grid_map, self.params.map_frame, stamp)
-            self._map_msg, self._grid_map = msg, grid_map
-            self._published_snapshot = key
-        self.map_pub.publish(msg)
-        self.meta_pub.publish(info)
-        self.graph_pub.publish(conv.graph_markers(snapshot[1], edges, self.params.map_frame,
-                                                  stamp))
+            if key != self._built_snapshot:
+                grid_map = self._map_builder.update(*snapshot)
+                stamp = self.get_clock().now().to_msg()
+                self._map_msg, self._map_info = conv.map_messages(
+                    grid_map, self.params.map_frame, stamp)
+                self._grid_map, self._built_snapshot = grid_map, key
+            msg, info = self._map_msg, self._map_info
+            publish = self._active and key != self._published_snapshot
+            if publish:
+                self._published_snapshot = key
+        if publish:
+            self.map_pub.publish(msg)
+            self.meta_pub.publish(info)
+            self.graph_pub.publish(conv.graph_markers(snapshot[1], edges, self.params.map_frame,
+                                                      msg.header.stamp))
         return msg
 
-    # -- services ----------------------------------------------------------------------------
+    # -- services: slam_toolbox's types and semantics ----------------------------------------
 
     def _srv_pause(self, request, response):
-        self._paused = bool(request.data)
-        response.success = True
-        response.message = 'paused' if self._paused else 'processing new measurements'
+        """Toggle whether new measurements are processed; status is the new paused state."""
+        self._paused = not self._paused
+        response.status = self._paused
+        self.get_logger().info('new measurements paused' if self._paused
+                               else 'processing new measurements')
         return response
 
     def _srv_save_map(self, request, response):
-        stem = Path(self.get_parameter('map_save_path').value)
+        """Write <name>.pgm and <name>.yaml (map_saver format); name empty: map_save_path."""
+        stem = Path(request.name.data or self.get_parameter('map_save_path').value)
         if self.publish_map() is None:
-            response.success, response.message = False, 'no map yet'
+            self.get_logger().warning(f'save_map {stem}: no map yet')
+            response.result = SaveMap.Response.RESULT_NO_MAP_RECEIEVD
             return response
         with self._map_lock:
             grid_map = self._grid_map  # the map publish_map just built or found current
         try:
             pgm, yaml_path = write_map(grid_map, stem.parent, stem.name)
         except OSError as err:
-            response.success, response.message = False, f'cannot write {stem}: {err}'
+            self.get_logger().error(f'save_map: cannot write {stem}: {err}')
+            response.result = SaveMap.Response.RESULT_UNDEFINED_FAILURE
             return response
-        response.success, response.message = True, f'{pgm.resolve()} {yaml_path.resolve()}'
+        self.get_logger().info(f'save_map: wrote {pgm.resolve()} and {yaml_path.resolve()}')
+        response.result = SaveMap.Response.RESULT_SUCCESS
         return response
 
     def _srv_serialize(self, request, response):
-        path = _npz(self.get_parameter('posegraph_path').value)
+        """Write the pose graph to <filename>.npz; filename empty: posegraph_path."""
+        path = _npz(request.filename or self.get_parameter('posegraph_path').value)
+        response.result = SerializePoseGraph.Response.RESULT_FAILED_TO_WRITE_FILE
+        if self.params.mode == 'localization':
+            self.get_logger().error('serialize_map is refused in localization mode')
+            return response
         try:
             with self._mapper_lock:
                 written = write_pose_graph(path, self.mapper)
         except OSError as err:
-            response.success, response.message = False, f'cannot write {path}: {err}'
+            self.get_logger().error(f'serialize_map: cannot write {path}: {err}')
             return response
-        response.success, response.message = True, str(written.resolve())
+        self.get_logger().info(f'serialize_map: wrote {written.resolve()}')
+        response.result = SerializePoseGraph.Response.RESULT_SUCCESS
         return response
 
-    def _restore(self, path: Path) -> None:
+    def _restore(self, path: Path, params) -> None:
         arrays = read_pose_graph(path)  # refuses a bad file before anything changes
-        mapper = Mapper.from_pose_graph(arrays, self.params)
+        mapper = Mapper.from_pose_graph(arrays, params)
         self._replace_mapper(mapper)
 
     def _replace_mapper(self, mapper: Mapper) -> None:
         """Swap in another Mapper (reset, deserialize) and start the map over with it."""
+        with self._wake:
+            self._queue.clear()
         with self._mapper_lock, self._map_lock:
             self.mapper = mapper
             self._map_builder = MapBuilder(CoreGrid.from_params(self.params))
-            self._published_snapshot = None
-            self._map_msg = self._grid_map = None
+            self._published_snapshot = self._built_snapshot = None
+            self._map_msg = self._map_info = self._grid_map = None
 
     def _srv_deserialize(self, request, response):
-        path = _npz(self.get_parameter('posegraph_path').value)
-        try:
-            self._restore(path)
-        except (GraphFileError, OSError) as err:
-            response.success, response.message = False, str(err)
+        """
+        Continue the graph in <filename>.npz at its first node or at initial_pose.
+
+        The response is empty (as slam_toolbox's): every outcome is logged. A bad file is
+        refused and the running session untouched; LOCALIZE_AT_POSE needs localization,
+        which slam_py does not have yet.
+        """
+        kind = request.match_type
+        path = _npz(request.filename or self.get_parameter('posegraph_path').value)
+        if kind == DeserializePoseGraph.Request.LOCALIZE_AT_POSE:
+            self.get_logger().error(f'deserialize_map {path}: LOCALIZE_AT_POSE needs '
+                                    'localization mode, which slam_py has not implemented yet; '
+                                    'nothing loaded')
             return response
-        response.success, response.message = True, f'continuing the map in {path.resolve()}'
+        if kind not in (DeserializePoseGraph.Request.START_AT_FIRST_NODE,
+                        DeserializePoseGraph.Request.START_AT_GIVEN_POSE):
+            self.get_logger().error(f'deserialize_map {path}: match_type {kind} is not '
+                                    'START_AT_FIRST_NODE (1) or START_AT_GIVEN_POSE (2); '
+                                    'nothing loaded')
+            return response
+        pose = request.initial_pose
+        at_dock = kind == DeserializePoseGraph.Request.START_AT_FIRST_NODE
+        params = dataclasses.replace(
+            self.params, map_start_at_dock=at_dock, map_start_pose=(float(pose.x), float(pose.y),
+                                                                    float(pose.theta)))
+        try:
+            self._restore(path, params)
+        except (GraphFileError, OSError) as err:
+            self.get_logger().error(f'deserialize_map: {err}; the current map is kept')
+            return response
+        where = ('its first node' if params.map_start_at_dock
+                 else f'({pose.x:.3f}, {pose.y:.3f}, {pose.theta:.3f})')
+        self.get_logger().info(f'deserialize_map: continuing {path.resolve()} at {where}')
         return response
 
     def _srv_dynamic_map(self, request, response):
@@ -374,24 +588,36 @@ class SlamToolboxNode(Node):
         return response
 
     def _srv_reset(self, request, response):
+        """Start a new map; pause_new_measurements sets (does not toggle) the paused state."""
         self._replace_mapper(Mapper(self.params))
         self.tf_buffer.clear()
         self._last_scan_stamp = None
-        response.success, response.message = True, 'map cleared'
+        self._paused = bool(request.pause_new_measurements)
+        self.get_logger().info('reset: map cleared' + (', new measurements paused'
+                                                       if self._paused else ''))
+        response.result = Reset.Response.RESULT_SUCCESS
         return response
 
     def _srv_clear_queue(self, request, response):
         with self._wake:
             dropped = len(self._queue)
             self._queue.clear()
-        response.success, response.message = True, f'{dropped} queued scans dropped'
+        self.get_logger().info(f'clear_queue: {dropped} queued scans dropped')
+        response.status = True
+        return response
+
+    def _srv_not_interactive(self, request, response):
+        """Interactive editing (slam_toolbox's RViz plugin) is not implemented: say so."""
+        self.get_logger().warning(
+            'interactive mode (clear_changes, manual_loop_closure, toggle_interactive_mode) '
+            'is not implemented in slam_py: nothing changed')
         return response
 
     # -- shutdown ----------------------------------------------------------------------------
 
     def queue_length(self) -> int:
         """Return the number of scans waiting to be processed."""
-        return len(self._queue)
+        return len(self._queue) if self._configured else 0
 
     def _detach_log_handler(self) -> None:
         logging.getLogger('slam_py').removeHandler(self._log_handler)
@@ -403,12 +629,9 @@ class SlamToolboxNode(Node):
                 self.get_logger().info(line)
             else:  # shut down by a signal: rosout is gone, stderr is not
                 print(line, file=sys.stderr)
-        self._running = False
-        with self._wake:
-            self._wake.notify_all()
-        for thread in (getattr(self, '_worker', None), getattr(self, '_mapper_thread', None)):
-            if thread is not None:
-                thread.join(timeout=5.0)
+        if getattr(self, '_worker', None) is not None or getattr(self, '_mapper_thread', None):
+            self._active = False
+            self._stop_threads()
         self._detach_log_handler()
         super().destroy_node()
 
