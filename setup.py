@@ -14,6 +14,7 @@ setup(
         ('share/ament_index/resource_index/packages', ['resource/' + package_name]),
         ('share/' + package_name, ['package.xml']),
         ('share/' + package_name + '/config', glob('config/*.yaml')),
+        ('share/' + package_name + '/launch', glob('launch/*_launch.py')),
         ('share/' + package_name + '/data/mit-csail', glob('data/mit-csail/*')),
     ],
     install_requires=['setuptools'],

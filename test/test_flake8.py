@@ -4,7 +4,8 @@ from ament_flake8.main import main_with_errors
 from conftest import ROOT
 import pytest
 
-LINTED = [str(ROOT / p) for p in ['slam_py', 'test', 'bench', 'setup.py'] if (ROOT / p).exists()]
+LINTED = [str(ROOT / p) for p in ['slam_py', 'test', 'bench', 'launch', 'setup.py']
+          if (ROOT / p).exists()]
 
 
 @pytest.mark.flake8

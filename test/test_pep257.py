@@ -4,7 +4,7 @@ from ament_pep257.main import main
 from conftest import ROOT
 import pytest
 
-LINTED = [str(ROOT / p) for p in ['slam_py', 'test', 'bench'] if (ROOT / p).exists()]
+LINTED = [str(ROOT / p) for p in ['slam_py', 'test', 'bench', 'launch'] if (ROOT / p).exists()]
 
 
 @pytest.mark.linter
