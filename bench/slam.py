@@ -122,19 +122,26 @@ def main() -> None:
     """Run every sequence with both systems and print the tables."""
     parser = argparse.ArgumentParser(description=__doc__.split('\n')[1])
     parser.add_argument('--no-yag', action='store_true', help='skip the yag-slam runs')
+    parser.add_argument('--datasets', type=Path, default=DATASETS,
+                        help='folder of the real recordings (default: ../shared/datasets)')
     args = parser.parse_args()
     params = SlamParams()
     runs = []
     for name, make in SEQUENCES.items():
         records, truth = synthetic_records(make(0))
         runs.append((f'synthetic {name}', records, truth))
+    skipped = []
     for name, rel in REAL.items():
-        if (DATASETS / rel).exists():
-            runs.append((name, list(read_log(DATASETS / rel)), None))
+        if (args.datasets / rel).exists():
+            runs.append((name, list(read_log(args.datasets / rel)), None))
+        else:
+            skipped.append(f'# SKIPPED row {name!r}: {args.datasets / rel} not found '
+                           '(pass --datasets DIR)')
     print(f'# bench/slam.py  {datetime.date.today()}  {platform.node()}  '
           f'{platform.processor() or platform.machine()}  {os.cpu_count()} cores')
     print('# slam_toolbox default parameters; both systems get the scans the filter takes; '
           'per-scan time of accepted scans; speed = recording duration / wall time')
+    print('\n'.join(skipped) if skipped else '# every real-recording row is present')
     header = (f"| {'run':34s} | {'system':9s} | {'scans':>5s} | {'median ms':>9s} | "
               f"{'p95 ms':>7s} | {'loops':>5s} | {'ATE m':>7s} | {'speed':>7s} |")
     print(header)

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from slam_py.fileio.logs import LogFormatError, LogStats, read_log
 
-DATASETS = ROOT.parent / 'shared' / 'datasets'
+EXCERPTS = ROOT / 'test' / 'data'  # cut from the real recordings, see its README.md
 
 
 def test_carmen_flaser_with_laser_offset(tmp_path):
@@ -55,15 +55,15 @@ def test_unknown_format_is_refused(tmp_path):
 
 
 def test_real_recordings_read_completely():
-    """The shared recordings read with their documented scan counts and beam layouts."""
-    expected = {'mit-csail/mit-csail.clf': (1988, 361, 0),
-                'dpslam_duke/loop5.log': (551, 181, 0),
-                'mrpt_malaga/sena_one_loop.laser2d.txt': (224, 361, 0),
-                'coreslam_mines/exp1.dat': (756, 682, 0),
-                'coreslam_mines/test_lab.dat': (590, 682, 1)}  # its last line is cut short
+    """Excerpts of the real recordings read with their scan counts and beam layouts."""
+    expected = {'mit-csail-head.clf': (10, 361, 0),
+                'duke-loop5-head.log': (10, 181, 0),
+                'malaga-sena-head.laser2d.txt': (10, 361, 0),
+                'mines-exp1-head.dat': (10, 682, 0),
+                'test_lab-head.dat': (10, 682, 1)}  # its last line is cut short
     for rel, (scans, beams, bad) in expected.items():
         stats = LogStats()
-        records = list(read_log(DATASETS / rel, stats))
+        records = list(read_log(EXCERPTS / rel, stats))
         assert len(records) == scans and len(stats.bad_lines) == bad, rel
         assert all(r.ranges.shape == (beams,) for r in records), rel
         stamps = np.array([r.stamp for r in records])

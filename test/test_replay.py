@@ -143,13 +143,13 @@ def test_pose_graph_files_are_validated(tmp_path):
 
 
 def test_handheld_ros1_bag_maps_without_odometry(tmp_path):
-    """The shared hand-held ROS 1 bag (no /tf at all) maps once odometry is off."""
-    bag = ROOT.parent / 'shared' / 'datasets' / 'scan_tools_demo' / 'laser_scan_matcher_demo.bag'
+    """A real hand-held ROS 1 bag (no /tf at all) maps once odometry is off."""
+    bag = ROOT / 'test' / 'data' / 'handheld-head.bag'  # its first 16 s, see the README there
     with pytest.raises(BagError, match='--no-odometry'):
         run_replay(bag, tmp_path / 'a', SlamParams(), progress=False)
     report = run_replay(bag, tmp_path / 'b', SlamParams().replace(use_odometry=False),
                         progress=False)
-    assert report['scans_read'] == 360 and report['scans_accepted'] >= 10
+    assert report['scans_read'] == 161 and report['scans_accepted'] >= 5
     pgm = (tmp_path / 'b' / 'map.pgm').read_bytes()
     width, height = (int(v) for v in pgm.split(b'\n')[1].split())
     cells = np.frombuffer(pgm[-width * height:], np.uint8)
