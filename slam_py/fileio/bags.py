@@ -24,6 +24,7 @@ from rosbags.typesys import get_types_from_msg, get_typestore, Stores
 
 from slam_py.core.scan import LaserMount, ScanGeometry
 from slam_py.core.se2 import compose, wrap_angle, yaw_of, z_down
+from slam_py.core.stamps import sec_nanosec, to_nanoseconds, to_seconds
 from slam_py.core.tf_buffer import TfBuffer
 from slam_py.fileio.logs import LaserRecord
 
@@ -41,7 +42,7 @@ class BagError(ValueError):
 
 
 def _stamp(header) -> float:
-    return header.stamp.sec + header.stamp.nanosec * 1e-9
+    return to_seconds(header.stamp.sec, header.stamp.nanosec)
 
 
 def _pose2(transform) -> np.ndarray:
@@ -272,9 +273,8 @@ class _Messages:
         self.t = self.store.types
 
     def header(self, stamp: float, frame: str, seq: int = 0):
-        sec = int(math.floor(stamp))
-        time_type = self.t['builtin_interfaces/msg/Time']
-        stamp_msg = time_type(sec=sec, nanosec=int(round((stamp - sec) * 1e9)) % 1000000000)
+        sec, nanosec = sec_nanosec(stamp)
+        stamp_msg = self.t['builtin_interfaces/msg/Time'](sec=sec, nanosec=nanosec)
         if self.ros1:
             return self.t['std_msgs/msg/Header'](seq=seq, stamp=stamp_msg, frame_id=frame)
         return self.t['std_msgs/msg/Header'](stamp=stamp_msg, frame_id=frame)
@@ -336,7 +336,7 @@ def write_recording(path: str | os.PathLike[str], records, *, storage: str = 'mc
         kwargs = {'latching': 1} if ros1 else {}
         static = writer.add_connection('/tf_static', TF_TYPE, typestore=make.store, **kwargs)
         for rec in records:
-            stamp_ns = int(round(rec.stamp * 1e9))
+            stamp_ns = to_nanoseconds(rec.stamp)
             if count == 0:
                 mount = rec.mount
                 msg = make.tf([make.transform(rec.stamp, base_frame, laser_frame,

@@ -13,19 +13,20 @@ import numpy as np
 from slam_py.core.grid import GridMap
 from slam_py.core.scan import ScanGeometry
 from slam_py.core.se2 import yaw_of
+from slam_py.core.stamps import sec_nanosec, to_seconds
 from std_msgs.msg import ColorRGBA, Header
 from visualization_msgs.msg import Marker, MarkerArray
 
 
 def stamp_to_seconds(stamp) -> float:
     """Return a builtin_interfaces/Time as float seconds."""
-    return stamp.sec + stamp.nanosec * 1e-9
+    return to_seconds(stamp.sec, stamp.nanosec)
 
 
 def seconds_to_stamp(seconds: float) -> Time:
-    """Return float seconds as builtin_interfaces/Time."""
-    sec = math.floor(seconds)
-    return Time(sec=int(sec), nanosec=min(int(round((seconds - sec) * 1e9)), 999999999))
+    """Return float seconds as builtin_interfaces/Time (core.stamps rounds and carries)."""
+    sec, nanosec = sec_nanosec(seconds)
+    return Time(sec=sec, nanosec=nanosec)
 
 
 def quaternion(yaw: float) -> Quaternion:
