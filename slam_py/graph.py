@@ -18,6 +18,8 @@ from dataclasses import dataclass
 import gtsam
 import numpy as np
 
+from slam_py.core.se2 import relative
+
 EDGE_SEQUENTIAL = 'sequential'
 EDGE_LINK = 'link'
 EDGE_LOOP = 'loop'
@@ -116,10 +118,7 @@ class PoseGraph:
 
         :param covariance: the match covariance of pose_b in the map frame (Karto).
         """
-        ca, sa = np.cos(pose_a[2]), np.sin(pose_a[2])
-        d = np.asarray(pose_b[:2]) - pose_a[:2]
-        dtheta = np.arctan2(np.sin(pose_b[2] - pose_a[2]), np.cos(pose_b[2] - pose_a[2]))
-        measurement = np.array([ca * d[0] + sa * d[1], -sa * d[0] + ca * d[1], dtheta])
+        measurement = relative(pose_a, pose_b)
         local = covariance_in_frame(np.asarray(covariance, dtype=float), pose_a[2])
         edge = Edge(a, b, measurement, local, kind)
         robust = self.robust_kernel if kind == EDGE_LOOP else None

@@ -2,7 +2,7 @@
 
 import numpy as np
 import pytest
-from slam_py.core.se2 import compose, wrap_angle
+from slam_py.core.se2 import compose, relative, wrap_angle
 from slam_py.graph import covariance_in_frame, EDGE_LOOP, EDGE_SEQUENTIAL, PoseGraph
 
 STEP = np.array([1.0, 0.0, np.pi / 2])  # four of these close a unit square
@@ -64,6 +64,19 @@ def test_edges_are_expressed_in_the_first_pose_frame():
     np.testing.assert_allclose(edge.measurement, [1.0, 0.0, 0.0], atol=1e-12)
     np.testing.assert_allclose(edge.covariance, np.diag([1e-4, 4e-4, 1e-5]), atol=1e-12)
     np.testing.assert_allclose(covariance_in_frame(cov, 0.0), cov)
+
+
+def test_edge_measurement_is_the_relative_pose():
+    """An edge measures se2.relative(pose_a, pose_b), the package's one relative pose."""
+    rng = np.random.default_rng(4)
+    poses = [np.array([0.0, 0.0, 0.0]), np.array([1.0, 2.0, np.pi])]  # a half turn apart
+    poses += [np.array([*rng.uniform(-5, 5, 2), rng.uniform(-np.pi, np.pi)]) for _ in range(8)]
+    graph = PoseGraph()
+    for i, pose in enumerate(poses):
+        graph.add_node(i, pose)
+    for i in range(1, len(poses)):
+        edge = graph.add_edge(i - 1, i, poses[i - 1], poses[i], COV, EDGE_SEQUENTIAL)
+        np.testing.assert_array_equal(edge.measurement, relative(poses[i - 1], poses[i]))
 
 
 def test_nodes_must_come_in_order():

@@ -1,7 +1,11 @@
 """Synthetic worlds, lidar and odometry: exact geometry and the error model."""
 
+from types import SimpleNamespace
+
 import numpy as np
-from slam_py.core.se2 import compose, inverse, relative, wrap_angle
+import pytest
+from slam_py.core.se2 import (
+    compose, inverse, quaternion_of, relative, wrap_angle, yaw_of, z_down)
 from slam_py.sim.lidar import cast, LidarModel
 from slam_py.sim.metrics import ate_rmse
 from slam_py.sim.trajectory import drift_odometry, OdometryError, waypoint_path
@@ -34,6 +38,16 @@ def test_se2_round_trip():
     np.testing.assert_allclose(relative(a, compose(a, b)), b, atol=1e-12)
     np.testing.assert_allclose(compose(a, inverse(a)), np.zeros(3), atol=1e-12)
     assert wrap_angle(3 * np.pi) == -np.pi
+
+
+def test_quaternion_of_a_yaw_round_trips():
+    """A yaw survives yaw -> quaternion -> yaw; the upside-down one points z down."""
+    for yaw in np.linspace(-np.pi, np.pi, 13)[:-1]:
+        for flipped in (False, True):
+            q = SimpleNamespace(**dict(zip('xyzw', quaternion_of(yaw, flipped))))
+            assert np.hypot(np.hypot(q.x, q.y), np.hypot(q.z, q.w)) == pytest.approx(1.0)
+            assert wrap_angle(yaw_of(q) - yaw) == pytest.approx(0.0, abs=1e-12)
+            assert z_down(q) is flipped
 
 
 def test_path_turns_in_place_at_waypoints():

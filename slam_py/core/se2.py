@@ -1,4 +1,4 @@
-"""SE(2) poses as numpy arrays [x, y, theta]: compose, inverse, relative, wrap."""
+"""SE(2) poses as numpy arrays [x, y, theta]: compose, inverse, relative, wrap, quaternions."""
 
 from __future__ import annotations
 
@@ -47,6 +47,12 @@ def transform_points(pose: np.ndarray, points: np.ndarray) -> np.ndarray:
     out[:, 0] = pose[0] + c * points[:, 0] - s * points[:, 1]
     out[:, 1] = pose[1] + s * points[:, 0] + c * points[:, 1]
     return out
+
+
+def quaternion_of(yaw: float, upside_down: bool = False) -> tuple[float, float, float, float]:
+    """Return (x, y, z, w) of a yaw about z, rolled by pi about x when upside down."""
+    c, s = float(np.cos(yaw / 2)), float(np.sin(yaw / 2))
+    return (c, s, 0.0, 0.0) if upside_down else (0.0, 0.0, s, c)
 
 
 def yaw_of(q) -> float:

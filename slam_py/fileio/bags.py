@@ -23,7 +23,7 @@ from rosbags.highlevel import AnyReader
 from rosbags.typesys import get_types_from_msg, get_typestore, Stores
 
 from slam_py.core.scan import LaserMount, ScanGeometry
-from slam_py.core.se2 import compose, wrap_angle, yaw_of, z_down
+from slam_py.core.se2 import compose, quaternion_of, wrap_angle, yaw_of, z_down
 from slam_py.core.stamps import sec_nanosec, to_nanoseconds, to_seconds
 from slam_py.core.tf_buffer import TfBuffer
 from slam_py.fileio.logs import LaserRecord
@@ -254,13 +254,6 @@ def _ranges(msg, msgtype: str) -> np.ndarray:
     return np.asarray(msg.ranges, dtype=float)
 
 
-def _quaternion(yaw: float, upside_down: bool = False):
-    """Return (x, y, z, w) of a yaw, rolled by pi when upside down."""
-    if upside_down:
-        return (math.cos(yaw / 2), math.sin(yaw / 2), 0.0, 0.0)
-    return (0.0, 0.0, math.sin(yaw / 2), math.cos(yaw / 2))
-
-
 class _Messages:
     """Build the messages of one typestore (ROS 2 Jazzy or ROS 1 Noetic)."""
 
@@ -280,7 +273,7 @@ class _Messages:
         return self.t['std_msgs/msg/Header'](stamp=stamp_msg, frame_id=frame)
 
     def transform(self, stamp, parent, child, pose, upside_down=False):
-        qx, qy, qz, qw = _quaternion(float(pose[2]), upside_down)
+        qx, qy, qz, qw = quaternion_of(float(pose[2]), upside_down)
         t = self.t
         return t['geometry_msgs/msg/TransformStamped'](
             header=self.header(stamp, parent), child_frame_id=child,

@@ -18,6 +18,7 @@ import zlib
 import numpy as np
 
 from slam_py.core.grid import GridMap
+from slam_py.core.se2 import quaternion_of
 
 # map_server's trinary image values and thresholds, as map_saver writes them
 PGM_OCCUPIED, PGM_FREE, PGM_UNKNOWN = 0, 254, 205
@@ -124,15 +125,11 @@ def render_png(grid_map: GridMap, poses: np.ndarray, loop_edges=(), *,
     return _png(rgb)
 
 
-def _quaternion_z(yaw: float) -> tuple[float, float]:
-    return float(np.sin(yaw / 2)), float(np.cos(yaw / 2))
-
-
 def write_tum(path: str | os.PathLike[str], stamps, poses) -> Path:
     """Write a TUM trajectory: one line per pose, `stamp x y z qx qy qz qw`."""
     lines = []
     for stamp, (x, y, yaw) in zip(stamps, poses):
-        qz, qw = _quaternion_z(yaw)
+        _, _, qz, qw = quaternion_of(yaw)
         lines.append(f'{stamp:.9f} {x:.6f} {y:.6f} 0.0 0.0 0.0 {qz:.9f} {qw:.9f}\n')
     return write_atomic(path, ''.join(lines).encode())
 

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import array
-import math
 
 from builtin_interfaces.msg import Time
 from geometry_msgs.msg import (
@@ -12,7 +11,7 @@ from nav_msgs.msg import MapMetaData, OccupancyGrid
 import numpy as np
 from slam_py.core.grid import GridMap
 from slam_py.core.scan import ScanGeometry
-from slam_py.core.se2 import yaw_of
+from slam_py.core.se2 import quaternion_of, yaw_of
 from slam_py.core.stamps import sec_nanosec, to_seconds
 from std_msgs.msg import ColorRGBA, Header
 from visualization_msgs.msg import Marker, MarkerArray
@@ -31,7 +30,8 @@ def seconds_to_stamp(seconds: float) -> Time:
 
 def quaternion(yaw: float) -> Quaternion:
     """Return the quaternion of a yaw."""
-    return Quaternion(x=0.0, y=0.0, z=math.sin(yaw / 2), w=math.cos(yaw / 2))
+    x, y, z, w = quaternion_of(yaw)
+    return Quaternion(x=x, y=y, z=z, w=w)
 
 
 def transform_pose2(t) -> tuple[float, float, float]:
