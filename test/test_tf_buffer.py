@@ -2,7 +2,14 @@
 
 import numpy as np
 import pytest
-from slam_py.core.tf_buffer import TfBuffer
+from rosbags.highlevel import AnyReader
+from slam_py.core.scan import LaserMount
+from slam_py.core.tf_buffer import ODOMETRY_GAP, TfBuffer
+from slam_py.fileio.bags import BagReader, SKIP_NO_ODOMETRY, write_recording
+from slam_py.fileio.logs import LaserRecord
+from slam_py.ros.conversions import stamp_to_seconds, transform_pose2
+from slam_py.sim.lidar import SCAN_360
+from slam_py.sim.scenarios import building_loop, geometry_of
 
 
 def buffer():
@@ -54,3 +61,53 @@ def test_old_transforms_expire():
     for t in range(30):
         tf.add(float(t), 'odom', 'base_footprint', (float(t), 0.0, 0.0))
     assert tf.odom_at(5.0, 0.1).pose is None and tf.odom_at(25.0, 0.1).pose is not None
+
+
+def sparse_odometry_recording(path):
+    """Write 10 Hz scans whose odometry is dense, then every 0.4 s, then has gaps."""
+    seq = building_loop(SCAN_360)
+    with_odom = set(range(0, 20)) | set(range(20, 40, 4)) | set(range(56, 61)) | {
+        72, 73, 80, 81, 82, 83}
+    records = [LaserRecord(0.1 * i, seq.ranges[i], geometry_of(SCAN_360), LaserMount(),
+                           seq.odom_poses[i] if i in with_odom else None) for i in range(84)]
+    write_recording(path, records)
+    return records
+
+
+def test_node_and_replay_accept_the_same_scans(tmp_path):
+    """One recording through the node's TF buffer and through the replay: the same scans."""
+    records = sparse_odometry_recording(tmp_path / 'run')
+    tolerance = 0.15
+    # The node's path: /tf and /tf_static into a TfBuffer as SlamToolboxNode does, then
+    # odom_at at each scan stamp once the odometry after it has arrived.
+    tf = TfBuffer('odom', 'base_footprint', 30.0)
+    scans = []
+    with AnyReader([tmp_path / 'run']) as reader:
+        for connection, _, raw in reader.messages():
+            msg = reader.deserialize(raw, connection.msgtype)
+            if connection.topic == '/scan':
+                scans.append(stamp_to_seconds(msg.header.stamp))
+                continue
+            for t in msg.transforms:
+                pose = transform_pose2(t.transform)
+                if connection.topic == '/tf_static':
+                    tf.add_static(t.header.frame_id, t.child_frame_id, pose)
+                else:
+                    tf.add(stamp_to_seconds(t.header.stamp), t.header.frame_id,
+                           t.child_frame_id, pose)
+    node = {round(s, 6): tf.odom_at(s, tolerance).pose for s in scans}
+    node = {s: pose for s, pose in node.items() if pose is not None}
+    # The replay's path.
+    with BagReader(tmp_path / 'run', tolerance=tolerance) as reader:
+        replay = {round(r.stamp, 6): r.odom_pose for r in reader.records()}
+        skipped = reader.skipped[SKIP_NO_ODOMETRY]
+    assert sorted(node) == sorted(replay)
+    for stamp, pose in node.items():
+        np.testing.assert_allclose(replay[stamp], pose, atol=1e-9)
+    # The recording exercises the rule: a scan between odometry 0.4 s apart is interpolated
+    # however far from both; in a gap longer than ODOMETRY_GAP only scans within the
+    # tolerance of either end get a pose.
+    assert {2.2, 2.6} <= set(node)
+    assert 2.0 > ODOMETRY_GAP and {3.7, 5.5} <= set(node) and not {3.8, 4.7, 5.4} & set(node)
+    assert 1.2 > ODOMETRY_GAP and 6.1 in node and 7.1 in node and 6.6 not in node
+    assert skipped == len(records) - len(node) > 20

@@ -4,10 +4,17 @@ A small TF buffer for what SLAM needs, since tf2_ros has no wheel.
 It keeps the odometry chain odom -> base_frame over time and the static tree below base_frame.
 Pure (no ROS): the node feeds it from /tf and /tf_static, the bag reader from recordings.
 
-It takes plain (stamp, parent, child, x, y, yaw) tuples, so it is tested without ROS. The
-odometry pose at a scan stamp is interpolated between the two transforms around it;
-a stamp outside the buffered span by more than the tolerance has no pose. Time going
-backwards (a recording restarted) clears the dynamic buffer.
+It takes plain (stamp, parent, child, x, y, yaw) tuples, so it is tested without ROS. Time
+going backwards (a recording restarted) clears the dynamic buffer.
+
+The odometry rule, one for the node (TfBuffer.odom_at) and the offline replay
+(fileio.bags.OdometryTrack), so both accept the same scans from the same data
+(odometry_at below):
+- a scan between two odometry transforms gets the pose interpolated between them (linear
+  in x and y, the short way round in yaw), unless they are more than ODOMETRY_GAP apart and
+  the scan is more than the tolerance (transform_timeout) from both: a gap, no pose;
+- a scan before the first or after the last transform gets that transform's pose if it is
+  within the tolerance of it (no extrapolation), otherwise none.
 """
 
 from __future__ import annotations
@@ -15,6 +22,7 @@ from __future__ import annotations
 from collections import deque
 from dataclasses import dataclass
 import threading
+from typing import Sequence
 
 import numpy as np
 
@@ -30,6 +38,37 @@ class Lookup:
     pose: np.ndarray | None
     reason: str | None = None
     gap: float = 0.0
+
+
+def odometry_at(stamps: np.ndarray, poses: Sequence[np.ndarray], stamp: float,
+                tolerance: float) -> Lookup:
+    """
+    Return the odometry pose at a stamp by the module's rule, or why there is none.
+
+    :param stamps: the odometry stamps (s), increasing, at least one.
+    :param poses: the odometry pose [x, y, yaw] at each stamp.
+    :param tolerance: how far (s) a scan may be from the nearest odometry (transform_timeout).
+    """
+    first, last = stamps[0], stamps[-1]
+    if stamp > last:
+        if stamp - last <= tolerance:
+            return Lookup(np.array(poses[-1], dtype=float))
+        return Lookup(None, 'the newest odometry is older than the scan', stamp - last)
+    if stamp < first:
+        if first - stamp <= tolerance:
+            return Lookup(np.array(poses[0], dtype=float))
+        return Lookup(None, 'the scan is older than the buffered odometry', first - stamp)
+    i = int(np.searchsorted(stamps, stamp))
+    if stamps[i] == stamp:
+        return Lookup(np.array(poses[i], dtype=float))
+    t0, t1 = stamps[i - 1], stamps[i]
+    if t1 - t0 > ODOMETRY_GAP and min(stamp - t0, t1 - stamp) > tolerance:
+        return Lookup(None, 'the scan falls in a gap of the odometry', t1 - t0)
+    p0, p1 = np.asarray(poses[i - 1], dtype=float), np.asarray(poses[i], dtype=float)
+    f = (stamp - t0) / (t1 - t0)
+    pose = p0 + f * (p1 - p0)
+    pose[2] = wrap_angle(p0[2] + f * wrap_angle(p1[2] - p0[2]))
+    return Lookup(pose)
 
 
 class TfBuffer:
@@ -115,28 +154,9 @@ class TfBuffer:
             return self._odom[-1][0] if self._odom else None
 
     def odom_at(self, stamp: float, tolerance: float) -> Lookup:
-        """Return the interpolated odom -> base_frame pose at stamp."""
+        """Return the odom -> base_frame pose at stamp by the module's odometry rule."""
         with self._lock:
             if not self._odom:
                 return Lookup(None, f'no {self.odom_frame} -> {self.base_frame} transform yet')
-            first, last = self._odom[0][0], self._odom[-1][0]
-            if stamp > last:
-                if stamp - last <= tolerance:
-                    return Lookup(self._odom[-1][1].copy())
-                return Lookup(None, 'the newest odometry is older than the scan', stamp - last)
-            if stamp < first:
-                if first - stamp <= tolerance:
-                    return Lookup(self._odom[0][1].copy())
-                return Lookup(None, 'the scan is older than the buffered odometry', first - stamp)
             stamps = np.fromiter((s for s, _ in self._odom), float, len(self._odom))
-            i = int(np.searchsorted(stamps, stamp))
-            if stamps[i] == stamp:
-                return Lookup(self._odom[i][1].copy())
-            t0, p0 = self._odom[i - 1]
-            t1, p1 = self._odom[i]
-            if t1 - t0 > ODOMETRY_GAP and min(stamp - t0, t1 - stamp) > tolerance:
-                return Lookup(None, 'the scan falls in a gap of the odometry', t1 - t0)
-            f = (stamp - t0) / (t1 - t0)
-            pose = p0 + f * (p1 - p0)
-            pose[2] = wrap_angle(p0[2] + f * wrap_angle(p1[2] - p0[2]))
-            return Lookup(pose)
+            return odometry_at(stamps, [p for _, p in self._odom], stamp, tolerance)

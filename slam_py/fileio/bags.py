@@ -23,9 +23,9 @@ from rosbags.highlevel import AnyReader
 from rosbags.typesys import get_types_from_msg, get_typestore, Stores
 
 from slam_py.core.scan import LaserMount, ScanGeometry
-from slam_py.core.se2 import compose, quaternion_of, wrap_angle, yaw_of, z_down
+from slam_py.core.se2 import compose, quaternion_of, yaw_of, z_down
 from slam_py.core.stamps import sec_nanosec, to_nanoseconds, to_seconds
-from slam_py.core.tf_buffer import TfBuffer
+from slam_py.core.tf_buffer import odometry_at, TfBuffer
 from slam_py.fileio.logs import LaserRecord
 
 LASER_TYPES = ('sensor_msgs/msg/LaserScan', 'sensor_msgs/msg/MultiEchoLaserScan')
@@ -56,27 +56,16 @@ def _frame(name: str) -> str:
 
 @dataclass
 class OdometryTrack:
-    """Odometry poses over time, interpolated at any stamp within tolerance of the data."""
+    """Odometry poses over time, looked up by the TF buffer's rule (core.tf_buffer)."""
 
     stamps: np.ndarray
     poses: np.ndarray
 
     def at(self, stamp: float, tolerance: float) -> np.ndarray | None:
-        """Return the pose at stamp (linear in x, y and on the circle in theta), or None."""
+        """Return the pose at stamp, or None, exactly as the node's TfBuffer.odom_at would."""
         if len(self.stamps) == 0:
             return None
-        i = int(np.searchsorted(self.stamps, stamp))
-        if i == 0 or i == len(self.stamps):
-            k = 0 if i == 0 else len(self.stamps) - 1
-            return self.poses[k].copy() if abs(self.stamps[k] - stamp) <= tolerance else None
-        t0, t1 = self.stamps[i - 1], self.stamps[i]
-        if stamp - t0 > tolerance and t1 - stamp > tolerance and t1 - t0 > 2 * tolerance:
-            return None  # a gap in the odometry around this scan
-        f = 0.0 if t1 == t0 else (stamp - t0) / (t1 - t0)
-        p0, p1 = self.poses[i - 1], self.poses[i]
-        pose = p0 + f * (p1 - p0)
-        pose[2] = wrap_angle(p0[2] + f * wrap_angle(p1[2] - p0[2]))
-        return pose
+        return odometry_at(self.stamps, self.poses, stamp, tolerance).pose
 
 
 @dataclass(frozen=True)
