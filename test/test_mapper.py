@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 from slam_py.core.mapper import Mapper
 from slam_py.core.scan import REJECT_NO_VALID_BEAM
+from slam_py.core.se2 import compose
 from slam_py.params import SlamParams
 from slam_py.sim.lidar import SCAN_360
 from slam_py.sim.metrics import ate_rmse
@@ -40,8 +41,11 @@ def test_sequential_matching_removes_most_odometry_drift(loop_run):
     slam_error = ate_rmse(mapper.poses(), seq.true_poses[taken])
     assert odom_error > 0.5
     assert slam_error < 0.1
-    # map -> odom composes with the last odometry pose into the last corrected pose.
     assert len(taken) == mapper.stats['accepted'] == len(mapper.nodes)
+    # map -> odom composes with the last odometry pose into the last corrected pose.
+    last = compose(mapper.map_to_odom, seq.odom_poses[taken[-1]])
+    np.testing.assert_allclose(last, mapper.poses()[-1], atol=1e-9)
+    assert np.hypot(*(last[:2] - seq.true_poses[taken[-1], :2])) < 0.1
 
 
 def test_map_shows_the_building(loop_run):
@@ -97,7 +101,9 @@ def test_identical_rooms_accept_no_false_loop():
     mapper = Mapper(SlamParams())
     taken = np.array(run(mapper, seq))
     truth = seq.true_poses[taken]
-    for record in (r for r in mapper.loop_records if r.accepted):
+    accepted = [r for r in mapper.loop_records if r.accepted]
+    assert accepted  # the test means something only when loops were closed
+    for record in accepted:
         gaps = np.hypot(*(truth[list(record.chain), :2] - truth[record.node_id, :2]).T)
         assert gaps.min() < 3.0, f'loop {record.node_id} -> {record.chain} joins two rooms'
     assert ate_rmse(mapper.poses(), truth) < 0.05

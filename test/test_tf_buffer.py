@@ -40,8 +40,9 @@ def test_odometry_through_a_static_ancestor_and_the_mount():
     tf.add(1.0, '/odom', 'base_link', (2.0, 1.0, 0.0))
     np.testing.assert_allclose(tf.odom_at(1.0, 0.1).pose, [2.0, 1.0, 0.0])
     pose, flipped = tf.mount('laser')
-    np.testing.assert_allclose(pose, [0.2, 0.1, 0.5]) and flipped
-    assert flipped and tf.mount('camera') is None
+    np.testing.assert_allclose(pose, [0.2, 0.1, 0.5])
+    assert flipped is True and tf.mount('camera') is None
+    assert tf.mount('base_footprint')[1] is False
 
 
 def test_gap_and_backwards_time():
