@@ -82,8 +82,9 @@ class SlamToolboxNode(Node):
             self._detach_log_handler()
             raise
         p = self.params
-        if p.debug_logging:
+        if p.debug_logging:  # the ROS logger and the core's Python loggers it forwards
             self.get_logger().set_level(rclpy.logging.LoggingSeverity.DEBUG)
+            logging.getLogger('slam_py').setLevel(logging.DEBUG)
         self.stats: Counter = Counter()
         self.tf_buffer = TfBuffer(p.odom_frame, p.base_frame, p.tf_buffer_duration)
         self.mapper = Mapper(p)
@@ -424,28 +425,30 @@ def spin_until_shutdown(make_node, args: list[str] | None = None) -> int:
     """
     Run one node the rclpy way (Humble to Jazzy) until shut down; return the exit status.
 
-    rclpy.init, spin, then destroy and try_shutdown whatever happened; a bad parameter ends
-    with its message and status 2. rclpy's MultiThreadedExecutor costs more than it gives
-    here: callbacks only store messages, and scans and maps have threads of their own.
+    rclpy.init, spin, then destroy and try_shutdown whatever happened. A bad parameter while
+    the node is made ends with its message and status 2; an error while it runs is not a
+    refusal to start and propagates with its traceback. rclpy's MultiThreadedExecutor costs
+    more than it gives here: callbacks only store messages, and scans and maps have threads
+    of their own.
     """
     rclpy.init(args=args)
     node = None
-    status = 0
     try:
-        node = make_node()
+        try:
+            node = make_node()
+        except (ParameterError, ValueError) as err:
+            print(f'slam_py: refusing to start: {err}', file=sys.stderr)
+            return 2
         executor = SingleThreadedExecutor()
         executor.add_node(node)
         executor.spin()
-    except (ParameterError, ValueError) as err:
-        print(f'slam_py: refusing to start: {err}', file=sys.stderr)
-        status = 2
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
         if node is not None:
             node.destroy_node()
         rclpy.try_shutdown()
-    return status
+    return 0
 
 
 def main(args: list[str] | None = None, processing: str = 'async') -> int:
