@@ -1,5 +1,6 @@
 """Text laser logs: CARMEN, DP-SLAM and MRPT LASER2D readers."""
 
+import logging
 import math
 
 from conftest import ROOT
@@ -85,3 +86,18 @@ def test_mines_wheel_ticks_make_odometry(tmp_path):
     assert records[2].odom_pose[2] == pytest.approx(turn / 0.33)
     assert records[0].stamp == 1.0 and records[0].ranges[0] == 1.0
     assert records[0].mount.x == pytest.approx(0.145)
+
+
+def test_mines_bad_lines_warn_once(tmp_path, caplog):
+    """A CoreSLAM log's unreadable lines are counted and warned about once, as in the others."""
+    ranges = ' '.join(['1000'] * 682)
+    header = ' '.join(['0'] * 21)
+    good = [f'{t} 0 0 0 {header} {ranges}' for t in (1000000, 1100000, 1200000)]
+    path = tmp_path / 'run.dat'
+    path.write_text('\n'.join([good[0], '1050000 0 0 0 cut short', good[1], 'x 1 2',
+                               good[2], f'1300000 0 0 0 {header} {ranges} 7']) + '\n')
+    with caplog.at_level(logging.WARNING, logger='slam_py'):
+        assert len(list(read_log(path))) == 3
+    assert len(caplog.records) == 1 and 'run.dat:2' in caplog.records[0].getMessage()
+    stats = LogStats()
+    assert len(list(read_log(path, stats))) == 3 and stats.bad_lines == [2, 4, 6]

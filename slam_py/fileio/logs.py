@@ -88,13 +88,17 @@ def _robotlaser1(fields: list[str]) -> LaserRecord:
                        LaserMount(float(offset[0]), float(offset[1]), float(offset[2])), odom)
 
 
-def _parse_lines(path, stats: LogStats, keywords: tuple[str, ...], parse
+def _parse_lines(path, stats: LogStats, keywords: tuple[str, ...] | None, parse
                  ) -> Iterator[LaserRecord]:
-    """Yield parse(fields) for the lines starting with a keyword; count unreadable ones."""
+    """
+    Yield parse(fields) for the lines starting with a keyword; count unreadable ones.
+
+    :param keywords: the first words of the lines to parse; None parses every line.
+    """
     with open(path, encoding='ascii', errors='replace') as stream:
         for number, line in enumerate(stream, 1):
             fields = line.split()
-            if not fields or fields[0] not in keywords:
+            if not fields or (keywords is not None and fields[0] not in keywords):
                 continue
             try:
                 record = parse(fields)
@@ -216,15 +220,7 @@ def read_mines(path: str | os.PathLike[str], stats: LogStats | None = None,
         ranges[ranges <= 0.0] = np.nan  # no return
         return LaserRecord(int(fields[0]) * 1e-6, ranges, geometry, mount, state['pose'].copy())
 
-    with open(path, encoding='ascii', errors='replace') as stream:
-        for number, line in enumerate(stream, 1):
-            fields = line.split()
-            if not fields:
-                continue
-            try:
-                yield parse(fields)
-            except (ValueError, IndexError) as err:
-                (stats if stats is not None else LogStats()).note(os.fspath(path), number, err)
+    return _parse_lines(path, stats if stats is not None else LogStats(), None, parse)
 
 
 def read_log(path: str | os.PathLike[str], stats: LogStats | None = None
