@@ -22,8 +22,10 @@ slam_toolbox:
     use_map_saver: true
     mode: mapping  # or localization
 
-    # To continue a saved map at start: its file name, and either a start pose or the dock
-    # (its first node). If a pose is given it wins.
+    # To continue a saved map at start: its file name, then where the robot is in it. With
+    # map_start_at_dock: true it is at the map's first node (the dock), whatever
+    # map_start_pose says; otherwise at map_start_pose (default [0.0, 0.0, 0.0]).
+    # (slam_toolbox's own rule is the other way round: map_start_pose always wins.)
     # map_file_name: test_steve
     # map_start_pose: [0.0, 0.0, 0.0]
     # map_start_at_dock: true
