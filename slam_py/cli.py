@@ -10,7 +10,7 @@ import sys
 
 from slam_py.fileio.bags import BagError, BagReader, write_recording
 from slam_py.fileio.logs import LogFormatError, LogStats, read_log
-from slam_py.fileio.outputs import GraphFileError
+from slam_py.fileio.posegraph import GraphFileError
 from slam_py.params import load_params, ParameterError, SlamParams, specs_by_group
 
 PACKAGE_ROOT = Path(__file__).resolve().parent.parent

@@ -20,8 +20,8 @@ import numpy as np
 
 from slam_py.core.mapper import Mapper
 from slam_py.fileio.logs import LaserRecord
-from slam_py.fileio.outputs import (
-    render_png, write_atomic, write_json, write_map, write_pose_graph, write_tum)
+from slam_py.fileio.outputs import render_png, write_atomic, write_json, write_map, write_tum
+from slam_py.fileio.posegraph import write_pose_graph
 from slam_py.params import SlamParams
 
 _LOG = logging.getLogger(__name__)
@@ -131,5 +131,6 @@ def _write_outputs(mapper: Mapper, out: Path, *, source: str) -> dict:
         _LOG.warning('%s: no scan was accepted; no map written', source or 'replay')
     outputs['trajectory'] = write_tum(out / 'trajectory.tum', mapper.stamps(),
                                       mapper.poses()).name
-    outputs['pose_graph'] = write_pose_graph(out / 'posegraph.npz', mapper).name
+    graph_file = write_pose_graph(out / 'posegraph.npz', mapper.pose_graph_file())
+    outputs['pose_graph'] = graph_file.name
     return {'outputs': outputs, 'map_build_s': map_seconds}

@@ -9,7 +9,8 @@ from slam_py.cli import main, run_replay
 from slam_py.core.scan import LaserMount
 from slam_py.fileio.bags import BagError, BagReader, SKIP_STAMP_ORDER, write_recording
 from slam_py.fileio.logs import LaserRecord
-from slam_py.fileio.outputs import GraphFileError, read_pose_graph, write_atomic
+from slam_py.fileio.outputs import write_atomic
+from slam_py.fileio.posegraph import GraphFileError, read_pose_graph
 from slam_py.params import SlamParams
 from slam_py.replay import replay
 from slam_py.sim.lidar import SCAN_360
@@ -57,8 +58,8 @@ def test_replay_of_each_format_matches_ground_truth(storage, loop_records, tmp_p
     yaml_text = (out / 'map.yaml').read_text()
     assert 'image: map.pgm' in yaml_text and 'resolution: 0.05' in yaml_text
     graph = read_pose_graph(out / 'posegraph.npz')
-    np.testing.assert_allclose(graph['poses'], poses, atol=1e-5)
-    assert 'loop' in set(graph['edge_kinds'])
+    np.testing.assert_allclose(graph.poses, poses, atol=1e-5)
+    assert 'loop' in set(graph.edge_kinds)
 
 
 def test_laser_mount_and_upside_down_survive_the_bag(tmp_path, loop_records):

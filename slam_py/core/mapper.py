@@ -32,6 +32,7 @@ from slam_py.core.matcher import CorrelativeScanMatcher, MatcherConfig, MatchRes
 from slam_py.core.scan import (
     LaserMount, scan_to_points, ScanGeometry, ScanPoints, ScanRejected)
 from slam_py.core.se2 import compose, inverse, relative, transform_points
+from slam_py.fileio.posegraph import PoseGraphFile
 from slam_py.graph import EDGE_LINK, EDGE_LOOP, EDGE_SEQUENTIAL, PoseGraph
 from slam_py.params import SlamParams
 
@@ -386,28 +387,25 @@ class Mapper:
     # -- restoring a saved graph -----------------------------------------------------------
 
     @classmethod
-    def from_pose_graph(cls, arrays: dict[str, np.ndarray], params: SlamParams,
-                        **options) -> Mapper:
+    def from_pose_graph(cls, record: PoseGraphFile, params: SlamParams, **options) -> Mapper:
         """
-        Rebuild a Mapper from a saved pose graph (fileio.outputs.read_pose_graph).
+        Rebuild a Mapper from a saved pose graph (fileio.posegraph.PoseGraphFile).
 
         Mapping continues from the first node (map_start_at_dock) or from map_start_pose:
         the next scan is placed there and matched against the saved scans nearest to it.
         """
         mapper = cls(params, **options)
-        hit_at, free_at = arrays['hit_offsets'], arrays['free_offsets']
-        for i, stamp in enumerate(arrays['stamps']):
-            hits = arrays['hits'][hit_at[i]:hit_at[i + 1]]
-            scan = ScanPoints(hits, arrays['free_ends'][free_at[i]:free_at[i + 1]],
-                              arrays['origins'][i], Counter(), len(hits))
-            pose = arrays['poses'][i]
-            mapper.nodes.append(Node(i, float(stamp), arrays['odom_poses'][i], pose, scan, 1.0,
+        for i, stamp in enumerate(record.stamps):
+            hits = record.hits[i]
+            scan = ScanPoints(hits, record.free_ends[i], record.origins[i], Counter(), len(hits))
+            pose = record.poses[i]
+            mapper.nodes.append(Node(i, float(stamp), record.odom_poses[i], pose, scan, 1.0,
                                      np.eye(3) * 1e-4, hits.mean(axis=0)))
             mapper.graph.add_node(i, pose)
             mapper.index.add(i, mapper._store_position(i))
         for (a, b), kind, measurement, covariance in zip(
-                arrays['edge_nodes'], arrays['edge_kinds'], arrays['edge_measurements'],
-                arrays['edge_covariances']):
+                record.edge_nodes, record.edge_kinds, record.edge_measurements,
+                record.edge_covariances):
             mapper.graph.add_measured_edge(int(a), int(b), measurement, covariance, str(kind))
             mapper.adjacency[int(a)].add(int(b))
             mapper.adjacency[int(b)].add(int(a))
@@ -420,6 +418,17 @@ class Mapper:
         for i in sorted(near[:params.scan_buffer_size]):
             mapper.chain.add(mapper._chain_scan(i))
         return mapper
+
+    def pose_graph_file(self) -> PoseGraphFile:
+        """Return the graph as the record a pose-graph file holds (fileio.posegraph)."""
+        nodes, edges = self.nodes, self.graph.edges
+        return PoseGraphFile(
+            self.stamps(), self.poses(), np.array([n.odom_pose for n in nodes]).reshape(-1, 3),
+            np.array([n.scan.origin for n in nodes]).reshape(-1, 2),
+            tuple(n.scan.hits for n in nodes), tuple(n.scan.free_ends for n in nodes),
+            np.array([(e.a, e.b) for e in edges], dtype=np.int64).reshape(-1, 2),
+            tuple(e.kind for e in edges), np.array([e.measurement for e in edges]).reshape(-1, 3),
+            np.array([e.covariance for e in edges]).reshape(-1, 3, 3), self.params.as_dict())
 
     # -- queries -----------------------------------------------------------------------------
 

@@ -1,9 +1,9 @@
 """
-Files slam_py writes: map_server maps, a picture, TUM trajectories, reports, pose graphs.
+Files slam_py writes: map_server maps, a picture, TUM trajectories, reports.
 
 Every file is written atomically (a temporary file in the same folder, then a rename), so
-a reader never sees half a file and an interrupted write leaves the old one. The pose graph
-is an .npz of plain arrays (read back with allow_pickle=False: nothing is unpickled).
+a reader never sees half a file and an interrupted write leaves the old one. Pose graphs
+have their own module, fileio/posegraph.py.
 """
 
 from __future__ import annotations
@@ -23,13 +23,8 @@ from slam_py.core.se2 import quaternion_of
 # map_server's trinary image values and thresholds, as map_saver writes them
 PGM_OCCUPIED, PGM_FREE, PGM_UNKNOWN = 0, 254, 205
 OCCUPIED_THRESH, FREE_THRESH = 0.65, 0.25
-GRAPH_FORMAT = 'slam_py.posegraph.v1'
 _UMASK = os.umask(0)
 os.umask(_UMASK)
-
-
-class GraphFileError(ValueError):
-    """A pose-graph file that is not one slam_py wrote, or is damaged."""
 
 
 def write_atomic(path: str | os.PathLike[str], data: bytes) -> Path:
@@ -138,56 +133,3 @@ def write_json(path: str | os.PathLike[str], data) -> Path:
     """Write JSON (indented, sorted keys) atomically."""
     return write_atomic(path, (json.dumps(data, indent=2, sort_keys=True, default=float)
                                + '\n').encode())
-
-
-def write_pose_graph(path: str | os.PathLike[str], mapper) -> Path:
-    """Save the Mapper's nodes, scans and edges as an .npz of plain arrays."""
-    nodes = mapper.nodes
-    hits = [n.scan.hits for n in nodes]
-    frees = [n.scan.free_ends for n in nodes]
-    edges = mapper.graph.edges
-    arrays = {
-        'format': np.array(GRAPH_FORMAT),
-        'params': np.array(json.dumps(mapper.params.as_dict(), default=list)),
-        'stamps': np.array([n.stamp for n in nodes]),
-        'poses': mapper.poses(),
-        'odom_poses': np.array([n.odom_pose for n in nodes]).reshape(-1, 3),
-        'origins': np.array([n.scan.origin for n in nodes]).reshape(-1, 2),
-        'hit_offsets': np.cumsum([0] + [len(h) for h in hits]),
-        'hits': np.vstack(hits) if hits else np.zeros((0, 2)),
-        'free_offsets': np.cumsum([0] + [len(f) for f in frees]),
-        'free_ends': np.vstack(frees) if frees else np.zeros((0, 2)),
-        'edge_nodes': np.array([(e.a, e.b) for e in edges], dtype=np.int64).reshape(-1, 2),
-        'edge_kinds': np.array([e.kind for e in edges], dtype='U16'),
-        'edge_measurements': np.array([e.measurement for e in edges]).reshape(-1, 3),
-        'edge_covariances': np.array([e.covariance for e in edges]).reshape(-1, 3, 3),
-    }
-    path = Path(path)
-    tmp = path.with_name(f'.{path.name}.building')
-    with open(tmp, 'wb') as stream:
-        np.savez_compressed(stream, **arrays)
-    data = tmp.read_bytes()
-    tmp.unlink()
-    return write_atomic(path, data)
-
-
-def read_pose_graph(path: str | os.PathLike[str]) -> dict[str, np.ndarray]:
-    """Load a pose-graph file as arrays, refusing anything that is not a valid one."""
-    try:
-        with np.load(path, allow_pickle=False) as data:
-            arrays = {k: data[k] for k in data.files}
-    except (OSError, ValueError, zlib.error) as err:
-        msg = f'{path}: not a readable pose-graph file: {err}'
-        raise GraphFileError(msg) from err
-    if str(arrays.get('format', '')) != GRAPH_FORMAT:
-        msg = f'{path}: not a {GRAPH_FORMAT} file'
-        raise GraphFileError(msg)
-    n = len(arrays['stamps'])
-    shapes_ok = (arrays['poses'].shape == (n, 3) and arrays['odom_poses'].shape == (n, 3)
-                 and arrays['hit_offsets'].shape == (n + 1,)
-                 and arrays['hit_offsets'][-1] == len(arrays['hits'])
-                 and np.all(arrays['edge_nodes'] < max(n, 1)))
-    if not shapes_ok:
-        msg = f'{path}: inconsistent pose-graph arrays'
-        raise GraphFileError(msg)
-    return arrays

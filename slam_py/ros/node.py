@@ -33,8 +33,8 @@ from slam_py.core.mapper import Mapper
 from slam_py.core.scan import LaserMount
 from slam_py.core.se2 import z_down
 from slam_py.core.tf_buffer import TfBuffer
-from slam_py.fileio.outputs import (
-    GraphFileError, read_pose_graph, write_map, write_pose_graph)
+from slam_py.fileio.outputs import write_map
+from slam_py.fileio.posegraph import GraphFileError, read_pose_graph, write_pose_graph
 from slam_py.params import DEFAULT_NODE_NAME, ParameterError
 from slam_py.ros import conversions as conv
 from slam_py.ros.parameters import declare_slam_parameters, RosLogHandler
@@ -345,7 +345,8 @@ class SlamToolboxNode(Node):
         path = _npz(self.get_parameter('posegraph_path').value)
         try:
             with self._mapper_lock:
-                written = write_pose_graph(path, self.mapper)
+                record = self.mapper.pose_graph_file()
+            written = write_pose_graph(path, record)
         except OSError as err:
             response.success, response.message = False, f'cannot write {path}: {err}'
             return response
@@ -353,8 +354,8 @@ class SlamToolboxNode(Node):
         return response
 
     def _restore(self, path: Path) -> None:
-        arrays = read_pose_graph(path)  # refuses a bad file before anything changes
-        mapper = Mapper.from_pose_graph(arrays, self.params)
+        record = read_pose_graph(path)  # refuses a bad file before anything changes
+        mapper = Mapper.from_pose_graph(record, self.params)
         self._replace_mapper(mapper)
 
     def _replace_mapper(self, mapper: Mapper) -> None:
