@@ -1,5 +1,6 @@
 """Text laser logs: CARMEN, DP-SLAM and MRPT LASER2D readers."""
 
+import logging
 import math
 
 from conftest import ROOT
@@ -7,7 +8,7 @@ import numpy as np
 import pytest
 from slam_py.fileio.logs import LogFormatError, LogStats, read_log
 
-DATASETS = ROOT.parent / 'shared' / 'datasets'
+EXCERPTS = ROOT / 'test' / 'data'  # cut from the real recordings, see its README.md
 
 
 def test_carmen_flaser_with_laser_offset(tmp_path):
@@ -55,15 +56,15 @@ def test_unknown_format_is_refused(tmp_path):
 
 
 def test_real_recordings_read_completely():
-    """The shared recordings read with their documented scan counts and beam layouts."""
-    expected = {'mit-csail/mit-csail.clf': (1988, 361, 0),
-                'dpslam_duke/loop5.log': (551, 181, 0),
-                'mrpt_malaga/sena_one_loop.laser2d.txt': (224, 361, 0),
-                'coreslam_mines/exp1.dat': (756, 682, 0),
-                'coreslam_mines/test_lab.dat': (590, 682, 1)}  # its last line is cut short
+    """Excerpts of the real recordings read with their scan counts and beam layouts."""
+    expected = {'mit-csail-head.clf': (10, 361, 0),
+                'duke-loop5-head.log': (10, 181, 0),
+                'malaga-sena-head.laser2d.txt': (10, 361, 0),
+                'mines-exp1-head.dat': (10, 682, 0),
+                'test_lab-head.dat': (10, 682, 1)}  # its last line is cut short
     for rel, (scans, beams, bad) in expected.items():
         stats = LogStats()
-        records = list(read_log(DATASETS / rel, stats))
+        records = list(read_log(EXCERPTS / rel, stats))
         assert len(records) == scans and len(stats.bad_lines) == bad, rel
         assert all(r.ranges.shape == (beams,) for r in records), rel
         stamps = np.array([r.stamp for r in records])
@@ -85,3 +86,18 @@ def test_mines_wheel_ticks_make_odometry(tmp_path):
     assert records[2].odom_pose[2] == pytest.approx(turn / 0.33)
     assert records[0].stamp == 1.0 and records[0].ranges[0] == 1.0
     assert records[0].mount.x == pytest.approx(0.145)
+
+
+def test_mines_bad_lines_warn_once(tmp_path, caplog):
+    """A CoreSLAM log's unreadable lines are counted and warned about once, as in the others."""
+    ranges = ' '.join(['1000'] * 682)
+    header = ' '.join(['0'] * 21)
+    good = [f'{t} 0 0 0 {header} {ranges}' for t in (1000000, 1100000, 1200000)]
+    path = tmp_path / 'run.dat'
+    path.write_text('\n'.join([good[0], '1050000 0 0 0 cut short', good[1], 'x 1 2',
+                               good[2], f'1300000 0 0 0 {header} {ranges} 7']) + '\n')
+    with caplog.at_level(logging.WARNING, logger='slam_py'):
+        assert len(list(read_log(path))) == 3
+    assert len(caplog.records) == 1 and 'run.dat:2' in caplog.records[0].getMessage()
+    stats = LogStats()
+    assert len(list(read_log(path, stats))) == 3 and stats.bad_lines == [2, 4, 6]

@@ -9,7 +9,8 @@ from slam_py.cli import main, run_replay
 from slam_py.core.scan import LaserMount
 from slam_py.fileio.bags import BagError, BagReader, SKIP_STAMP_ORDER, write_recording
 from slam_py.fileio.logs import LaserRecord
-from slam_py.fileio.outputs import GraphFileError, read_pose_graph, write_atomic
+from slam_py.fileio.outputs import write_atomic
+from slam_py.fileio.posegraph import GraphFileError, read_pose_graph
 from slam_py.params import SlamParams
 from slam_py.replay import replay
 from slam_py.sim.lidar import SCAN_360
@@ -61,8 +62,8 @@ def test_replay_of_each_format_matches_ground_truth(storage, loop_records, tmp_p
     yaml_text = (out / 'map.yaml').read_text()
     assert 'image: map.pgm' in yaml_text and 'resolution: 0.05' in yaml_text
     graph = read_pose_graph(out / 'posegraph.npz')
-    np.testing.assert_allclose(graph['poses'], poses, atol=1e-5)
-    assert 'loop' in set(graph['edge_kinds'])
+    np.testing.assert_allclose(graph.poses, poses, atol=1e-5)
+    assert 'loop' in set(graph.edge_kinds)
 
 
 def test_laser_mount_and_upside_down_survive_the_bag(tmp_path, loop_records):
@@ -147,13 +148,13 @@ def test_pose_graph_files_are_validated(tmp_path):
 
 
 def test_handheld_ros1_bag_maps_without_odometry(tmp_path):
-    """The shared hand-held ROS 1 bag (no /tf at all) maps once odometry is off."""
-    bag = ROOT.parent / 'shared' / 'datasets' / 'scan_tools_demo' / 'laser_scan_matcher_demo.bag'
+    """A real hand-held ROS 1 bag (no /tf at all) maps once odometry is off."""
+    bag = ROOT / 'test' / 'data' / 'handheld-head.bag'  # its first 16 s, see the README there
     with pytest.raises(BagError, match='--no-odometry'):
         run_replay(bag, tmp_path / 'a', SlamParams(), progress=False)
     report = run_replay(bag, tmp_path / 'b', SlamParams().replace(use_odometry=False),
                         progress=False)
-    assert report['scans_read'] == 360 and report['scans_accepted'] >= 10
+    assert report['scans_read'] == 161 and report['scans_accepted'] >= 5
     pgm = (tmp_path / 'b' / 'map.pgm').read_bytes()
     width, height = (int(v) for v in pgm.split(b'\n')[1].split())
     cells = np.frombuffer(pgm[-width * height:], np.uint8)

@@ -14,6 +14,16 @@ Time going backwards on a link (a recording restarted) clears the dynamic buffer
 Bounded: only links on those chains keep a history (every other /tf link keeps its parent
 and newest sample, so a chain found later starts with it); chains are at most MAX_CHAIN links
 and at most MAX_FRAMES frames are remembered.
+
+The interpolation rule, one for every dynamic link of the node (odom -> base_frame above
+all) and for the offline replay's odometry
+(fileio.bags.OdometryTrack), so both accept the same scans from the same data
+(odometry_at below):
+- a scan between two odometry transforms gets the pose interpolated between them (linear
+  in x and y, the short way round in yaw), unless they are more than ODOMETRY_GAP apart and
+  the scan is more than the tolerance (transform_timeout) from both: a gap, no pose;
+- a scan before the first or after the last transform gets that transform's pose if it is
+  within the tolerance of it (no extrapolation), otherwise none.
 """
 
 from __future__ import annotations
@@ -21,6 +31,7 @@ from __future__ import annotations
 from collections import deque
 from dataclasses import dataclass
 import threading
+from typing import Sequence
 
 import numpy as np
 
@@ -40,31 +51,44 @@ class Lookup:
     gap: float = 0.0
 
 
-def _interpolate(samples: deque, stamp: float, tolerance: float, link: str) -> Lookup:
-    """Return one dynamic link's pose at stamp from its (stamp, pose) samples."""
-    if not samples:
-        return Lookup(None, f'no {link} transform yet')
-    first, last = samples[0][0], samples[-1][0]
+def odometry_at(stamps: np.ndarray, poses: Sequence[np.ndarray], stamp: float,
+                tolerance: float, what: str = 'odometry') -> Lookup:
+    """
+    Return the odometry pose at a stamp by the module's rule, or why there is none.
+
+    :param stamps: the odometry stamps (s), increasing, at least one.
+    :param poses: the odometry pose [x, y, yaw] at each stamp.
+    :param tolerance: how far (s) a scan may be from the nearest odometry (transform_timeout).
+    :param what: the link's name, for the reasons.
+    """
+    first, last = stamps[0], stamps[-1]
     if stamp > last:
         if stamp - last <= tolerance:
-            return Lookup(samples[-1][1].copy())
-        return Lookup(None, f'the newest {link} is older than the scan', stamp - last)
+            return Lookup(np.array(poses[-1], dtype=float))
+        return Lookup(None, f'the newest {what} is older than the scan', stamp - last)
     if stamp < first:
         if first - stamp <= tolerance:
-            return Lookup(samples[0][1].copy())
-        return Lookup(None, f'the scan is older than the buffered {link}', first - stamp)
-    stamps = np.fromiter((s for s, _ in samples), float, len(samples))
+            return Lookup(np.array(poses[0], dtype=float))
+        return Lookup(None, f'the scan is older than the buffered {what}', first - stamp)
     i = int(np.searchsorted(stamps, stamp))
     if stamps[i] == stamp:
-        return Lookup(samples[i][1].copy())
-    t0, p0 = samples[i - 1]
-    t1, p1 = samples[i]
+        return Lookup(np.array(poses[i], dtype=float))
+    t0, t1 = stamps[i - 1], stamps[i]
     if t1 - t0 > ODOMETRY_GAP and min(stamp - t0, t1 - stamp) > tolerance:
-        return Lookup(None, f'the scan falls in a gap of {link}', t1 - t0)
+        return Lookup(None, f'the scan falls in a gap of {what}', t1 - t0)
+    p0, p1 = np.asarray(poses[i - 1], dtype=float), np.asarray(poses[i], dtype=float)
     f = (stamp - t0) / (t1 - t0)
     pose = p0 + f * (p1 - p0)
     pose[2] = wrap_angle(p0[2] + f * wrap_angle(p1[2] - p0[2]))
     return Lookup(pose)
+
+
+def _interpolate(samples: deque, stamp: float, tolerance: float, link: str) -> Lookup:
+    """Return one dynamic link's pose at stamp from its (stamp, pose) samples (odometry_at)."""
+    if not samples:
+        return Lookup(None, f'no {link} transform yet')
+    stamps = np.fromiter((s for s, _ in samples), float, len(samples))
+    return odometry_at(stamps, [p for _, p in samples], stamp, tolerance, link)
 
 
 class TfBuffer:

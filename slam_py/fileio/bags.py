@@ -23,8 +23,9 @@ from rosbags.highlevel import AnyReader
 from rosbags.typesys import get_types_from_msg, get_typestore, Stores
 
 from slam_py.core.scan import LaserMount, ScanGeometry
-from slam_py.core.se2 import compose, wrap_angle, yaw_of, z_down
-from slam_py.core.tf_buffer import TfBuffer
+from slam_py.core.se2 import compose, quaternion_of, yaw_of, z_down
+from slam_py.core.stamps import sec_nanosec, to_nanoseconds, to_seconds
+from slam_py.core.tf_buffer import odometry_at, TfBuffer
 from slam_py.fileio.logs import LaserRecord
 
 LASER_TYPES = ('sensor_msgs/msg/LaserScan', 'sensor_msgs/msg/MultiEchoLaserScan')
@@ -41,7 +42,7 @@ class BagError(ValueError):
 
 
 def _stamp(header) -> float:
-    return header.stamp.sec + header.stamp.nanosec * 1e-9
+    return to_seconds(header.stamp.sec, header.stamp.nanosec)
 
 
 def _pose2(transform) -> np.ndarray:
@@ -55,27 +56,16 @@ def _frame(name: str) -> str:
 
 @dataclass
 class OdometryTrack:
-    """Odometry poses over time, interpolated at any stamp within tolerance of the data."""
+    """Odometry poses over time, looked up by the TF buffer's rule (core.tf_buffer)."""
 
     stamps: np.ndarray
     poses: np.ndarray
 
     def at(self, stamp: float, tolerance: float) -> np.ndarray | None:
-        """Return the pose at stamp (linear in x, y and on the circle in theta), or None."""
+        """Return the pose at stamp, or None, exactly as the node's TfBuffer.odom_at would."""
         if len(self.stamps) == 0:
             return None
-        i = int(np.searchsorted(self.stamps, stamp))
-        if i == 0 or i == len(self.stamps):
-            k = 0 if i == 0 else len(self.stamps) - 1
-            return self.poses[k].copy() if abs(self.stamps[k] - stamp) <= tolerance else None
-        t0, t1 = self.stamps[i - 1], self.stamps[i]
-        if stamp - t0 > tolerance and t1 - stamp > tolerance and t1 - t0 > 2 * tolerance:
-            return None  # a gap in the odometry around this scan
-        f = 0.0 if t1 == t0 else (stamp - t0) / (t1 - t0)
-        p0, p1 = self.poses[i - 1], self.poses[i]
-        pose = p0 + f * (p1 - p0)
-        pose[2] = wrap_angle(p0[2] + f * wrap_angle(p1[2] - p0[2]))
-        return pose
+        return odometry_at(self.stamps, self.poses, stamp, tolerance).pose
 
 
 @dataclass(frozen=True)
@@ -253,13 +243,6 @@ def _ranges(msg, msgtype: str) -> np.ndarray:
     return np.asarray(msg.ranges, dtype=float)
 
 
-def _quaternion(yaw: float, upside_down: bool = False):
-    """Return (x, y, z, w) of a yaw, rolled by pi when upside down."""
-    if upside_down:
-        return (math.cos(yaw / 2), math.sin(yaw / 2), 0.0, 0.0)
-    return (0.0, 0.0, math.sin(yaw / 2), math.cos(yaw / 2))
-
-
 class _Messages:
     """Build the messages of one typestore (ROS 2 Jazzy or ROS 1 Noetic)."""
 
@@ -272,15 +255,14 @@ class _Messages:
         self.t = self.store.types
 
     def header(self, stamp: float, frame: str, seq: int = 0):
-        sec = int(math.floor(stamp))
-        time_type = self.t['builtin_interfaces/msg/Time']
-        stamp_msg = time_type(sec=sec, nanosec=int(round((stamp - sec) * 1e9)) % 1000000000)
+        sec, nanosec = sec_nanosec(stamp)
+        stamp_msg = self.t['builtin_interfaces/msg/Time'](sec=sec, nanosec=nanosec)
         if self.ros1:
             return self.t['std_msgs/msg/Header'](seq=seq, stamp=stamp_msg, frame_id=frame)
         return self.t['std_msgs/msg/Header'](stamp=stamp_msg, frame_id=frame)
 
     def transform(self, stamp, parent, child, pose, upside_down=False):
-        qx, qy, qz, qw = _quaternion(float(pose[2]), upside_down)
+        qx, qy, qz, qw = quaternion_of(float(pose[2]), upside_down)
         t = self.t
         return t['geometry_msgs/msg/TransformStamped'](
             header=self.header(stamp, parent), child_frame_id=child,
@@ -336,7 +318,7 @@ def write_recording(path: str | os.PathLike[str], records, *, storage: str = 'mc
         kwargs = {'latching': 1} if ros1 else {}
         static = writer.add_connection('/tf_static', TF_TYPE, typestore=make.store, **kwargs)
         for rec in records:
-            stamp_ns = int(round(rec.stamp * 1e9))
+            stamp_ns = to_nanoseconds(rec.stamp)
             if count == 0:
                 mount = rec.mount
                 msg = make.tf([make.transform(rec.stamp, base_frame, laser_frame,

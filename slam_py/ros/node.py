@@ -34,8 +34,8 @@ from slam_py.core.mapper import Mapper
 from slam_py.core.scan import LaserMount
 from slam_py.core.se2 import z_down
 from slam_py.core.tf_buffer import TfBuffer
-from slam_py.fileio.outputs import (
-    GraphFileError, read_pose_graph, write_map, write_pose_graph)
+from slam_py.fileio.outputs import write_map
+from slam_py.fileio.posegraph import GraphFileError, read_pose_graph, write_pose_graph
 from slam_py.params import DEFAULT_NODE_NAME, ParameterError
 from slam_py.ros import conversions as conv
 from slam_py.ros.common import MAP_QOS, spin_until_shutdown, TF_QOS, TF_STATIC_QOS
@@ -94,8 +94,9 @@ class SlamToolboxNode(LifecycleNode):
             self._detach_log_handler()
             raise
         p = self.params
-        if p.debug_logging:
+        if p.debug_logging:  # the ROS logger and the core's Python loggers it forwards
             self.get_logger().set_level(rclpy.logging.LoggingSeverity.DEBUG)
+            logging.getLogger('slam_py').setLevel(logging.DEBUG)
         self.stats: Counter = Counter()
         self._configured = False
         self._active = False
@@ -524,7 +525,8 @@ class SlamToolboxNode(LifecycleNode):
             return response
         try:
             with self._mapper_lock:
-                written = write_pose_graph(path, self.mapper)
+                record = self.mapper.pose_graph_file()
+            written = write_pose_graph(path, record)
         except OSError as err:
             self.get_logger().error(f'serialize_map: cannot write {path}: {err}')
             return response
@@ -533,8 +535,8 @@ class SlamToolboxNode(LifecycleNode):
         return response
 
     def _restore(self, path: Path, params) -> None:
-        arrays = read_pose_graph(path)  # refuses a bad file before anything changes
-        mapper = Mapper.from_pose_graph(arrays, params)
+        record = read_pose_graph(path)  # refuses a bad file before anything changes
+        mapper = Mapper.from_pose_graph(record, params)
         self._replace_mapper(mapper)
 
     def _replace_mapper(self, mapper: Mapper) -> None:
