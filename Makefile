@@ -28,6 +28,7 @@ bench: setup
 	$(PY) bench/matcher.py
 	$(PY) bench/grid.py
 	$(PY) bench/slam.py
+	$(PY) bench/loops.py
 	$(ISOLATED) $(PY) bench/node.py
 
 # Re-pin the transitive set after changing requirements.txt.

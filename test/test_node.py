@@ -197,8 +197,9 @@ def test_serialize_reset_and_deserialize(loop_session, tmp_path):
                          SerializePoseGraph.Request(filename=str(tmp_path / 'graph')))
     assert saved.result == SerializePoseGraph.Response.RESULT_SUCCESS
     assert (tmp_path / 'graph.npz').stat().st_size > 0
+    (tmp_path / 'a_file').write_text('not a folder')
     unwritable = session.call(SerializePoseGraph, '/slam_toolbox/serialize_map',
-                              SerializePoseGraph.Request(filename=str(tmp_path / 'no' / 'g')))
+                              SerializePoseGraph.Request(filename=str(tmp_path / 'a_file' / 'g')))
     assert unwritable.result == SerializePoseGraph.Response.RESULT_FAILED_TO_WRITE_FILE
     reset = session.call(Reset, '/slam_toolbox/reset', Reset.Request(pause_new_measurements=True))
     assert reset.result == Reset.Response.RESULT_SUCCESS

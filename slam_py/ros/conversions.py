@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import array
-import math
 from typing import TYPE_CHECKING
 
 from builtin_interfaces.msg import Time
