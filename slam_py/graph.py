@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import gtsam
 import numpy as np
 
-from slam_py.core.se2 import relative
+from slam_py.core.se2 import pose_difference, relative
 
 EDGE_SEQUENTIAL = 'sequential'
 EDGE_LINK = 'link'
@@ -83,7 +83,6 @@ class PoseGraph:
         self.solver = solver
         self.edges: list[Edge] = []  # the active edges, in the order they were added
         self.removed: list[Edge] = []  # edges switched off by remove_edge
-        self._graph = gtsam.NonlinearFactorGraph()
         self._initial = gtsam.Values()
         self._isam = self._new_isam()
         self._pending_graph = gtsam.NonlinearFactorGraph()
@@ -93,7 +92,6 @@ class PoseGraph:
         self._factors: dict[int, gtsam.NonlinearFactor] = {}  # id(edge) -> its factor
         self._isam_slot: dict[int, int] = {}  # id(edge) -> its factor index in iSAM2
         self._pending_edges: list[tuple[int, Edge]] = []  # (slot in pending graph, edge)
-        self._graph_stale = False  # an edge was removed: rebuild _graph before a batch solve
 
     @staticmethod
     def _new_isam() -> gtsam.ISAM2:
@@ -116,7 +114,6 @@ class PoseGraph:
             prior = gtsam.PriorFactorPose2(0, _pose(pose),
                                            gtsam.noiseModel.Diagonal.Sigmas(_PRIOR_SIGMAS))
             self._pending_graph.add(prior)
-            self._graph.add(prior)
             self._prior = prior
         self._n_nodes += 1
 
@@ -140,7 +137,6 @@ class PoseGraph:
                                           _noise(edge.covariance, robust))
         self._pending_edges.append((self._pending_graph.size(), edge))
         self._pending_graph.add(factor)
-        self._graph.add(factor)
         self._factors[id(edge)] = factor
         self.edges.append(edge)
         return edge
@@ -153,13 +149,16 @@ class PoseGraph:
         del self._factors[id(edge)]
         self._isam.update(gtsam.NonlinearFactorGraph(), gtsam.Values(),
                           [self._isam_slot.pop(id(edge))])
-        self._graph_stale = True
 
-    def residual(self, edge: Edge, poses: np.ndarray) -> tuple[float, float]:
-        """Return how far poses disagree with an edge: (translation m, rotation rad)."""
-        predicted = _pose(poses[edge.a]).between(_pose(poses[edge.b]))
-        error = _pose(edge.measurement).between(predicted)
-        return float(np.hypot(error.x(), error.y())), abs(float(error.theta()))
+    @staticmethod
+    def residuals(edges: list[Edge], poses: np.ndarray) -> np.ndarray:
+        """Return how far poses disagree with each edge: (K, 2) of [translation m, rad]."""
+        if not edges:
+            return np.zeros((0, 2))
+        a = np.array([e.a for e in edges])
+        b = np.array([e.b for e in edges])
+        measured = np.array([e.measurement for e in edges])
+        return pose_difference(measured, relative(poses[a], poses[b]))
 
     def update(self) -> None:
         """Fold the pending nodes and edges into iSAM2 (cheap; no estimate is read)."""
@@ -188,12 +187,10 @@ class PoseGraph:
         self._pending_graph = gtsam.NonlinearFactorGraph()
         self._pending_values = gtsam.Values()
         self._pending_edges = []
-        if self._graph_stale:
-            self._graph = gtsam.NonlinearFactorGraph()
-            self._graph.add(self._prior)
-            for edge in self.edges:
-                self._graph.add(self._factors[id(edge)])
-            self._graph_stale = False
+        graph = gtsam.NonlinearFactorGraph()  # the prior, then every active edge in order
+        graph.add(self._prior)
+        for edge in self.edges:
+            graph.add(self._factors[id(edge)])
         guess = self._initial
         if self._isam.size():
             guess = self._isam.calculateEstimate()
@@ -201,10 +198,9 @@ class PoseGraph:
                 guess.insert(key, self._initial.atPose2(key))
         params = gtsam.LevenbergMarquardtParams()
         params.setMaxIterations(50)
-        estimate = gtsam.LevenbergMarquardtOptimizer(self._graph, guess, params).optimize()
+        estimate = gtsam.LevenbergMarquardtOptimizer(graph, guess, params).optimize()
         self._isam = self._new_isam()
-        slots = self._isam.update(self._graph, estimate).getNewFactorsIndices()
-        # _graph holds the prior, then every active edge in order
+        slots = self._isam.update(graph, estimate).getNewFactorsIndices()
         self._isam_slot = {id(edge): int(slots[k + 1]) for k, edge in enumerate(self.edges)}
         return estimate
 

@@ -9,6 +9,8 @@ from slam_py.core.loop import (
     REJECT_INCONSISTENT)
 from slam_py.core.mapper import Mapper
 from slam_py.core.matcher import CorrelativeScanMatcher, MatcherConfig, runner_up
+from slam_py.core.scan import scan_to_points
+from slam_py.core.se2 import transform_points
 from slam_py.graph import EDGE_LOOP, EDGE_SEQUENTIAL, PoseGraph
 from slam_py.params import SlamParams
 from slam_py.sim.lidar import cast, SCAN_360
@@ -73,20 +75,14 @@ def test_branch_and_bound_reports_the_exhaustive_runner_up(seed):
 def _match_in(world, pose, predicted):
     """Loop-match a scan taken at pose against scans of the same world around it."""
     rng = np.random.default_rng(1)
-    model = SCAN_360
-    angles = model.angle_min + model.angle_increment * np.arange(model.n_beams)
+    geometry = geometry_of(SCAN_360)
 
     def points(at):
-        r = cast(world, at, model, rng)
-        ok = np.isfinite(r)
-        return np.stack([r[ok] * np.cos(angles[ok]), r[ok] * np.sin(angles[ok])], axis=1)
+        return scan_to_points(cast(world, at, SCAN_360, rng), geometry,
+                              max_laser_range=SCAN_360.range_max).hits
 
-    reference = []
-    for dx in np.linspace(-1.0, 1.0, 5):
-        at = pose + np.array([dx, 0.0, 0.0])
-        c, s = math.cos(at[2]), math.sin(at[2])
-        local = points(at)
-        reference.append(local @ np.array([[c, s], [-s, c]]) + at[:2])
+    reference = [transform_points(at, points(at))
+                 for at in (pose + np.array([dx, 0.0, 0.0]) for dx in np.linspace(-1.0, 1.0, 5))]
     matcher = CorrelativeScanMatcher(LOOP_CONFIG)
     return matcher.match(points(pose), predicted, np.vstack(reference), penalize=False,
                          refine=False, branch_and_bound=True, distinct=DISTINCT)
@@ -178,7 +174,7 @@ def test_removed_edge_leaves_the_solution(solver):
                            np.diag([1e-3, 1e-3, 1e-4]), EDGE_LOOP)
     bent = graph.optimize()
     assert np.abs(bent - want).max() > 0.1  # the wrong edge bends the chain
-    assert graph.residual(wrong, want)[0] > 1.0
+    assert graph.residuals([wrong], want)[0, 0] > 1.0
     graph.remove_edge(wrong)
     assert wrong not in graph.edges and graph.removed == [wrong]
     np.testing.assert_allclose(graph.optimize(), want, atol=1e-6)

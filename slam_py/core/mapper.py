@@ -32,7 +32,7 @@ from slam_py.core.loop import (
 from slam_py.core.matcher import CorrelativeScanMatcher, MatcherConfig, MatchResult
 from slam_py.core.scan import (
     LaserMount, scan_to_points, ScanGeometry, ScanPoints, ScanRejected)
-from slam_py.core.se2 import compose, inverse, relative, transform_points, wrap_angle
+from slam_py.core.se2 import compose, inverse, pose_difference, relative, transform_points
 from slam_py.fileio.posegraph import PoseGraphFile
 from slam_py.graph import EDGE_LINK, EDGE_LOOP, EDGE_SEQUENTIAL, PoseGraph
 from slam_py.params import SlamParams
@@ -404,8 +404,7 @@ class Mapper:
         builds up with the graph path between the scan and the chain's closest node, so
         the correction must stay within consistency_limit of that path's length.
         """
-        step = relative(self.nodes[node_id].pose, pose)
-        correction = (float(np.hypot(step[0], step[1])), float(abs(wrap_angle(step[2]))))
+        correction = tuple(float(v) for v in pose_difference(self.nodes[node_id].pose, pose))
         closest, _ = self._closest(chain, node_id, pose)
         need = path_needed(correction, self.params)
         length = graph_path_at_least(node_id, closest, self.adjacency, self.positions(),
@@ -421,26 +420,22 @@ class Mapper:
         A true loop agrees with the rest of the graph once it is solved; a false one that
         conflicts with other loops and links keeps a residual of decimetres or degrees.
         """
-        p = self.params
+        limits = np.array([self.params.loop_prune_residual_distance,
+                           self.params.loop_prune_residual_angle])
         while True:
-            poses = self.poses()
-            worst, worst_score, worst_residual = None, 1.0, None
-            for edge in self.graph.edges:
-                if edge.kind != EDGE_LOOP:
-                    continue
-                residual = self.graph.residual(edge, poses)
-                score = max(residual[0] / p.loop_prune_residual_distance,
-                            residual[1] / p.loop_prune_residual_angle)
-                if score > worst_score:
-                    worst, worst_score, worst_residual = edge, score, residual
-            if worst is None:
+            loops = [e for e in self.graph.edges if e.kind == EDGE_LOOP]
+            residuals = self.graph.residuals(loops, self.poses())
+            scores = (residuals / limits).max(axis=1) if len(loops) else np.zeros(0)
+            if not len(loops) or scores.max() <= 1.0:
                 return
+            k = int(np.argmax(scores))
+            worst, worst_residual = loops[k], residuals[k].tolist()
             self.graph.remove_edge(worst)
             self.adjacency[worst.a].discard(worst.b)
             self.adjacency[worst.b].discard(worst.a)
             self.stats['loop_pruned'] += 1
             self.pruned_loops.append({'from': worst.a, 'to': worst.b, 'at_node': node_id,
-                                      'residual': list(worst_residual)})
+                                      'residual': worst_residual})
             _LOG.info('loop edge %d -> %d switched off: residual %.3f m, %.3f rad',
                       worst.a, worst.b, *worst_residual)
             self.apply_poses(self.graph.optimize())

@@ -202,15 +202,14 @@ class CorrelativeScanMatcher:
             rows, cols = self._offsets(hits, centre[2] + dth, cfg.resolution)
             lookup = self._lookup(reference, centre, rows, cols)
             if branch_and_bound:
-                coarse = self._coarse_bnb(lookup, rows, cols, centre, dth)
+                coarse = self._coarse_bnb(lookup, rows, cols, centre, dth, distinct)
             else:
-                coarse = self._coarse(lookup, rows, cols, centre, dth, penalize)
+                coarse = self._coarse(lookup, rows, cols, centre, dth, penalize, distinct)
             if coarse[2] > TOLERANCE or attempt == tries:
                 break
             angle_offset += EXPANSION_STEP
-        mean, covariance, response, near_best = coarse
+        mean, covariance, response, second = coarse
         coarse_response = response
-        second = 0.0 if distinct is None else runner_up(*near_best, mean, *distinct)
         if refine:
             mean, angular_variance, response = self._fine(lookup, hits, mean, penalize)
             covariance[2, 2] = angular_variance
@@ -233,8 +232,8 @@ class CorrelativeScanMatcher:
         y = s * hits[None, :, 0] + c * hits[None, :, 1]
         return karto_round(y / resolution), karto_round(x / resolution)
 
-    def _coarse(self, lookup, rows, cols, centre, dth, penalize):
-        """Coarse pass: the best mean pose, positional covariance and response."""
+    def _coarse(self, lookup, rows, cols, centre, dth, penalize, distinct=None):
+        """Coarse pass: the best mean pose, positional covariance, response and runner-up."""
         cfg = self.config
         step = 2 * cfg.resolution
         dxy = symmetric_steps(self._window_offset, step)
@@ -249,12 +248,14 @@ class CorrelativeScanMatcher:
         mean, best = _mean_of_best(response, centre[0] + dxy, centre[1] + dxy, centre[2] + dth)
         covariance = self._positional_covariance(response.max(axis=0), best, mean, centre, dxy,
                                                  step)
-        a_idx, y_idx, x_idx = np.nonzero(response >= best - NEAR_BEST)
-        near_best = (centre[0] + dxy[x_idx], centre[1] + dxy[y_idx], centre[2] + dth[a_idx],
-                     response[a_idx, y_idx, x_idx])
-        return mean, covariance, best, near_best
+        second = 0.0
+        if distinct is not None:  # only the loop search asks; the sequential path skips it
+            a_idx, y_idx, x_idx = np.nonzero(response >= best - NEAR_BEST)
+            second = _second_peak(centre, dxy, dth, a_idx, y_idx, x_idx,
+                                  response[a_idx, y_idx, x_idx], mean, distinct)
+        return mean, covariance, best, second
 
-    def _coarse_bnb(self, lookup, rows, cols, centre, dth):
+    def _coarse_bnb(self, lookup, rows, cols, centre, dth, distinct=None):
         """Run the coarse pass by branch and bound: the same result as _coarse unpenalised."""
         cfg = self.config
         step = 2 * cfg.resolution
@@ -277,10 +278,9 @@ class CorrelativeScanMatcher:
         surface = np.zeros((n_pos, n_pos))
         np.maximum.at(surface, (y_idx, x_idx), response)
         covariance = self._positional_covariance(surface, best, mean, centre, dxy, step)
-        near = response >= best - NEAR_BEST
-        near_best = (centre[0] + dxy[x_idx[near]], centre[1] + dxy[y_idx[near]],
-                     centre[2] + dth[a_idx[near]], response[near])
-        return mean, covariance, best, near_best
+        second = 0.0 if distinct is None else _second_peak(centre, dxy, dth, a_idx, y_idx,
+                                                           x_idx, response, mean, distinct)
+        return mean, covariance, best, second
 
     def _positional_covariance(self, surface, best, mean, centre, dxy, step):
         """Karto's ComputePositionalCovariance over the coarse response surface."""
@@ -379,6 +379,13 @@ def runner_up(xs, ys, thetas, responses, optimum: np.ndarray, distance: float,
     far = (np.hypot(np.asarray(xs) - optimum[0], np.asarray(ys) - optimum[1]) > distance) | (
         np.abs(wrap_angle(np.asarray(thetas) - optimum[2])) > angle)
     return float(np.max(np.asarray(responses)[far])) if np.any(far) else 0.0
+
+
+def _second_peak(centre, dxy, dth, a_idx, y_idx, x_idx, responses, mean, distinct) -> float:
+    """Return the runner-up among lattice poses (indices) within NEAR_BEST of the best."""
+    near = responses >= responses.max() - NEAR_BEST
+    return runner_up(centre[0] + dxy[x_idx[near]], centre[1] + dxy[y_idx[near]],
+                     centre[2] + dth[a_idx[near]], responses[near], mean, *distinct)
 
 
 def _mean_of_best(response: np.ndarray, xs: np.ndarray, ys: np.ndarray, angles: np.ndarray):

@@ -40,6 +40,12 @@ def relative(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return compose(inverse(a), b)
 
 
+def pose_difference(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Return how far pose b is from pose a: (..., 2) of [distance m, |angle| rad] (broadcasts)."""
+    step = relative(a, b)
+    return np.stack([np.hypot(step[..., 0], step[..., 1]), np.abs(step[..., 2])], axis=-1)
+
+
 def transform_points(pose: np.ndarray, points: np.ndarray) -> np.ndarray:
     """Move (N, 2) points from a pose's frame into its parent frame."""
     c, s = np.cos(pose[2]), np.sin(pose[2])

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from slam_py.core.se2 import pose_difference, relative
+
 
 def align_rigid(estimate_xy: np.ndarray, truth_xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Return the rotation R and translation t minimising |R @ est + t - truth| (Umeyama)."""
@@ -37,13 +39,11 @@ def edge_errors(edges, measurements, truth: np.ndarray) -> np.ndarray:
     :param measurements: (K, 3) the edges' measured relative poses.
     :param truth: (N, 3) the nodes' true poses.
     """
-    from slam_py.core.se2 import relative, wrap_angle
     edges = np.asarray(edges, dtype=int).reshape(-1, 2)
     if len(edges) == 0:
         return np.zeros((0, 2))
     true_rel = relative(truth[edges[:, 0]], truth[edges[:, 1]])
-    diff = np.asarray(measurements, dtype=float).reshape(-1, 3) - true_rel
-    return np.stack([np.hypot(diff[:, 0], diff[:, 1]), np.abs(wrap_angle(diff[:, 2]))], axis=1)
+    return pose_difference(true_rel, np.asarray(measurements, dtype=float).reshape(-1, 3))
 
 
 def false_edges(errors: np.ndarray) -> np.ndarray:
