@@ -1,11 +1,12 @@
 """
 The launch files, read as text: no launch or launch_ros wheel exists here to run them.
 
-Each file is parsed with ast (never executed) and checked for what slam_toolbox's launch
-files declare and start: the arguments and defaults, a LifecycleNode of an executable slam_py
-installs, named slam_toolbox in the root namespace, the parameters it passes, and the
-configure and activate events. test_node.py drives a running node through the same
-change-state calls those events make.
+Each file is parsed with ast (never executed): a launch file names its executable and
+parameter file, and slam_py.ros.launch_description, which all of them call, is checked for
+what slam_toolbox's launch files declare and start: the arguments and defaults, a
+LifecycleNode of an executable slam_py installs, named slam_toolbox in the root namespace,
+the parameters it passes, and the configure and activate events. test_node.py drives a
+running node through the same change-state calls those events make.
 """
 
 import ast
@@ -56,14 +57,32 @@ def entry_points():
     return {line.split('=')[0].strip() for line in points['console_scripts']}
 
 
+BUILDER = ROOT / 'slam_py' / 'ros' / 'launch_description.py'
+
+
 @pytest.mark.parametrize('filename', sorted(FILES))
 def test_launch_file(filename):
-    """Arguments, node, parameters and events are slam_toolbox's, for slam_py's executable."""
+    """Each launch file builds slam_toolbox's description for its executable and YAML."""
     executable, params_file = FILES[filename]
     tree = ast.parse((LAUNCH_DIR / filename).read_text(), filename)
-    names = constants(tree)
     assert [f.name for f in tree.body if isinstance(f, ast.FunctionDef)] == [
         'generate_launch_description']
+    imports = [n for n in tree.body if isinstance(n, ast.ImportFrom)]
+    assert [(n.module, [a.name for a in n.names]) for n in imports] == [
+        ('slam_py.ros.launch_description', ['slam_toolbox_launch'])]
+    (call,) = calls(tree, 'slam_toolbox_launch')
+    assert [ast.literal_eval(a) for a in call.args] == [executable, params_file]
+    assert executable in entry_points()
+    assert (CONFIG_DIR / params_file).exists()
+
+
+def test_launch_description():
+    """Arguments, node, parameters and events are slam_toolbox's, for the given executable."""
+    tree = ast.parse(BUILDER.read_text(), str(BUILDER))
+    names = constants(tree)
+    (builder,) = [f for f in tree.body if isinstance(f, ast.FunctionDef)]
+    assert builder.name == 'slam_toolbox_launch'
+    assert [a.arg for a in builder.args.args] == ['executable', 'params_file']
     declared = {}
     for call in calls(tree, 'DeclareLaunchArgument'):
         declared[literal(call.args[0], names)] = keywords(call)['default_value']
@@ -71,14 +90,12 @@ def test_launch_file(filename):
     for name, default in ARGUMENTS.items():
         assert literal(declared[name], names) == default, name
     default_file = declared['slam_params_file']
-    assert [literal(a, names) for a in default_file.args[1:]] == ['config', params_file]
-    assert (CONFIG_DIR / params_file).exists()
+    assert [ast.unparse(a) for a in default_file.args[1:]] == ["'config'", 'params_file']
     assert ast.unparse(default_file.args[0]) == "get_package_share_directory('slam_py')"
     (node,) = calls(tree, 'LifecycleNode')
     args = keywords(node)
     assert literal(args['package'], names) == 'slam_py'
-    assert literal(args['executable'], names) == executable
-    assert executable in entry_points()
+    assert ast.unparse(args['executable']) == 'executable'
     assert literal(args['name'], names) == 'slam_toolbox'
     assert literal(args['namespace'], names) == ''
     file_arg, overrides = args['parameters'].elts
