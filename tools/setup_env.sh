@@ -24,7 +24,7 @@ interface_files() {
 inputs_hash() {
   cat "$root/requirements.txt" "$root/constraints.txt" "$root/setup.py" "$root/setup.cfg" \
     "$root/tools/setup_env.sh" \
-    $(interface_files) | sha256sum | cut -d' ' -f1
+    "$root/interfaces/rosidl_wheels.cmake" $(interface_files) | sha256sum | cut -d' ' -f1
 }
 
 want="$(inputs_hash)"

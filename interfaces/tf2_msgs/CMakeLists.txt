@@ -14,23 +14,10 @@ rosidl_generate_interfaces(${PROJECT_NAME}
   DEPENDENCIES builtin_interfaces geometry_msgs
 )
 
-# The Python wheels export *__rosidl_generator_py targets whose include directories name
-# the interpreter of the machine that built them (/opt/python/...), which stops the generate
-# step. After all packages are found, point every such imported target at this
-# interpreter's Python and NumPy headers instead.
-get_directory_property(_imported IMPORTED_TARGETS)
-foreach(_target IN LISTS _imported)
-  if(_target MATCHES "__rosidl_generator_py$")
-    get_target_property(_dirs ${_target} INTERFACE_INCLUDE_DIRECTORIES)
-    set(_kept ${Python3_INCLUDE_DIRS} ${Python3_NumPy_INCLUDE_DIRS})
-    foreach(_dir IN LISTS _dirs)
-      if(EXISTS "${_dir}")
-        list(APPEND _kept "${_dir}")
-      endif()
-    endforeach()
-    set_target_properties(${_target} PROPERTIES INTERFACE_INCLUDE_DIRECTORIES "${_kept}")
-  endif()
-endforeach()
+# The wheels' generator targets need their include directories fixed (see the file). A
+# ROS 2 install needs no fix; where only this folder is copied into a workspace, the file is
+# absent and skipped.
+include(${CMAKE_CURRENT_LIST_DIR}/../rosidl_wheels.cmake OPTIONAL)
 
 ament_export_dependencies(rosidl_default_runtime)
 ament_package()
