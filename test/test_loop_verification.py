@@ -17,20 +17,11 @@ from slam_py.sim.lidar import cast, SCAN_360
 from slam_py.sim.metrics import ate_rmse, edge_errors, false_edges, revisits, unclosed
 from slam_py.sim.scenarios import aliasing_runs, building_loop, geometry_of, STRONG_DRIFT
 from slam_py.sim.world import periodic_corridor, room
+from test_mapper import run
 from test_matcher import reference_at, scan_at
 
 LOOP_CONFIG = MatcherConfig.loop(SlamParams(), 12.0)
 DISTINCT = (0.3, math.radians(5.0))
-
-
-def run(mapper, seq):
-    """Feed a simulated run to a mapper; return the indices of the scans it took."""
-    geometry = geometry_of(seq.model)
-    taken = []
-    for i, (stamp, odom, ranges) in enumerate(zip(seq.stamps, seq.odom_poses, seq.ranges)):
-        if mapper.process_ranges(ranges, geometry, odom, float(stamp)).accepted:
-            taken.append(i)
-    return np.array(taken)
 
 
 def false_loop_count(mapper, truth) -> int:
