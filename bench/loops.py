@@ -17,7 +17,10 @@ parameters: slam_py (loop verification on, the default), slam_py with Karto's ga
 slam_toolbox's own matcher). A loop edge is false when its measurement differs from the true
 relative pose of its two nodes by more than 0.3 m or 5 degrees; a revisit is a stretch of
 nodes within 1 m of a place passed more than 10 m of path before, open when no loop edge
-touches it. Counted in the final graph, after the back-end has switched edges off.
+touches it. Counted in the final graph, after the back-end has switched edges off. A false
+edge is also counted as disputed when the scans side with it against the reference
+(sim.metrics.edge_disputed): the corrected logs are a particle filter's estimate, and a few
+of their poses are off by the width of a false edge.
 
 Run: make bench   (or .venv/bin/python bench/loops.py after pip install -r
 bench/requirements.txt); --no-yag skips yag-slam, --only NAME runs the rows whose name
@@ -38,7 +41,8 @@ from slam import DATASETS, run_slam_py, run_yag_slam, synthetic_records
 from slam_py.fileio.logs import LaserRecord, read_log
 from slam_py.graph import EDGE_LOOP
 from slam_py.params import SlamParams
-from slam_py.sim.metrics import ate_rmse, edge_errors, false_edges, revisits, unclosed
+from slam_py.sim.metrics import (ate_rmse, edge_disputed, edge_errors, false_edges, revisits,
+                                 unclosed)
 from slam_py.sim.scenarios import aliasing_runs, building_loop, STRONG_DRIFT
 from slam_py.sim.trajectory import drift_odometry, OdometryError
 
@@ -82,11 +86,20 @@ def runs(only: str | None):
             yield f'{name} (corrected, noisy odom)', records, truth
 
 
-def score(edges, measurements, poses, truth) -> tuple[int, int, int, float]:
-    """Return loop edges, false ones, revisits left open and ATE for one system's output."""
+def score(edges, measurements, poses, truth, hits) -> tuple[int, int, int, int, float]:
+    """
+    Return loop edges, false ones, disputed ones, revisits left open and ATE of one output.
+
+    A false edge is disputed when the scans side with it against the reference
+    (metrics.edge_disputed): the corrected logs carry glitches, and the edge may then be
+    right where the reference is not.
+    """
     errors = edge_errors(edges, measurements, truth)
+    false = false_edges(errors)
+    disputed = sum(edge_disputed(a, b, m, truth, hits)
+                   for (a, b), m, f in zip(edges, measurements, false) if f)
     open_revisits = unclosed(revisits(truth), [b for _, b in edges])
-    return len(edges), int(false_edges(errors).sum()), open_revisits, ate_rmse(poses, truth)
+    return (len(edges), int(false.sum()), disputed, open_revisits, ate_rmse(poses, truth))
 
 
 def main() -> None:
@@ -98,9 +111,10 @@ def main() -> None:
     print(f'# bench/loops.py  {datetime.date.today()}  {platform.node()}  '
           f'{platform.processor() or platform.machine()}  {os.cpu_count()} cores')
     print('# slam_toolbox default parameters; false edge: > 0.3 m or > 5 deg from the truth; '
-          'open: revisits without a loop edge; pruned: loop edges the back-end switched off')
-    header = (f"| {'run':44s} | {'system':19s} | nodes | loop edges | false | pruned | "
-              'open revisits | revisits |   ATE m | wall s |')
+          'disputed: false edges the scans side with against the reference; open: revisits '
+          'without a loop edge; pruned: loop edges the back-end switched off')
+    header = (f"| {'run':44s} | {'system':19s} | nodes | loop edges | false | disputed | "
+              'pruned | open revisits | revisits |   ATE m | wall s |')
     print(header)
     print('|' + '|'.join('-' * len(c) for c in header.split('|')[1:-1]) + '|')
     base = SlamParams()
@@ -112,24 +126,25 @@ def main() -> None:
             seconds, taken, mapper, wall = run_slam_py(records, params)
             truth = truth_all[taken]
             loops = [e for e in mapper.graph.edges if e.kind == EDGE_LOOP]
+            hits = [n.scan.hits for n in mapper.nodes]
             row = score([(e.a, e.b) for e in loops], [e.measurement for e in loops],
-                        mapper.poses(), truth)
+                        mapper.poses(), truth, hits)
             _print(name, label, len(taken), row, mapper.stats['loop_pruned'], truth, wall)
         if not args.no_yag:
             began = time.perf_counter()
             *_, poses, _, edges = run_yag_slam(records, base, taken)
             row = score([(a, b) for a, b, _ in edges], [m for *_, m in edges], poses,
-                        truth_all[taken])
+                        truth_all[taken], hits)
             _print(name, 'yag-slam', len(taken), row, None, truth_all[taken],
                    time.perf_counter() - began)
 
 
 def _print(name, label, nodes, row, pruned, truth, wall) -> None:
-    loops, false, open_revisits, ate = row
+    loops, false, disputed, open_revisits, ate = row
     pruned_text = '-' if pruned is None else str(pruned)
     print(f'| {name:44s} | {label:19s} | {nodes:5d} | {loops:10d} | {false:5d} | '
-          f'{pruned_text:>6s} | {open_revisits:13d} | {len(revisits(truth)):8d} | {ate:7.3f} | '
-          f'{wall:6.1f} |', flush=True)
+          f'{disputed:8d} | {pruned_text:>6s} | {open_revisits:13d} | '
+          f'{len(revisits(truth)):8d} | {ate:7.3f} | {wall:6.1f} |', flush=True)
 
 
 if __name__ == '__main__':

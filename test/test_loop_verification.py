@@ -6,15 +6,16 @@ import numpy as np
 import pytest
 from slam_py.core.loop import (
     consistency_limit, graph_path_at_least, path_needed, REJECT_AMBIGUOUS,
-    REJECT_INCONSISTENT)
+    REJECT_INCONSISTENT, REJECT_PAIR)
 from slam_py.core.mapper import Mapper
 from slam_py.core.matcher import CorrelativeScanMatcher, MatcherConfig, runner_up
 from slam_py.core.scan import scan_to_points
-from slam_py.core.se2 import transform_points
+from slam_py.core.se2 import compose, relative, transform_points
 from slam_py.graph import EDGE_LOOP, EDGE_SEQUENTIAL, PoseGraph
 from slam_py.params import SlamParams
 from slam_py.sim.lidar import cast, SCAN_360
-from slam_py.sim.metrics import ate_rmse, edge_errors, false_edges, revisits, unclosed
+from slam_py.sim.metrics import (ate_rmse, edge_disputed, edge_errors, false_edges,
+                                 reference_disagrees, revisits, unclosed)
 from slam_py.sim.scenarios import aliasing_runs, building_loop, geometry_of, STRONG_DRIFT
 from slam_py.sim.world import periodic_corridor, room
 from test_mapper import run
@@ -195,6 +196,81 @@ def test_back_end_switches_off_a_contradicted_loop_edge():
     assert len(mapper.loop_edges()) == loops_before
     assert b not in mapper.adjacency[a]
     assert ate_rmse(mapper.poses(), truth) < 0.05
+
+
+# -- pair agreement: the node a loop edge joins must agree with the match on its own ----------
+
+@pytest.fixture(scope='module')
+def closed_loop():
+    """Map the building loop with loop closing; return the sequence, mapper and indices."""
+    seq = building_loop(SCAN_360)
+    mapper = Mapper(SlamParams())
+    return seq, mapper, run(mapper, seq)
+
+
+def _turned(mapper, node_id: int, angle: float):
+    """Return a copy of the node turned about its position, as a bad sequential match does."""
+    from dataclasses import replace
+    node = mapper.nodes[node_id]
+    return replace(node, pose=node.pose + np.array([0.0, 0.0, angle]))
+
+
+def test_a_loop_links_past_a_node_the_graph_holds_turned(closed_loop):
+    """The closest chain node, turned 20 degrees in the graph, is skipped for its neighbour."""
+    seq, mapper, taken = closed_loop
+    edge = next(e for e in mapper.graph.edges if e.kind == EDGE_LOOP)
+    a, b = edge.a, edge.b
+    pose_b = mapper.nodes[b].pose
+    threshold = SlamParams().max_laser_range
+    assert mapper._pair_agrees(b, a, pose_b, threshold)
+    original = mapper.nodes[a]
+    mapper.nodes[a] = _turned(mapper, a, math.radians(20.0))
+    try:
+        assert not mapper._pair_agrees(b, a, pose_b, threshold)
+        # a chain of the turned node and its neighbours: the edge goes to a neighbour
+        chain = [a - 1, a, a + 1]
+        graph_edges = len(mapper.graph.edges)
+        fine = type('Fine', (), {'pose': pose_b, 'covariance': np.diag([1e-3, 1e-3, 1e-4])})
+        for other in chain:
+            mapper.adjacency[other].discard(b)
+            mapper.adjacency[b].discard(other)
+        assert mapper._link_loop(b, chain, fine, threshold, True) is None
+        new = mapper.graph.edges[graph_edges:]
+        assert len(new) == 1 and new[0].a in (a - 1, a + 1) and new[0].b == b
+        # alone, the turned node is refused: the loop names the pair that disagrees
+        assert mapper._link_loop(b, [a], fine, threshold, True) == REJECT_PAIR
+        # without verification Karto links the closest node, turned or not
+        mapper.adjacency[a].discard(b)
+        assert mapper._link_loop(b, [a], fine, threshold, False) is None
+    finally:
+        mapper.nodes[a] = original
+
+
+def test_reference_glitch_and_edge_dispute_are_found_by_the_scans(closed_loop):
+    """A reference pose turned 20 degrees is caught; an edge the scans support is disputed."""
+    seq, mapper, taken = closed_loop
+    truth = seq.true_poses[taken].copy()
+    hits = [n.scan.hits for n in mapper.nodes]
+    assert not any(reference_disagrees(i, truth, hits) for i in (5, 30, 60))
+    glitched = truth.copy()
+    glitched[30, 2] += math.radians(20.0)
+    assert reference_disagrees(30, glitched, hits)
+    # an edge measured right is "false" against the glitched reference, and disputed
+    right = relative(truth[29], truth[30])
+    assert false_edges(edge_errors([(29, 30)], [right], glitched))[0]
+    assert edge_disputed(29, 30, right, glitched, hits)
+    # an edge measured 0.5 m wrong, against the right reference, is not
+    wrong = relative(truth[29], compose(truth[30], np.array([0.5, 0.0, 0.0])))
+    assert false_edges(edge_errors([(29, 30)], [wrong], truth))[0]
+    assert not edge_disputed(29, 30, wrong, truth, hits)
+    # a loop edge measured right, where the reference's second pass sits 0.57 m off
+    edge = next(e for e in mapper.graph.edges if e.kind == EDGE_LOOP and e.b - e.a > 20)
+    shifted = truth.copy()
+    shifted[edge.b - 10:, :2] += np.array([0.4, 0.4])
+    measured = relative(truth[edge.a], truth[edge.b])
+    assert not reference_disagrees(edge.b, shifted, hits)
+    assert edge_disputed(edge.a, edge.b, measured, shifted, hits)
+    assert not edge_disputed(edge.a, edge.b, measured, truth, hits)
 
 
 # -- whole runs through aliased worlds ---------------------------------------------------------

@@ -25,6 +25,14 @@ on by default) two more gates follow, and a back-end check in the Mapper:
   explain a jump of metres between two rooms a few metres of travel apart. This plays the
   role of the Mahalanobis test against the graph's own uncertainty (Olson 2009, Latif et
   al. 2013) with a drift model instead of the over-confident matcher covariances;
+- pair agreement: the loop edge joins the scan to one node of the chain (Karto links the
+  closest), and its measurement is that node's graph pose to the matched pose; a node the
+  graph holds at a wrong pose (a sequential match that turned one scan by the width of the
+  search window, its neighbours right) would pass its error into the edge. So the scan is
+  matched against that node's scan alone, and the edge goes to the closest node that agrees
+  with the chain's match to within the distinct distance and angle; none agreeing, the
+  loop is refused (pair_disagrees). A pairwise check of each edge, as PCM checks pairs of
+  loops (Mangelson et al. 2018), on the pair the edge is actually about;
 - back-end pruning: after each loop solve, a loop edge that the optimised graph still
   contradicts (residual above loop_prune_residual_*) is switched off and the graph solved
   again, worst first, as switchable constraints or DCS would turn it off (Sunderhauf and
@@ -46,6 +54,7 @@ REJECT_FINE_RESPONSE = 'fine_response'
 REJECT_TOO_FAR = 'link_distance'
 REJECT_AMBIGUOUS = 'ambiguous'
 REJECT_INCONSISTENT = 'graph_consistency'
+REJECT_PAIR = 'pair_disagrees'
 
 
 @dataclass(frozen=True)

@@ -28,7 +28,7 @@ from slam_py.core.kernels import facing_points_mask
 from slam_py.core.loop import (
     candidate_chains, consistency_limit, gate_coarse, graph_path_at_least, LoopRecord,
     near_chains, path_needed, REJECT_AMBIGUOUS, REJECT_FINE_RESPONSE, REJECT_INCONSISTENT,
-    REJECT_TOO_FAR, SpatialIndex)
+    REJECT_PAIR, REJECT_TOO_FAR, SpatialIndex)
 from slam_py.core.matcher import CorrelativeScanMatcher, MatcherConfig, MatchResult
 from slam_py.core.scan import (
     LaserMount, scan_to_points, ScanGeometry, ScanPoints, ScanRejected)
@@ -281,15 +281,18 @@ class Mapper:
         self.adjacency[a].add(b)
         self.adjacency[b].add(a)
 
-    def _closest(self, chain, node_id: int, pose: np.ndarray) -> tuple[int, float]:
-        """Return the chain node closest to a node at a pose, and its distance."""
+    def _distances(self, chain, node_id: int, pose: np.ndarray) -> list[tuple[int, float]]:
+        """Return (chain node, distance) from a node placed at a pose, in chain order."""
         here = replace(self.nodes[node_id], pose=pose).reference_position(
             self.params.use_scan_barycenter)
+        return [(c, float(np.hypot(*(self._position(c) - here)))) for c in chain]
+
+    def _closest(self, chain, node_id: int, pose: np.ndarray) -> tuple[int, float]:
+        """Return the chain node closest to a node at a pose (first of ties), its distance."""
         best, best_d = chain[0], np.inf
-        for node_id in chain:
-            d = float(np.hypot(*(self._position(node_id) - here)))
+        for c, d in self._distances(chain, node_id, pose):
             if d < best_d:
-                best, best_d = node_id, d
+                best, best_d = c, d
         return best, best_d
 
     def _link_chain(self, chain, node_id: int, pose, covariance, kind: str) -> bool:
@@ -373,12 +376,7 @@ class Mapper:
             if not consistency['consistent']:
                 rejected = REJECT_INCONSISTENT
         if rejected is None:
-            # Karto moves the scan to the loop match before linking the chain to it.
-            self.nodes[node_id] = replace(node, pose=fine.pose)
-            if not self._link_chain(chain, node_id, fine.pose, fine.covariance, EDGE_LOOP):
-                self.nodes[node_id] = node
-                rejected = REJECT_TOO_FAR
-            self._store_position(node_id)
+            rejected = self._link_loop(node_id, chain, fine, threshold, verify)
         return LoopRecord(
             stamp=node.stamp, node_id=node_id, chain=tuple(chain),
             coarse_response=float(coarse.response),
@@ -395,6 +393,42 @@ class Mapper:
             correction=consistency.get('correction'),
             allowed_correction=consistency.get('allowed'),
             path_length=consistency.get('path_length'))
+
+    def _link_loop(self, node_id: int, chain: list[int], fine: MatchResult, threshold: float,
+                   verify: bool) -> str | None:
+        """
+        Move the scan to its loop match and link it to the chain; return a refusal or None.
+
+        Karto links the chain's closest node within link_scan_maximum_distance; with
+        verification the node must also agree with the match on its own (loop module).
+        """
+        node = self.nodes[node_id]
+        # Karto moves the scan to the loop match before linking the chain to it.
+        self.nodes[node_id] = replace(node, pose=fine.pose)
+        limit = self.params.link_scan_maximum_distance ** 2 + LINK_TOLERANCE
+        near = [(d, c) for c, d in self._distances(chain, node_id, fine.pose) if d * d < limit]
+        rejected = REJECT_TOO_FAR if not near else None
+        for _, candidate in sorted(near):
+            if not verify or self._pair_agrees(node_id, candidate, fine.pose, threshold):
+                self._link(candidate, node_id, fine.pose, fine.covariance, EDGE_LOOP)
+                rejected = None
+                break
+            rejected = REJECT_PAIR
+        if rejected is not None:
+            self.nodes[node_id] = node
+        self._store_position(node_id)
+        return rejected
+
+    def _pair_agrees(self, node_id: int, other: int, pose: np.ndarray,
+                     threshold: float) -> bool:
+        """Return whether the scan matched against one node's scan alone lands at pose."""
+        p = self.params
+        reference = self._reference([other], pose[:2])
+        pair = self._matcher('sequential', threshold).match(
+            self.nodes[node_id].scan.hits, pose, reference, penalize=False)
+        moved, turned = pose_difference(pose, pair.pose)
+        return bool(moved <= p.loop_match_ambiguity_distance
+                    and turned <= p.loop_match_ambiguity_angle)
 
     def _consistency(self, node_id: int, chain: list[int], pose: np.ndarray) -> dict:
         """

@@ -85,3 +85,90 @@ def unclosed(revisit_runs, loop_nodes, margin: int = 3) -> int:
         hit = loop_nodes[(loop_nodes >= first - margin) & (loop_nodes <= last + margin)]
         count += len(hit) == 0
     return count
+
+
+def _near_fraction(points: np.ndarray, reference: np.ndarray, within: float) -> float:
+    """Return the fraction of points within a distance of their nearest reference point."""
+    if len(points) == 0 or len(reference) == 0:
+        return 0.0
+    nearest = np.full(len(points), np.inf)
+    for start in range(0, len(reference), 2048):  # bounded memory: points x 2048 at a time
+        block = reference[start:start + 2048]
+        d2 = ((points[:, None, :] - block[None, :, :]) ** 2).sum(axis=2)
+        nearest = np.minimum(nearest, d2.min(axis=1))
+    return float(np.mean(nearest < within * within))
+
+
+def _scans_prefer(node: int, ids: list[int], truth: np.ndarray, hits: list[np.ndarray],
+                  within: float) -> tuple[np.ndarray, float, float]:
+    """
+    Match a node's scan to other scans placed at their reference poses.
+
+    Returns the matched pose (slam_toolbox's loop search, then its sequential matcher, both
+    started at the node's reference pose) and the fractions of the scan's points within
+    `within` of the others' at the reference pose and at the matched pose.
+    """
+    from slam_py.core.matcher import CorrelativeScanMatcher, MatcherConfig
+    from slam_py.core.se2 import transform_points
+    from slam_py.params import SlamParams
+    reference = np.vstack([transform_points(truth[i], hits[i]) for i in ids])
+    params = SlamParams()
+    coarse = CorrelativeScanMatcher(MatcherConfig.loop(params)).match(
+        hits[node], truth[node], reference, penalize=False, refine=False)
+    found = CorrelativeScanMatcher(MatcherConfig.sequential(params)).match(
+        hits[node], coarse.pose, reference, penalize=False).pose
+    at_truth = _near_fraction(transform_points(truth[node], hits[node]), reference, within)
+    at_found = _near_fraction(transform_points(found, hits[node]), reference, within)
+    return found, at_truth, at_found
+
+
+def _false_distance(a: np.ndarray, b: np.ndarray) -> float:
+    """Return how far pose b is from pose a in units of the false-edge limits."""
+    moved, turned = pose_difference(a, b)
+    return max(moved / FALSE_EDGE_TRANSLATION, turned / FALSE_EDGE_ROTATION)
+
+
+def reference_disagrees(node: int, truth: np.ndarray, hits: list[np.ndarray], *,
+                        neighbours: int = 3, within: float = 0.05, margin: float = 0.2) -> bool:
+    """
+    Return whether a node's reference pose disagrees with its own scan and its neighbours'.
+
+    Corrected logs are a particle filter's estimate, not a measured truth: now and then one
+    pose is off by a few degrees or decimetres. An edge judged against such a pose is
+    "false" by the reference's error, not the edge's. The test: place the neighbouring scans
+    (up to `neighbours` each side) at their reference poses, match the node's scan to them,
+    and call the reference wrong when the match lands a false-edge distance away (0.3 m or
+    5 degrees) and puts at least `margin` more of the scan's points within `within` of the
+    neighbours' points.
+
+    :param hits: every node's scan points in its own frame.
+    """
+    ids = [i for i in range(node - neighbours, node + neighbours + 1)
+           if i != node and 0 <= i < len(truth)]
+    found, at_truth, at_found = _scans_prefer(node, ids, truth, hits, within)
+    return _false_distance(truth[node], found) > 1.0 and at_found >= at_truth + margin
+
+
+def edge_disputed(a: int, b: int, measurement: np.ndarray, truth: np.ndarray,
+                  hits: list[np.ndarray], *, neighbours: int = 3, within: float = 0.05,
+                  margin: float = 0.2) -> bool:
+    """
+    Return whether the scans side with an edge (a -> b, measured) against the reference.
+
+    Either node's reference pose contradicts its own neighbours (reference_disagrees), or
+    b's scan matched to a's neighbourhood at the reference lands nearer the pose the edge
+    measures than the reference pose of b, and fits that neighbourhood better by `margin`:
+    the reference's two passes disagree with each other where the edge does not.
+    """
+    if reference_disagrees(a, truth, hits, neighbours=neighbours, within=within,
+                           margin=margin) or reference_disagrees(
+                               b, truth, hits, neighbours=neighbours, within=within,
+                               margin=margin):
+        return True
+    from slam_py.core.se2 import compose
+    ids = [i for i in range(a - neighbours, a + neighbours + 1) if 0 <= i < len(truth)
+           and i != b]
+    found, at_truth, at_found = _scans_prefer(b, ids, truth, hits, within)
+    measured = compose(truth[a], np.asarray(measurement, dtype=float))
+    nearer = _false_distance(measured, found) < _false_distance(truth[b], found)
+    return nearer and at_found >= at_truth + margin
