@@ -205,6 +205,8 @@ class PoseGraph:
         return estimate
 
     def _poses_of(self, estimate: gtsam.Values) -> np.ndarray:
+        if estimate.size() == self._n_nodes:  # keys 0..n-1, in order: read them at once
+            return np.asarray(gtsam.utilities.extractPose2(estimate)).reshape(-1, 3)
         return np.array([_array(estimate.atPose2(k)) for k in range(self._n_nodes)])
 
     def set_initial(self, node_id: int, pose: np.ndarray) -> None:

@@ -1,7 +1,7 @@
 """The occupancy grid: Karto's pass/hit semantics, growth, incremental equals rebuild."""
 
 import numpy as np
-from slam_py.core.grid import OccupancyGrid
+from slam_py.core.grid import MapBuilder, OccupancyGrid
 from slam_py.core.scan import scan_to_points, ScanGeometry
 from slam_py.sim.lidar import cast, LidarModel
 from slam_py.sim.scenarios import geometry_of
@@ -85,3 +85,59 @@ def test_walls_are_occupied_where_the_world_has_them():
     assert cell_value(grid_map, 4.0, 3.0) == 0
     assert cell_value(grid_map, 4.0, 6.0 - 0.01) == 100 or cell_value(grid_map, 4.0, 6.01) == 100
     assert cell_value(grid_map, 8.0 + 0.01, 3.0) == 100 or cell_value(grid_map, 7.99, 3.0) == 100
+
+
+def _world_counts(grid: OccupancyGrid, low, high):
+    """Return the pass and hit counts over a world rectangle, whatever the grid's origin."""
+    res = grid.resolution
+    lo = np.round((np.asarray(low) - grid.origin) / res).astype(int)
+    hi = np.round((np.asarray(high) - grid.origin) / res).astype(int)
+    assert (lo >= 0).all() and (hi <= np.array(grid.pass_count.shape[::-1])).all()
+    return (grid.pass_count[lo[1]:hi[1], lo[0]:hi[0]].copy(),
+            grid.hit_count[lo[1]:hi[1], lo[0]:hi[0]].copy())
+
+
+def _room_scans(poses):
+    model = LidarModel(180, 2 * np.pi, 0.1, 12.0, 0.0)
+    world = room(8.0, 6.0)
+    return [scan_to_points(cast(world, p, model), geometry_of(model)) for p in poses]
+
+
+def test_a_scan_taken_out_leaves_the_counts_as_before():
+    """Tracing a scan with step -1 undoes tracing it: the counts are integers."""
+    poses = np.array([[2.0, 2.0, 0.0], [5.0, 3.0, 1.0]])
+    scans = _room_scans(poses)
+    grid = OccupancyGrid(0.05, min_pass_through=0)
+    grid.add_scan(poses[0], scans[0])
+    before = _world_counts(grid, (-1.0, -1.0), (9.0, 7.0))
+    grid.add_scan(poses[1], scans[1])
+    assert (_world_counts(grid, (-1.0, -1.0), (9.0, 7.0))[0] != before[0]).any()
+    grid.add_scan(poses[1], scans[1], step=-1)
+    after = _world_counts(grid, (-1.0, -1.0), (9.0, 7.0))
+    np.testing.assert_array_equal(after[0], before[0])
+    np.testing.assert_array_equal(after[1], before[1])
+
+
+def test_map_builder_retraces_only_the_scans_that_moved():
+    """After a move the grid equals a rebuild at the new poses; tiny moves are not traced."""
+    poses = np.array([[2.0, 2.0, 0.0], [5.0, 3.0, 1.0], [3.0, 4.0, -0.5], [6.0, 2.0, 2.0]])
+    scans = _room_scans(poses)
+    builder = MapBuilder(OccupancyGrid(0.05, min_pass_through=0))
+    builder.update(0, poses, scans)
+    moved = poses.copy()
+    moved[1] += [0.3, -0.2, 0.1]  # far more than half a cell
+    moved[2] += [0.001, 0.0, 0.0]  # less than half a cell, even at the longest ray
+    builder.update(1, moved, scans)
+    assert builder.retraced == 1 and builder.rebuilds == 0
+    want = OccupancyGrid(0.05, min_pass_through=0)
+    want.rebuild(np.vstack([moved[:2], poses[2:3], moved[3:]]), scans)
+    for got, expected in zip(_world_counts(builder.grid, (-1.0, -1.0), (9.0, 7.0)),
+                             _world_counts(want, (-1.0, -1.0), (9.0, 7.0))):
+        np.testing.assert_array_equal(got, expected)
+    # most scans moved: one rebuild instead of many retraces
+    builder.update(2, moved + [0.2, 0.2, 0.0], scans)
+    assert builder.rebuilds == 1 and builder.retraced == 1
+    # new scans after a move are traced in as well
+    builder.update(2, np.vstack([moved + [0.2, 0.2, 0.0], [[4.0, 3.0, 0.0]]]),
+                   scans + _room_scans(np.array([[4.0, 3.0, 0.0]])))
+    assert len(builder._poses) == 5

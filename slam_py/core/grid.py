@@ -4,8 +4,12 @@ The occupancy grid, with slam_toolbox's (Karto's) semantics.
 Each cell counts the beams that passed through it and the beams that ended in it. A cell is
 unknown (-1) until it has more than min_pass_through passes; then it is occupied (100) when
 hits / passes exceeds occupancy_threshold, else free (0). The grid grows with the map; it
-is updated incrementally per accepted scan, and rebuilt from all scans at their corrected
-poses after a loop closure.
+is updated incrementally per accepted scan. After a loop closure only the scans that moved
+are traced again: each is taken out at the pose it was traced at and put in at its new one
+(the counts are integers, so this is exact); a scan that moved less than half a cell at the
+end of its longest beam stays where it was traced. A map of thousands of nodes so costs what
+the loop moved, not what the map holds, as Cartographer's submaps keep it (Hess et al. 2016)
+without giving up Karto's one grid.
 """
 
 from __future__ import annotations
@@ -20,6 +24,8 @@ from slam_py.core.scan import ScanPoints
 from slam_py.core.se2 import transform_points
 
 GROW_MARGIN_M = 5.0  # the grid grows by at least this much on a side that needs it
+PARALLEL_BYTES = 256 * 1024 * 1024  # a parallel rebuild's per-thread grids stay below this
+REBUILD_SHARE = 0.5  # when more than this share of the scans moved, rebuild the grid whole
 
 
 def karto_round(values):
@@ -106,10 +112,10 @@ class OccupancyGrid:
         self._ensure_covers(everything.min(axis=0), everything.max(axis=0))
         return (*self._cells(origins), starts, *self._cells(ends), is_hit)
 
-    def add_scan(self, pose: np.ndarray, scan: ScanPoints) -> None:
-        """Add one scan's rays at its pose (the incremental update)."""
+    def add_scan(self, pose: np.ndarray, scan: ScanPoints, *, step: int = 1) -> None:
+        """Add one scan's rays at its pose (the incremental update); step=-1 takes it out."""
         rays = self._prepared_rays([pose], [scan])  # first: it may replace the arrays
-        trace_rays(self.pass_count, self.hit_count, *rays)
+        trace_rays(self.pass_count, self.hit_count, *rays, step)
 
     def rebuild(self, poses, scans, *, threads: int = 2) -> None:
         """Clear and add all scans at (corrected) poses, in parallel over scan groups."""
@@ -118,8 +124,13 @@ class OccupancyGrid:
             return
         rays = self._prepared_rays(poses, scans)
         height, width = self.pass_count.shape
-        chunks = max(1, min(threads, len(scans)))
-        self.pass_count, self.hit_count = trace_rays_parallel(height, width, chunks, *rays)
+        # each thread counts into grids of its own: only while they stay small
+        chunks = max(1, min(threads, len(scans), PARALLEL_BYTES // max(8 * height * width, 1)))
+        if chunks == 1:
+            trace_rays(self.pass_count, self.hit_count, *rays, 1)
+        else:
+            self.pass_count, self.hit_count = trace_rays_parallel(height, width, chunks,
+                                                                  *rays)
 
     def to_map(self) -> GridMap:
         """Return the map as int8 cells (-1 unknown, 0 free, 100 occupied)."""
@@ -134,21 +145,59 @@ class MapBuilder:
     Keep a grid up to date from snapshots of the graph, off the scan-processing path.
 
     A snapshot is (generation, poses, scans); the generation changes whenever poses move
-    (a loop closure), which rebuilds the grid; otherwise only the new scans are traced.
+    (a loop closure). New scans are traced in; after a move, the scans that moved by more
+    than half a cell are traced again at their new poses (the module docstring), or the grid
+    is rebuilt whole when most of them moved.
     """
 
     def __init__(self, grid: OccupancyGrid) -> None:
         self.grid = grid
         self._generation: int | None = None
-        self._traced = 0
+        self._poses = np.zeros((0, 3))  # where each traced scan was traced
+        self._reach = np.zeros(0)  # each traced scan's longest ray, m
+        self.retraced = 0  # scans traced again after moves (for the benchmarks)
+        self.rebuilds = 0
 
     def update(self, generation: int, poses, scans) -> GridMap:
         """Bring the grid up to the snapshot and return the map."""
-        if generation != self._generation or len(scans) < self._traced:
+        poses = np.asarray(poses, dtype=float).reshape(-1, 3)
+        traced = len(self._poses)
+        if len(scans) < traced or self._generation is None and traced:
+            traced = 0  # a different graph (cleared, restored): start again
+            self._poses, self._reach = np.zeros((0, 3)), np.zeros(0)
+        if generation != self._generation and traced:
+            moved = self._moved(poses[:traced])
+            if len(moved) > REBUILD_SHARE * traced:
+                self.grid.rebuild(poses[:traced], scans[:traced])
+                self.rebuilds += 1
+            else:
+                for i in moved:
+                    self.grid.add_scan(self._poses[i], scans[i], step=-1)
+                    self.grid.add_scan(poses[i], scans[i])
+                self.retraced += len(moved)
+            self._poses[:traced] = poses[:traced]
+        if traced == 0 and len(scans):
             self.grid.rebuild(poses, scans)
         else:
-            for pose, scan in zip(poses[self._traced:], scans[self._traced:]):
+            for pose, scan in zip(poses[traced:], scans[traced:]):
                 self.grid.add_scan(pose, scan)
+        reach = [_reach(scan) for scan in scans[len(self._reach):]]
+        self._reach = np.concatenate([self._reach, reach])
+        self._poses = np.vstack([self._poses, poses[traced:]])
         self._generation = generation
-        self._traced = len(scans)
         return self.grid.to_map()
+
+    def _moved(self, poses: np.ndarray) -> np.ndarray:
+        """Return the traced scans whose ray ends moved more than half a cell."""
+        step = poses - self._poses
+        turn = np.abs(np.arctan2(np.sin(step[:, 2]), np.cos(step[:, 2])))
+        shift = np.hypot(step[:, 0], step[:, 1]) + turn * self._reach
+        return np.nonzero(shift > 0.5 * self.grid.resolution)[0]
+
+
+def _reach(scan: ScanPoints) -> float:
+    """Return the longest ray of a scan from the base frame's origin, m."""
+    ends = [p for p in (scan.hits, scan.free_ends) if len(p)]
+    if not ends:
+        return 0.0
+    return float(np.hypot(*np.vstack(ends).T).max())

@@ -142,9 +142,9 @@ def correlate(grid, offset_rows, offset_cols, row0, col0, step, ny, nx):
 
 
 @numba.njit(cache=True, nogil=True)
-def _trace_line(pass_count, r0, c0, r1, c1):
+def _trace_line(pass_count, r0, c0, r1, c1, step):
     """
-    Add one pass to every cell of a line, both ends included (Karto's Grid::TraceLine).
+    Add step passes to every cell of a line, both ends included (Karto's Grid::TraceLine).
 
     Karto's Bresenham: step along the longer axis from the lower end, cells off the grid
     skipped. The cells chosen depend on that orientation, so it is kept as Karto has it.
@@ -173,14 +173,17 @@ def _trace_line(pass_count, r0, c0, r1, c1):
             y += y_step
             error -= delta_x
         if 0 <= row < height and 0 <= col < width:
-            pass_count[row, col] += 1
+            pass_count[row, col] += step
 
 
 @numba.njit(cache=True, nogil=True)
 def trace_rays(pass_count, hit_count, origin_rows, origin_cols, starts, end_rows, end_cols,
-               is_hit):
+               is_hit, step=1):
     """
     Count beam passes and hits along every ray of a batch of scans, as Karto's OccupancyGrid.
+
+    step is what each pass and hit adds: 1 to add the scans, -1 to take them out again (the
+    counts are integers, so a scan traced and then untraced leaves the grid as it was).
 
     Scan s casts rays from (origin_rows[s], origin_cols[s]) to the ends starts[s] to
     starts[s + 1]. Every cell of a ray, both ends included, gets one pass (TraceLine); the
@@ -194,10 +197,10 @@ def trace_rays(pass_count, hit_count, origin_rows, origin_cols, starts, end_rows
         for k in range(starts[s], starts[s + 1]):
             r1 = end_rows[k]
             c1 = end_cols[k]
-            _trace_line(pass_count, r0, c0, r1, c1)
+            _trace_line(pass_count, r0, c0, r1, c1, step)
             if is_hit[k] and 0 <= r1 < height and 0 <= c1 < width:
-                pass_count[r1, c1] += 1
-                hit_count[r1, c1] += 1
+                pass_count[r1, c1] += step
+                hit_count[r1, c1] += step
 
 
 @numba.njit(cache=True, nogil=True, parallel=True)

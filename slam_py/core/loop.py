@@ -109,8 +109,17 @@ class SpatialIndex:
 
     def add(self, node_id: int, xy: np.ndarray) -> None:
         """Index one node at a position."""
-        self._xy[node_id] = np.asarray(xy, dtype=float)
+        self._xy[node_id] = np.array(xy, dtype=float)  # a copy: callers pass views
         self._cells[self._key(xy)].append(node_id)
+
+    def move(self, node_id: int, xy: np.ndarray) -> None:
+        """Re-index one node at a new position."""
+        old = self._key(self._xy[node_id])
+        new = self._key(xy)
+        if old != new:
+            self._cells[old].remove(node_id)
+            self._cells[new].append(node_id)
+        self._xy[node_id] = np.array(xy, dtype=float)  # a copy: callers pass views
 
     def rebuild(self, positions: np.ndarray) -> None:
         """Re-index every node at new positions (after an optimisation)."""

@@ -123,11 +123,15 @@ class Mapper:
         self.loop_records: list[LoopRecord] = []
         self.pruned_loops: list[dict] = []  # loop edges the back-end switched off, why
         self.stats: Counter = Counter()
+        # seconds per accepted scan, by stage: process (all), matching, near_chains,
+        # graph_update, loop_search (with its solves), loop_solve (solves and pruning)
         self.timing: dict[str, list[float]] = defaultdict(list)
+        self._solve_seconds = 0.0
         self.map_to_odom = np.zeros(3)
         self._matchers: dict[tuple[str, float], CorrelativeScanMatcher] = {}
         self._tracked: list[tuple[float, np.ndarray]] = []  # odometry-free: recent matches
         self._positions = np.zeros((64, 2))  # reference positions, grown by doubling
+        self._poses = np.zeros((64, 3))  # every node's pose, as the nodes hold it
         self._anchor: np.ndarray | None = None  # restored map: where the next scan starts
 
     # -- matchers ----------------------------------------------------------------------------
@@ -212,9 +216,11 @@ class Mapper:
         # 1. Predict: the last correction applied to the new odometry (Karto).
         predicted = compose(self.map_to_odom, odom_pose)
         # 2. Match against the running chain (Olson 2009 / Karto, see matcher.py).
+        started = time.perf_counter()
         if matched is None and self.params.use_scan_matching and len(self.chain):
             matched = self._matcher('sequential', threshold).match(
                 scan.hits, predicted, self._chain_reference(predicted[:2]))
+        self.timing['matching'].append(time.perf_counter() - started)
         if matched is not None:
             pose, response, covariance = matched.pose, matched.response, matched.covariance
         else:
@@ -240,16 +246,20 @@ class Mapper:
             self.nodes[node_id] = replace(node, pose=weighted_mean(means, covariances))
             self.graph.set_initial(node_id, self.nodes[node_id].pose)
             self._store_position(node_id)
+        started = time.perf_counter()
         self.graph.update()
+        self.timing['graph_update'].append(time.perf_counter() - started)
         self.chain.add(self._chain_scan(node_id))
         self.index.add(node_id, self._positions[node_id])
         node = self.nodes[node_id]
         # 4. Loop closure.
         closures = []
+        self._solve_seconds = 0.0
         if self.params.do_loop_closing and node_id > 0:
             started = time.perf_counter()
             closures = self._close_loops(node_id, threshold)
             self.timing['loop_search'].append(time.perf_counter() - started)
+        self.timing['loop_solve'].append(self._solve_seconds)  # within loop_search
         self.map_to_odom = compose(self.nodes[-1].pose, inverse(odom_pose))
         self.stats['accepted'] += 1
         return node, closures
@@ -339,9 +349,11 @@ class Mapper:
             if record.accepted:
                 accepted.append(record)
                 self.stats['loop_closures'] += 1
+                started = time.perf_counter()
                 self.apply_poses(self.graph.optimize())
                 if p.loop_verification:
                     self.prune_loops(node_id)
+                self._solve_seconds += time.perf_counter() - started
             else:
                 self.stats[f'loop_rejected_{record.rejected_by}'] += 1
         return accepted
@@ -416,7 +428,7 @@ class Mapper:
             rejected = REJECT_PAIR
         if rejected is not None:
             self.nodes[node_id] = node
-        self._store_position(node_id)
+        self.index.move(node_id, self._store_position(node_id))
         return rejected
 
     def _pair_agrees(self, node_id: int, other: int, pose: np.ndarray,
@@ -475,13 +487,22 @@ class Mapper:
             self.apply_poses(self.graph.optimize())
 
     def apply_poses(self, poses: np.ndarray) -> None:
-        """Move every node to its optimised pose; refresh the chain, index and map state."""
-        for i, pose in enumerate(poses):
-            self.nodes[i] = replace(self.nodes[i], pose=pose)
-            self._store_position(i)
-        self.chain.replace_poses(dict(enumerate(poses)), lambda i, _: self._chain_scan(i))
-        self.index.rebuild(self.positions())
-        self.generation += 1  # poses moved: the next map request rebuilds the grid
+        """
+        Move the nodes to their optimised poses; refresh the chain, index and map state.
+
+        Only the nodes the solve moved are touched (iSAM2 updates the part of the graph a
+        loop reaches), so a loop closure costs what it moved, not the size of the map.
+        """
+        poses = np.asarray(poses, dtype=float).reshape(-1, 3)
+        current = self._poses[:len(poses)]
+        changed = np.nonzero((poses != current).any(axis=1))[0]
+        for i in changed:
+            self.nodes[i] = replace(self.nodes[i], pose=poses[i])
+            self.index.move(int(i), self._store_position(int(i)))
+        if len(changed):
+            moved = {int(i): poses[i] for i in changed}
+            self.chain.replace_poses(moved, lambda i, _: self._chain_scan(i))
+            self.generation += 1  # poses moved: the next map request retraces them
         self._tracked = []  # odometry-free tracking restarts from the corrected nodes
 
     # -- restoring a saved graph -----------------------------------------------------------
@@ -536,6 +557,8 @@ class Mapper:
         """Cache a node's reference position after its pose was set; return it."""
         if node_id >= len(self._positions):
             self._positions = np.vstack([self._positions, np.zeros_like(self._positions)])
+            self._poses = np.vstack([self._poses, np.zeros_like(self._poses)])
+        self._poses[node_id] = self.nodes[node_id].pose
         position = self.nodes[node_id].reference_position(self.params.use_scan_barycenter)
         self._positions[node_id] = position
         return position
@@ -556,8 +579,8 @@ class Mapper:
         return ProcessResult(False, reason, None, None, self.map_to_odom.copy())
 
     def poses(self) -> np.ndarray:
-        """Return every node's corrected pose (N, 3)."""
-        return np.array([n.pose for n in self.nodes]).reshape(-1, 3)
+        """Return every node's corrected pose (N, 3), a copy."""
+        return self._poses[:len(self.nodes)].copy()
 
     def stamps(self) -> np.ndarray:
         """Return every node's stamp (N,)."""

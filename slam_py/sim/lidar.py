@@ -52,8 +52,14 @@ def cast(world: World, pose: np.ndarray, model: LidarModel,
     """
     angles = pose[2] + model.angle_min + model.angle_increment * np.arange(model.n_beams)
     d = np.stack([np.cos(angles), np.sin(angles)], axis=1)  # (n, 2)
-    p = world.segments[:, :2]
-    e = world.segments[:, 2:] - p  # (k, 2)
+    segments = world.segments
+    if len(segments) > 256:  # a large world: only the segments within reach of the beams
+        lo = np.minimum(segments[:, :2], segments[:, 2:])
+        hi = np.maximum(segments[:, :2], segments[:, 2:])
+        gap = np.maximum(np.maximum(lo - pose[:2], pose[:2] - hi), 0.0)
+        segments = segments[np.hypot(gap[:, 0], gap[:, 1]) <= model.range_max]
+    p = segments[:, :2]
+    e = segments[:, 2:] - p  # (k, 2)
     w = p - pose[:2]  # (k, 2)
     denom = d[:, None, 0] * e[None, :, 1] - d[:, None, 1] * e[None, :, 0]  # (n, k)
     with np.errstate(divide='ignore', invalid='ignore'):

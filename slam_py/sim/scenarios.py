@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import numpy as np
+
 from slam_py.core.scan import ScanGeometry
 from slam_py.sim.lidar import LidarModel, SCAN_270, SCAN_360
 from slam_py.sim.trajectory import OdometryError, SimSequence, simulate
 from slam_py.sim.world import (
-    loop_building, periodic_corridor, rooms_off_corridor, shelf_warehouse)
+    loop_building, periodic_corridor, rooms_off_corridor, shelf_warehouse, street_grid)
 
 LOOP_WAYPOINTS = [(1.0, 1.0), (15.0, 1.0), (15.0, 15.0), (1.0, 15.0), (1.0, 1.0), (6.0, 1.0)]
 DRIFT = OdometryError(scale=0.02, heading_bias=0.01, translation_noise=0.02,
@@ -82,3 +84,43 @@ def aliasing_runs(model: LidarModel = SCAN_360, *, error: OdometryError = STRONG
         'warehouse of identical shelf rows': simulate(
             shelf_warehouse(), warehouse_waypoints(), model, error=error, seed=seed),
     }
+
+
+# -- a town for the scale benchmark -----------------------------------------------------------
+
+SCAN_541 = LidarModel(541, np.radians(270.0), 0.1, 30.0, 0.01)
+# wheel odometry on a road: 1 % scale error, a slight pull, noise per step
+ROAD_ODOMETRY = OdometryError(scale=0.01, heading_bias=0.002, translation_noise=0.02,
+                              rotation_noise=0.002)
+
+
+def street_walk_waypoints(nx: int, ny: int, pitch: float, street: float, legs: int,
+                          rng: np.random.Generator) -> list[tuple[float, float]]:
+    """Return a random walk over the street grid's crossings (rarely turning back)."""
+    here = (0, 0)
+    came_from = None
+    points = [(street / 2, street / 2)]
+    for _ in range(legs):
+        moves = [(here[0] + dx, here[1] + dy) for dx, dy in ((1, 0), (-1, 0), (0, 1), (0, -1))
+                 if 0 <= here[0] + dx <= nx and 0 <= here[1] + dy <= ny]
+        forward = [m for m in moves if m != came_from] or moves
+        came_from, here = here, forward[rng.integers(len(forward))]
+        points.append((here[0] * pitch + street / 2, here[1] * pitch + street / 2))
+    return points
+
+
+def street_walk(nodes: int = 10000, *, nx: int = 5, ny: int = 5, block: float = 25.0,
+                street: float = 10.0, model: LidarModel = SCAN_541,
+                error: OdometryError = ROAD_ODOMETRY, seed: int = 0) -> SimSequence:
+    """
+    Drive a random walk through street_grid() long enough for about `nodes` nodes.
+
+    Poses are 0.55 m apart (just over slam_toolbox's minimum_travel_distance), so every scan
+    becomes a node, and the walk revisits every street many times over.
+    """
+    rng = np.random.default_rng(seed)
+    pitch = block + street
+    legs = int(np.ceil(nodes / (pitch / 0.55 + 2.0))) + 1  # 2 nodes per turn, about
+    points = street_walk_waypoints(nx, ny, pitch, street, legs, rng)
+    return simulate(street_grid(nx, ny, block, street, seed), points, model, error=error,
+                    step=0.55, turn_step=0.55, rate=1.8, seed=seed)

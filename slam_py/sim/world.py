@@ -153,3 +153,57 @@ def shelf_warehouse(rows: int = 4, length: float = 16.0, aisle: float = 2.4,
             segments.append(box(x, y0 - 0.05, 0.1, 0.1))
             segments.append(box(x, y0 + shelf + 0.05, 0.1, 0.1))
     return World(np.vstack(segments), 'shelf_warehouse')
+
+
+def _facade(x0: float, y0: float, x1: float, y1: float, outward: np.ndarray,
+            rng: np.random.Generator) -> list[np.ndarray]:
+    """Return one side of a block: a wall with recesses and bays at random places."""
+    start, end = np.array([x0, y0]), np.array([x1, y1])
+    length = float(np.hypot(*(end - start)))
+    along = (end - start) / length
+    points = [start]
+    t = rng.uniform(1.0, 4.0)
+    while t < length - 3.0:
+        width = rng.uniform(0.8, 3.0)
+        depth = rng.choice([-1.0, 1.0]) * rng.uniform(0.3, 1.2)  # recess or bay
+        a = start + along * t
+        b = start + along * min(t + width, length - 1.0)
+        points += [a, a + outward * depth, b + outward * depth, b]
+        t += width + rng.uniform(0.8, 3.5)
+    points.append(end)
+    return [polyline(points)]
+
+
+def street_grid(nx: int = 5, ny: int = 5, block: float = 25.0, street: float = 10.0,
+                seed: int = 0) -> World:
+    """
+    Return a city of nx x ny blocks on a street grid: varied facades, poles on the pavement.
+
+    Block (i, j) spans [street + i * pitch, street + i * pitch + block] in x (and likewise
+    in y), pitch = block + street; the streets' centre lines run at k * pitch + street / 2.
+    Every facade has its own recesses and bays and every street its own poles, drawn from
+    the seed, so no two places look alike, as in a real town (bench/scale.py drives it).
+    """
+    rng = np.random.default_rng(seed)
+    pitch = block + street
+    segments = []
+    for i in range(nx):
+        for j in range(ny):
+            x0, y0 = street + i * pitch, street + j * pitch
+            x1, y1 = x0 + block, y0 + block
+            sides = [((x0, y0), (x1, y0), (0.0, -1.0)), ((x1, y0), (x1, y1), (1.0, 0.0)),
+                     ((x1, y1), (x0, y1), (0.0, 1.0)), ((x0, y1), (x0, y0), (-1.0, 0.0))]
+            for a, b, out in sides:
+                segments += _facade(*a, *b, np.array(out), rng)
+    width = nx * pitch + street
+    height = ny * pitch + street
+    for _ in range(int(0.06 * width * height / pitch)):  # poles and kiosks along the streets
+        k = rng.integers(0, nx + 1)
+        x = k * pitch + street / 2 + rng.choice([-1.0, 1.0]) * rng.uniform(3.0, 5.0)
+        y = rng.uniform(0.0, height)
+        if rng.random() < 0.5:
+            x, y = y * width / height, x * height / width
+        size = rng.uniform(0.2, 1.2)
+        segments.append(box(x, y, size, size * rng.uniform(0.3, 1.0)))
+    segments.append(box(width / 2, height / 2, width, height))
+    return World(np.vstack(segments), 'street_grid')
