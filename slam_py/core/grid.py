@@ -24,7 +24,7 @@ from slam_py.core.scan import ScanPoints
 from slam_py.core.se2 import transform_points
 
 GROW_MARGIN_M = 5.0  # the grid grows by at least this much on a side that needs it
-PARALLEL_BYTES = 256 * 1024 * 1024  # a parallel rebuild's per-thread grids stay below this
+PARALLEL_BYTES = 64 * 1024 * 1024  # a parallel rebuild's per-thread grids stay below this
 REBUILD_SHARE = 0.5  # when more than this share of the scans moved, rebuild the grid whole
 
 
