@@ -76,3 +76,20 @@ def test_identical_rooms_are_identical():
     left = cast(world, np.array([2.0, 2.5, 0.0]), model)
     right = cast(world, np.array([14.0, 2.5, 0.0]), model)
     np.testing.assert_allclose(left, right, atol=1e-9)
+
+
+def test_street_walk_culls_only_segments_out_of_reach():
+    """In the town the lidar casts against nearby segments only, with the same ranges."""
+    from slam_py.sim.scenarios import SCAN_541, street_walk
+    from slam_py.sim.world import World
+    seq = street_walk(60)
+    assert len(seq.world.segments) > 256 and len(seq.stamps) >= 60
+    steps = np.hypot(*np.diff(seq.true_poses[:, :2], axis=0).T)
+    assert np.all(steps <= 0.55 + 1e-9)  # every scan past minimum_travel_distance or a turn
+    for pose in seq.true_poses[::15]:
+        culled = cast(seq.world, pose, SCAN_541)
+        # the same world in sixteen parts of under 256 segments each: cast without culling
+        halves = [World(part) for part in np.array_split(seq.world.segments, 16)]
+        brute = np.min([cast(h, pose, SCAN_541) for h in halves], axis=0)
+        np.testing.assert_array_equal(culled, brute)
+        assert np.isfinite(culled).mean() > 0.5
