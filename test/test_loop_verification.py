@@ -332,3 +332,24 @@ def test_records_carry_the_verification_values():
     off = Mapper(SlamParams().replace(loop_verification=False))
     run(off, seq)
     assert all(r.runner_up is None and r.path_length is None for r in off.loop_records)
+
+
+def test_after_a_loop_the_candidates_are_found_again_past_the_closed_chain():
+    """As Karto's FindPossibleLoopClosure: later candidates start past the closed chain."""
+    from slam_py.sim.scenarios import LOOP_WAYPOINTS
+    from slam_py.sim.trajectory import simulate
+    from slam_py.sim.world import loop_building
+    laps = LOOP_WAYPOINTS[:-1] * 3 + LOOP_WAYPOINTS[-1:]
+    seq = simulate(loop_building(), laps, SCAN_360, seed=1)
+    mapper = Mapper(SlamParams())
+    taken = run(mapper, seq)
+    by_node = {}
+    for record in mapper.loop_records:
+        by_node.setdefault(record.node_id, []).append(record)
+    for records in by_node.values():
+        for k, record in enumerate(records):
+            if record.accepted:
+                assert all(r.chain[0] > record.chain[-1] for r in records[k + 1:])
+    assert mapper.stats['loop_closures'] >= 3  # every lap closes on the ones before
+    assert false_loop_count(mapper, seq.true_poses[taken]) == 0
+    assert ate_rmse(mapper.poses(), seq.true_poses[taken]) < 0.05

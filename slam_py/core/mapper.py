@@ -333,30 +333,44 @@ class Mapper:
         return found
 
     def _close_loops(self, node_id: int, threshold: float) -> list[LoopRecord]:
-        """Try every candidate chain (Karto's TryCloseLoop); return the accepted records."""
-        p = self.params
+        """
+        Try the candidate chains (Karto's TryCloseLoop); return the accepted records.
+
+        As Karto's FindPossibleLoopClosure, the candidates after an accepted loop are found
+        again, from the graph that now holds it, among the nodes past the closed chain: a
+        pass already linked to the one just closed is the scan's own past now, not a new
+        loop (and not another solve).
+        """
         accepted = []
+        chains = self._candidate_chains(node_id, after=-1)
+        while chains:
+            chain = chains.pop(0)
+            record = self._try_chain(node_id, chain, threshold)
+            self.loop_records.append(record)
+            self.stats['loop_candidates'] += 1
+            if not record.accepted:
+                self.stats[f'loop_rejected_{record.rejected_by}'] += 1
+                continue
+            accepted.append(record)
+            self.stats['loop_closures'] += 1
+            started = time.perf_counter()
+            self.apply_poses(self.graph.optimize())
+            if self.params.loop_verification:
+                self.prune_loops(node_id)
+            self._solve_seconds += time.perf_counter() - started
+            chains = self._candidate_chains(node_id, after=chain[-1])
+        return accepted
+
+    def _candidate_chains(self, node_id: int, after: int) -> list[list[int]]:
+        """Return the candidate chains of a node that start past node `after`."""
+        p = self.params
         # The chain may also qualify by the path its scans would cover at the filter's
         # spacing (10 x 0.5 m at the defaults): see loop.candidate_chains.
         chains = candidate_chains(node_id, self.index, self.adjacency, self.positions(),
                                   p.loop_search_maximum_distance,
                                   p.loop_match_minimum_chain_size,
                                   p.loop_match_minimum_chain_size * p.minimum_travel_distance)
-        for chain in chains:
-            record = self._try_chain(node_id, chain, threshold)
-            self.loop_records.append(record)
-            self.stats['loop_candidates'] += 1
-            if record.accepted:
-                accepted.append(record)
-                self.stats['loop_closures'] += 1
-                started = time.perf_counter()
-                self.apply_poses(self.graph.optimize())
-                if p.loop_verification:
-                    self.prune_loops(node_id)
-                self._solve_seconds += time.perf_counter() - started
-            else:
-                self.stats[f'loop_rejected_{record.rejected_by}'] += 1
-        return accepted
+        return [c for c in chains if c[0] > after]
 
     def _try_chain(self, node_id: int, chain: list[int], threshold: float) -> LoopRecord:
         """Match one candidate chain through the gates and link it if it passes them all."""
