@@ -22,13 +22,16 @@ slam_toolbox:
     use_map_saver: true
     mode: localization  # or mapping
 
-    # To continue a saved map at start: its file name, then where the robot is in it. With
-    # map_start_at_dock: true it is at the map's first node (the dock), whatever
-    # map_start_pose says; otherwise at map_start_pose (default [0.0, 0.0, 0.0]).
-    # (slam_toolbox's own rule is the other way round: map_start_pose always wins.)
+    # The saved map to localize on (a graph slam_py serialized: <map_file_name>.npz) and
+    # where the robot is in it. As in slam_toolbox, map_start_pose always wins over
+    # map_start_at_dock (it has a default, so it always counts as given); a value that is
+    # not [x, y, theta] logs an error and starts at the origin. Starting at the dock is
+    # refused in localization (an error; the robot starts at map_start_pose), so this file
+    # leaves slam_toolbox's map_start_at_dock: true commented out. Relocalize at run time
+    # with initialpose, or let slam_py find the robot (localization_lost_scans below).
     map_file_name: test_steve
-    # map_start_pose: [0.0, 0.0, 0.0]
-    map_start_at_dock: true
+    map_start_pose: [0.0, 0.0, 0.0]
+    # map_start_at_dock: true
 
     debug_logging: false
     throttle_scans: 1                 # use every Nth scan
@@ -89,3 +92,8 @@ slam_toolbox:
     # slam_py only: false maps without odometry (constant-velocity prediction, and slam_py
     # publishes odom -> base_frame itself)
     # use_odometry: true
+    # slam_py only: a match responding below localization_minimum_response is poor;
+    # localization_lost_scans poor matches in a row declare the robot lost and start a
+    # search of the whole map (0: never, as slam_toolbox, which waits for initialpose)
+    # localization_minimum_response: 0.7
+    # localization_lost_scans: 3

@@ -22,10 +22,12 @@ slam_toolbox:
     use_map_saver: true
     mode: mapping  # or localization
 
-    # To continue a saved map at start: its file name, then where the robot is in it. With
-    # map_start_at_dock: true it is at the map's first node (the dock), whatever
-    # map_start_pose says; otherwise at map_start_pose (default [0.0, 0.0, 0.0]).
-    # (slam_toolbox's own rule is the other way round: map_start_pose always wins.)
+    # To continue a saved map at start: its file name, then where the robot is in it. As in
+    # slam_toolbox, map_start_pose (default [0.0, 0.0, 0.0]) always wins over
+    # map_start_at_dock: it has a default, so it always counts as given; a value that is not
+    # [x, y, theta] logs an error and starts at the origin. To continue at the map's first
+    # node (the dock), call deserialize_map with START_AT_FIRST_NODE. With mode
+    # localization the node localizes on the map instead, and the dock is refused.
     # map_file_name: test_steve
     # map_start_pose: [0.0, 0.0, 0.0]
     # map_start_at_dock: true

@@ -69,7 +69,8 @@ class ParamSpec:
         if self.choices is not None:
             return 'one of ' + ', '.join(repr(c) for c in self.choices)
         if self.kind is tuple:
-            return f'a list of {self.length} numbers'
+            return ('a list of numbers' if self.length is None
+                    else f'a list of {self.length} numbers')
         if self.low is not None and self.high is not None:
             return f'[{self.low:g}, {self.high:g}]'
         if self.kind is bool:
@@ -96,7 +97,8 @@ class ParamSpec:
         elif kind is str:
             ok = isinstance(value, str)
         else:
-            ok = (isinstance(value, (list, tuple)) and len(value) == self.length and all(
+            ok = (isinstance(value, (list, tuple))
+                  and (self.length is None or len(value) == self.length) and all(
                 isinstance(v, (int, float)) and not isinstance(v, bool) for v in value))
             value = tuple(float(v) for v in value) if ok else value
         if not ok:
@@ -182,10 +184,11 @@ class SlamParams:
         1.0, NODE, 'Scale of the published pose yaw covariance', 0.0, 1.0e6)
     map_file_name: str = _param('', NODE, 'Serialized map to continue from at start ("": none)')
     map_start_pose: tuple = _param(
-        (0.0, 0.0, 0.0), NODE, 'Pose [x, y, theta] at which to continue map_file_name',
-        length=3)
+        (0.0, 0.0, 0.0), NODE, 'Pose [x, y, theta] at which to start on map_file_name; wins '
+        'over map_start_at_dock; another length logs an error and starts at the origin')
     map_start_at_dock: bool = _param(
-        False, NODE, 'Continue map_file_name at its first node (the dock)')
+        False, NODE, 'Start on map_file_name at its first node; map_start_pose wins (as in '
+        'slam_toolbox, whose map_start_pose always counts as given); refused in localization')
     use_lifecycle_manager: bool = _param(
         False, NODE, "Leave the lifecycle transitions to Nav2's lifecycle manager (no bond here)")
 
@@ -338,6 +341,16 @@ class SlamParams:
     loop_prune_residual_angle: float = _param(
         0.0873, EXTENSION, 'After a loop solve, a loop edge still turned by more than this '
         '(rad) is switched off', 0.001, 3.2)
+
+    # Localization (core/localizer.py): when matches stay poor the localizer declares itself
+    # lost and searches the whole map (slam_toolbox waits for initialpose).
+    localization_minimum_response: float = _param(
+        0.7, EXTENSION, 'Localization: a match responding below this is poor; a recovery '
+        "pose's fine match must reach it", 0.0, 1.0)
+    localization_lost_scans: int = _param(
+        3, EXTENSION, 'Localization: this many poor matches in a row declare the robot lost '
+        'and start the map-wide search; 0 never (slam_toolbox: wait for initialpose)',
+        0, 10000)
 
     # Karto's variances. slam_toolbox hands Karto the square of these YAML values, so the
     # "same" YAML means the same search; this is the only place the squaring happens.

@@ -49,7 +49,8 @@ SLAM_PY_EXTENSIONS = {'use_odometry': True, 'map_save_path': 'map',
                       'loop_match_ambiguity_angle': 0.0873, 'loop_consistency_distance': 0.25,
                       'loop_consistency_drift': 0.05, 'loop_consistency_angle': 0.1,
                       'loop_consistency_angle_drift': 0.005,
-                      'loop_prune_residual_distance': 0.3, 'loop_prune_residual_angle': 0.0873}
+                      'loop_prune_residual_distance': 0.3, 'loop_prune_residual_angle': 0.0873,
+                      'localization_minimum_response': 0.7, 'localization_lost_scans': 3}
 
 
 def test_every_slam_toolbox_parameter_has_its_default():
@@ -76,7 +77,7 @@ def test_config_files_load(config_files):
         'mapper_params_offline.yaml': {'map_update_interval': 10.0, 'tf_buffer_duration': 14400.0},
         'mapper_params_localization.yaml': {
             'mode': 'localization', 'scan_buffer_size': 3, 'loop_match_minimum_chain_size': 3,
-            'map_file_name': 'test_steve', 'map_start_at_dock': True},
+            'map_file_name': 'test_steve'},
     }
     defaults = SlamParams().as_dict()
     for path in config_files:
@@ -127,7 +128,12 @@ def test_bool_is_not_a_number_and_choices_are_enforced():
     with pytest.raises(ParameterError, match="'mode'.*'mapping', 'localization'"):
         make_params({'mode': 'lifelong'})
     with pytest.raises(ParameterError, match="'map_start_pose'"):
-        make_params({'map_start_pose': [1.0, 2.0]})
+        make_params({'map_start_pose': ['x', 2.0, 0.0]})
+
+
+def test_a_start_pose_of_another_length_is_accepted():
+    """As slam_toolbox: not [x, y, theta] is no reason to refuse; the start rule logs it."""
+    assert make_params({'map_start_pose': [1.0, 2.0]}).map_start_pose == (1.0, 2.0)
 
 
 def test_integer_accepted_for_double():

@@ -105,6 +105,7 @@ class MatchResult:
     coarse_response: float
     # The best coarse response of a pose distinct from the optimum (see runner_up), 0 if none.
     runner_up: float = 0.0
+    runner_up_pose: np.ndarray | None = None  # the lattice pose of runner_up, None if none
 
 
 def smear_kernel(smear_deviation: float, resolution: float) -> np.ndarray:
@@ -208,13 +209,13 @@ class CorrelativeScanMatcher:
             if coarse[2] > TOLERANCE or attempt == tries:
                 break
             angle_offset += EXPANSION_STEP
-        mean, covariance, response, second = coarse
+        mean, covariance, response, (second, second_pose) = coarse
         coarse_response = response
         if refine:
             mean, angular_variance, response = self._fine(lookup, hits, mean, penalize)
             covariance[2, 2] = angular_variance
         return MatchResult(mean, covariance, min(response, 1.0), min(coarse_response, 1.0),
-                           min(second, 1.0))
+                           min(second, 1.0), second_pose)
 
     def _lookup(self, reference, centre, rows, cols) -> LookupGrid:
         """Build the grid over every cell the rotated scan can reach from the window."""
@@ -248,7 +249,7 @@ class CorrelativeScanMatcher:
         mean, best = _mean_of_best(response, centre[0] + dxy, centre[1] + dxy, centre[2] + dth)
         covariance = self._positional_covariance(response.max(axis=0), best, mean, centre, dxy,
                                                  step)
-        second = 0.0
+        second = (0.0, None)
         if distinct is not None:  # only the loop search asks; the sequential path skips it
             a_idx, y_idx, x_idx = np.nonzero(response >= best - NEAR_BEST)
             second = _second_peak(centre, dxy, dth, a_idx, y_idx, x_idx,
@@ -278,8 +279,8 @@ class CorrelativeScanMatcher:
         surface = np.zeros((n_pos, n_pos))
         np.maximum.at(surface, (y_idx, x_idx), response)
         covariance = self._positional_covariance(surface, best, mean, centre, dxy, step)
-        second = 0.0 if distinct is None else _second_peak(centre, dxy, dth, a_idx, y_idx,
-                                                           x_idx, response, mean, distinct)
+        second = (0.0, None) if distinct is None else _second_peak(
+            centre, dxy, dth, a_idx, y_idx, x_idx, response, mean, distinct)
         return mean, covariance, best, second
 
     def _positional_covariance(self, surface, best, mean, centre, dxy, step):
@@ -376,16 +377,26 @@ def runner_up(xs, ys, thetas, responses, optimum: np.ndarray, distance: float,
     of an ambiguous match: the second door of a periodic corridor, a pose slid along a
     featureless corridor, the twin of an identical room.
     """
-    far = (np.hypot(np.asarray(xs) - optimum[0], np.asarray(ys) - optimum[1]) > distance) | (
-        np.abs(wrap_angle(np.asarray(thetas) - optimum[2])) > angle)
-    return float(np.max(np.asarray(responses)[far])) if np.any(far) else 0.0
+    return runner_up_pose(xs, ys, thetas, responses, optimum, distance, angle)[0]
 
 
-def _second_peak(centre, dxy, dth, a_idx, y_idx, x_idx, responses, mean, distinct) -> float:
-    """Return the runner-up among lattice poses (indices) within NEAR_BEST of the best."""
+def runner_up_pose(xs, ys, thetas, responses, optimum: np.ndarray, distance: float,
+                   angle: float) -> tuple[float, np.ndarray | None]:
+    """Return runner_up's response and its pose [x, y, theta] (None when there is none)."""
+    xs, ys, thetas = np.asarray(xs), np.asarray(ys), np.asarray(thetas)
+    far = (np.hypot(xs - optimum[0], ys - optimum[1]) > distance) | (
+        np.abs(wrap_angle(thetas - optimum[2])) > angle)
+    if not np.any(far):
+        return 0.0, None
+    k = np.nonzero(far)[0][int(np.argmax(np.asarray(responses)[far]))]
+    return float(np.asarray(responses)[k]), np.array([xs[k], ys[k], thetas[k]], dtype=float)
+
+
+def _second_peak(centre, dxy, dth, a_idx, y_idx, x_idx, responses, mean, distinct):
+    """Return the runner-up (response, pose) among lattice poses within NEAR_BEST of the best."""
     near = responses >= responses.max() - NEAR_BEST
-    return runner_up(centre[0] + dxy[x_idx[near]], centre[1] + dxy[y_idx[near]],
-                     centre[2] + dth[a_idx[near]], responses[near], mean, *distinct)
+    return runner_up_pose(centre[0] + dxy[x_idx[near]], centre[1] + dxy[y_idx[near]],
+                          centre[2] + dth[a_idx[near]], responses[near], mean, *distinct)
 
 
 def _mean_of_best(response: np.ndarray, xs: np.ndarray, ys: np.ndarray, angles: np.ndarray):

@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import numpy as np
+
 from slam_py.core.scan import ScanGeometry
+from slam_py.core.se2 import compose, relative
 from slam_py.sim.lidar import LidarModel, SCAN_270, SCAN_360
 from slam_py.sim.trajectory import OdometryError, SimSequence, simulate
 from slam_py.sim.world import (
@@ -82,3 +85,42 @@ def aliasing_runs(model: LidarModel = SCAN_360, *, error: OdometryError = STRONG
         'warehouse of identical shelf rows': simulate(
             shelf_warehouse(), warehouse_waypoints(), model, error=error, seed=seed),
     }
+
+
+# -- localization on a saved map: a second, different drive, and a kidnapping ------------
+
+# The ring corridor driven the other way round, 0.3 m off the mapping run's line.
+SECOND_WAYPOINTS = [(1.3, 1.3), (1.3, 14.7), (14.7, 14.7), (14.7, 1.3), (1.3, 1.3),
+                    (1.3, 6.0)]
+# Kidnapped at (12, 1) heading east, set down 3 m on at the corner heading north (90 deg
+# turned); the odometry sees nothing of it.
+KIDNAP_BEFORE = [(1.0, 1.0), (12.0, 1.0)]
+KIDNAP_AFTER = [(15.0, 1.0), (15.0, 15.0), (8.0, 15.0)]
+
+
+def second_run(model: LidarModel = SCAN_360, *, seed: int = 1) -> SimSequence:
+    """Drive the building again, the other way round and off the first line (localization)."""
+    return simulate(loop_building(), SECOND_WAYPOINTS, model, error=DRIFT, seed=seed)
+
+
+def kidnapped_run(model: LidarModel = SCAN_360, *, seed: int = 2, before=KIDNAP_BEFORE,
+                  after=KIDNAP_AFTER) -> tuple[SimSequence, int]:
+    """
+    Return a drive whose robot is carried elsewhere unseen, and the index of the first pose after.
+
+    The truth jumps from the end of before to the start of after; the odometry has no motion
+    there (both legs drift as DRIFT), so only the scans tell.
+    """
+    world = loop_building()
+    first = simulate(world, before, model, error=DRIFT, seed=seed)
+    second = simulate(world, [after[0], *after[1:]], model, error=DRIFT, seed=seed + 100)
+    # The second leg's first pose already faces its first leg (waypoint_path's heading).
+    base = first.odom_poses[-1]
+    odom2 = np.array([compose(base, relative(second.odom_poses[0], p))
+                      for p in second.odom_poses])
+    rate = 1.0 / (first.stamps[1] - first.stamps[0])
+    truth = np.vstack([first.true_poses, second.true_poses])
+    run = SimSequence(np.arange(len(truth)) / rate, truth,
+                      np.vstack([first.odom_poses, odom2]),
+                      np.vstack([first.ranges, second.ranges]), model, world)
+    return run, len(first.stamps)
