@@ -33,13 +33,20 @@ def _params_of(args: argparse.Namespace) -> SlamParams:
     params = load_params(args.params) if args.params else SlamParams()
     if args.no_odometry:
         params = params.replace(use_odometry=False)
+    if getattr(args, 'map', None):
+        params = params.replace(map_file_name=args.map)
+    if getattr(args, 'start_pose', None):
+        params = params.replace(map_start_pose=tuple(args.start_pose))
     return params
 
 
 def run_replay(path: Path, out: Path, params: SlamParams, *, scan_topic: str = '/scan',
                odom_topic: str | None = None, progress: bool = True) -> dict:
-    """Replay a bag or a text log into out; return the report."""
-    from slam_py.replay import replay
+    """Replay a bag or a text log into out (localize it in mode localization); the report."""
+    if params.mode == 'localization':
+        from slam_py.localize import localize_replay as replay
+    else:
+        from slam_py.replay import replay
     if path.is_file() and path.suffix in TEXT_LOG_SUFFIXES:
         stats = LogStats()
         records = list(read_log(path, stats))
@@ -58,6 +65,14 @@ def run_replay(path: Path, out: Path, params: SlamParams, *, scan_topic: str = '
 
 
 def _print_report(report: dict, out: Path) -> None:
+    if report.get('mode') == 'localization':
+        timing = report['timing']['process_scan']
+        print(f"{report['scans_read']} scans read, {report['scans_localized']} localized on "
+              f"{report['map_file']}, lost {report['lost']} times, recovered "
+              f"{report['recovered']}, {timing.get('median_ms', 0.0):.1f} ms per scan "
+              f"(median), {report['wall_s']:.1f} s")
+        print(f'outputs in {out}/: ' + ', '.join(report['outputs'].values()) + ', report.json')
+        return
     loops = report['loop_closures']
     rtf = report['real_time_factor']
     print(f"{report['scans_read']} scans read, {report['scans_accepted']} mapped, "
@@ -128,6 +143,10 @@ def build_parser() -> argparse.ArgumentParser:
     rep.add_argument('--odom-topic', help='nav_msgs/Odometry topic instead of /tf')
     rep.add_argument('--no-odometry', action='store_true', help='map without odometry')
     rep.add_argument('--no-progress', action='store_true', help='no progress bar')
+    rep.add_argument('--map', help='saved pose graph (.npz) to start on: map_file_name; '
+                                   'with mode localization the recording is localized on it')
+    rep.add_argument('--start-pose', type=float, nargs=3, metavar=('X', 'Y', 'THETA'),
+                     help='where the robot starts in the saved map: map_start_pose')
     rep.set_defaults(func=_cmd_replay)
 
     conv = sub.add_parser('convert', help='convert a text laser log into a recording')

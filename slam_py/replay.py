@@ -22,6 +22,7 @@ from slam_py.core.mapper import Mapper
 from slam_py.fileio.logs import LaserRecord
 from slam_py.fileio.outputs import render_png, write_atomic, write_json, write_map, write_tum
 from slam_py.fileio.posegraph import write_pose_graph
+from slam_py.localize import start_mapper
 from slam_py.params import SlamParams
 
 _LOG = logging.getLogger(__name__)
@@ -56,7 +57,7 @@ def replay(records: Iterable[LaserRecord], out_dir: str | os.PathLike[str], *,
     """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    mapper = Mapper(params)
+    mapper = start_mapper(params)  # map_file_name: continue that map
     first = last = None
     read_seconds = []
     interrupted = False
