@@ -28,6 +28,7 @@ setup(
         'console_scripts': [
             'async_slam_toolbox_node = slam_py.ros.node:main_async',
             'sync_slam_toolbox_node = slam_py.ros.node:main_sync',
+            'localization_slam_toolbox_node = slam_py.ros.localization:main_localization',
             'slam_py = slam_py.cli:main',
             'synthetic_scan_publisher = slam_py.ros.sim_publisher:main',
         ],

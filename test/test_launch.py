@@ -17,7 +17,9 @@ import pytest
 LAUNCH_DIR = ROOT / 'launch'
 FILES = {'online_async_launch.py': ('async_slam_toolbox_node', 'mapper_params_online_async.yaml'),
          'online_sync_launch.py': ('sync_slam_toolbox_node', 'mapper_params_online_sync.yaml'),
-         'offline_launch.py': ('sync_slam_toolbox_node', 'mapper_params_offline.yaml')}
+         'offline_launch.py': ('sync_slam_toolbox_node', 'mapper_params_offline.yaml'),
+         'localization_launch.py': ('localization_slam_toolbox_node',
+                                    'mapper_params_localization.yaml')}
 ARGUMENTS = {'autostart': 'true', 'use_lifecycle_manager': 'false', 'use_sim_time': 'true'}
 
 

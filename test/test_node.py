@@ -205,11 +205,10 @@ def test_serialize_reset_and_deserialize(loop_session, tmp_path):
     assert reset.result == Reset.Response.RESULT_SUCCESS
     assert len(slam.mapper.nodes) == 0 and slam._paused  # set, not toggled
     deserialize = DeserializePoseGraph.Request
-    for refused in (deserialize(filename=str(tmp_path / 'graph'),
-                                match_type=deserialize.LOCALIZE_AT_POSE),
-                    deserialize(filename=str(tmp_path / 'graph'), match_type=deserialize.UNSET)):
-        session.call(DeserializePoseGraph, '/slam_toolbox/deserialize_map', refused)
-        assert len(slam.mapper.nodes) == 0  # not implemented / undefined: nothing loaded
+    session.call(DeserializePoseGraph, '/slam_toolbox/deserialize_map', deserialize(
+        filename=str(tmp_path / 'graph'), match_type=deserialize.UNSET))
+    assert len(slam.mapper.nodes) == 0  # undefined: nothing loaded (LOCALIZE_AT_POSE:
+    # test_localization_node.py)
     session.call(DeserializePoseGraph, '/slam_toolbox/deserialize_map', deserialize(
         filename=str(tmp_path / 'graph'), match_type=deserialize.START_AT_FIRST_NODE))
     assert len(slam.mapper.nodes) == nodes

@@ -30,6 +30,7 @@ from rclpy.lifecycle import LifecycleNode, TransitionCallbackReturn
 from rclpy.qos import qos_profile_sensor_data
 from sensor_msgs.msg import LaserScan
 from slam_py.core.grid import MapBuilder, OccupancyGrid as CoreGrid
+from slam_py.core.localizer import start_pose
 from slam_py.core.mapper import Mapper
 from slam_py.core.scan import LaserMount
 from slam_py.core.se2 import z_down
@@ -39,6 +40,7 @@ from slam_py.fileio.posegraph import GraphFileError, read_pose_graph, write_pose
 from slam_py.params import DEFAULT_NODE_NAME, ParameterError
 from slam_py.ros import conversions as conv
 from slam_py.ros.common import MAP_QOS, spin_until_shutdown, TF_QOS, TF_STATIC_QOS
+from slam_py.ros.localization import DIAGNOSTICS_TOPIC, LocalizationSupport
 from slam_py.ros.parameters import declare_slam_parameters, RosLogHandler
 from slam_toolbox.srv import (
     Clear, ClearQueue, DeserializePoseGraph, LoopClosure, Pause, Reset, SaveMap,
@@ -64,14 +66,16 @@ def _npz(stem: str) -> Path:
     return Path(stem if stem.endswith('.npz') else stem + '.npz')
 
 
-class SlamToolboxNode(LifecycleNode):
+class SlamToolboxNode(LocalizationSupport, LifecycleNode):
     """
     The node, named slam_toolbox by default so slam_toolbox's YAML files apply unchanged.
 
     A lifecycle node as slam_toolbox's are on Jazzy: configure makes the mapper, the TF
     buffer, publishers, services and worker threads; activate starts scan processing and
     the map -> odom and map publications; deactivate stops them; cleanup frees the mapper;
-    shutdown cleans up from any state. With ``autostart`` (a slam_py extension, default
+    shutdown cleans up from any state. In mode localization (localization_slam_toolbox_node,
+    or deserialize_map LOCALIZE_AT_POSE) the engine is a Localizer on the saved map
+    (ros/localization.py). With ``autostart`` (a slam_py extension, default
     true) and without ``use_lifecycle_manager`` the node configures and activates itself
     at start, so ``ros2 run`` maps at once; a configure or activate request that finds it
     already there (slam_toolbox's launch files send both) is answered as done.
@@ -109,9 +113,7 @@ class SlamToolboxNode(LifecycleNode):
         change_state = self._service_change_state
         self._answer_transition = change_state.callback
         change_state.callback = self._on_change_state
-        if p.mode == 'localization':
-            self.get_logger().warning(
-                'mode localization is not implemented in slam_py yet: the node maps')
+        self._localizing = p.mode == 'localization'
         if p.use_lifecycle_manager:
             self.get_logger().info(
                 "use_lifecycle_manager: waiting unconfigured for Nav2's lifecycle manager. "
@@ -165,7 +167,8 @@ class SlamToolboxNode(LifecycleNode):
         """Make the mapper, TF buffer, publishers, services and worker threads."""
         p = self.params
         self.tf_buffer = TfBuffer(p.odom_frame, p.base_frame, p.tf_buffer_duration)
-        self.mapper = Mapper(p)
+        self.mapper = None if self._localizing else Mapper(p)  # localization: the saved map
+        self._initialpose_sub = None
         self._mapper_lock = threading.Lock()
         self._map_builder = MapBuilder(CoreGrid.from_params(p))
         self._map_lock = threading.Lock()
@@ -274,6 +277,7 @@ class SlamToolboxNode(LifecycleNode):
         self.pose_pub = publisher(PoseWithCovarianceStamped, 'pose', 10)
         self.graph_pub = publisher(MarkerArray, 'slam_toolbox/graph_visualization', 1)
         self.loop_pub = publisher(String, 'slam_toolbox/loop_closure_diagnostics', 50)
+        self.localization_pub = publisher(String, DIAGNOSTICS_TOPIC, 50)
         services = MutuallyExclusiveCallbackGroup()
         offered = [
             ('pause_new_measurements', Pause, self._srv_pause),
@@ -289,6 +293,8 @@ class SlamToolboxNode(LifecycleNode):
                         ('manual_loop_closure', LoopClosure, self._srv_not_interactive)]
         if self.processing == 'sync':
             offered.append(('clear_queue', ClearQueue, self._srv_clear_queue))
+        if self._localizing:
+            self._localization_interfaces()
         for name, kind, handler in offered:
             self._keep('service', self.create_service(
                 kind, f'slam_toolbox/{name}', handler, callback_group=services))
@@ -300,15 +306,28 @@ class SlamToolboxNode(LifecycleNode):
                                               callback_group=MutuallyExclusiveCallbackGroup()))
 
     def _load_start_map(self) -> None:
-        """Continue a serialized map named by map_file_name, if any."""
-        if not self.params.map_file_name:
+        """Continue, or localize on, the serialized map named by map_file_name, if any."""
+        p = self.params
+        if self._localizing and not p.map_file_name:
+            self.get_logger().error('mode localization without map_file_name: no scan is '
+                                    'processed until deserialize_map LOCALIZE_AT_POSE')
             return
-        path = _npz(self.params.map_file_name)
+        if not p.map_file_name:
+            return
+        path = _npz(p.map_file_name)
         try:
-            self._restore(path, self.params)
+            if self._localizing:
+                self._start_localization(path)
+                return
+            pose, messages = start_pose(p, localization=False)  # slam_toolbox's rule
+            self._log_start(messages)
+            self._restore(path, dataclasses.replace(
+                p, map_start_at_dock=False, map_start_pose=tuple(float(v) for v in pose)))
             self.get_logger().info(f'continuing the map in {path}')
         except (GraphFileError, OSError) as err:
-            self.get_logger().error(f'map_file_name: {err}; starting a new map')
+            self.get_logger().error(f'map_file_name: {err}; ' + (
+                'no scan is processed until deserialize_map LOCALIZE_AT_POSE'
+                if self._localizing else 'starting a new map'))
 
     # -- callbacks: store only ---------------------------------------------------------------
 
@@ -384,6 +403,11 @@ class SlamToolboxNode(LifecycleNode):
 
     def _process(self, msg: LaserScan) -> None:
         p = self.params
+        if self.mapper is None:  # localization without a map
+            self.stats['scans_dropped_no_map'] += 1
+            self._warn('map', 'dropping scans: localization has no map (map_file_name, or '
+                              'deserialize_map LOCALIZE_AT_POSE)')
+            return
         stamp = conv.stamp_to_seconds(msg.header.stamp)
         if self._last_scan_stamp is not None and stamp < self._last_scan_stamp - 1e-6:
             self.get_logger().warning('time went backwards on the scans: filter clock restarted')
@@ -426,6 +450,7 @@ class SlamToolboxNode(LifecycleNode):
             self.loop_pub.publish(String(data=json.dumps(record.as_dict())))
         for pruned in result.pruned_loops:  # loop edges the back-end switched off
             self.loop_pub.publish(String(data=json.dumps({'pruned_loop_edge': pruned})))
+        self._report_localization(result)
         if not p.use_odometry:
             self.tf_pub.publish(TFMessage(transforms=[conv.make_transform(
                 p.odom_frame, p.base_frame, result.odom_pose, ros_stamp)]))
@@ -463,6 +488,8 @@ class SlamToolboxNode(LifecycleNode):
         While active, a map not published yet is published (with its metadata and the graph
         markers); an inactive node only builds it (dynamic_map, save_map).
         """
+        if self.mapper is None:
+            return None
         with self._mapper_lock:
             snapshot = self.mapper.map_snapshot()
             edges = [(e.a, e.b, e.kind) for e in self.mapper.graph.edges]
@@ -520,7 +547,7 @@ class SlamToolboxNode(LifecycleNode):
         """Write the pose graph to <filename>.npz; filename empty: posegraph_path."""
         path = _npz(request.filename or self.get_parameter('posegraph_path').value)
         response.result = SerializePoseGraph.Response.RESULT_FAILED_TO_WRITE_FILE
-        if self.params.mode == 'localization':
+        if self._localizing:
             self.get_logger().error('serialize_map is refused in localization mode')
             return response
         try:
@@ -554,15 +581,24 @@ class SlamToolboxNode(LifecycleNode):
         Continue the graph in <filename>.npz at its first node or at initial_pose.
 
         The response is empty (as slam_toolbox's): every outcome is logged. A bad file is
-        refused and the running session untouched; LOCALIZE_AT_POSE needs localization,
-        which slam_py does not have yet.
+        refused and the running session untouched. LOCALIZE_AT_POSE localizes on the graph
+        from initial_pose, switching a mapping node to localization; a localizing node
+        refuses the other match types, as slam_toolbox's localization node does.
         """
         kind = request.match_type
         path = _npz(request.filename or self.get_parameter('posegraph_path').value)
+        pose = request.initial_pose
         if kind == DeserializePoseGraph.Request.LOCALIZE_AT_POSE:
-            self.get_logger().error(f'deserialize_map {path}: LOCALIZE_AT_POSE needs '
-                                    'localization mode, which slam_py has not implemented yet; '
-                                    'nothing loaded')
+            try:
+                self._start_localization(path, (float(pose.x), float(pose.y),
+                                                float(pose.theta)))
+            except (GraphFileError, OSError, ValueError) as err:
+                self.get_logger().error(f'deserialize_map: {err}; the current session is kept')
+            return response
+        if self._localizing:
+            self.get_logger().error(f'deserialize_map {path}: match_type {kind} requested in '
+                                    'localization mode (only LOCALIZE_AT_POSE, 3); nothing '
+                                    'loaded')
             return response
         if kind not in (DeserializePoseGraph.Request.START_AT_FIRST_NODE,
                         DeserializePoseGraph.Request.START_AT_GIVEN_POSE):
@@ -570,7 +606,6 @@ class SlamToolboxNode(LifecycleNode):
                                     'START_AT_FIRST_NODE (1) or START_AT_GIVEN_POSE (2); '
                                     'nothing loaded')
             return response
-        pose = request.initial_pose
         at_dock = kind == DeserializePoseGraph.Request.START_AT_FIRST_NODE
         params = dataclasses.replace(
             self.params, map_start_at_dock=at_dock, map_start_pose=(float(pose.x), float(pose.y),
@@ -593,6 +628,11 @@ class SlamToolboxNode(LifecycleNode):
 
     def _srv_reset(self, request, response):
         """Start a new map; pause_new_measurements sets (does not toggle) the paused state."""
+        if self._localizing:
+            self.get_logger().error('reset is refused in localization mode (a mapping '
+                                    'service): the saved map is kept')
+            response.result = 255  # not RESULT_SUCCESS
+            return response
         self._replace_mapper(Mapper(self.params))
         self.tf_buffer.clear()
         self._last_scan_stamp = None
