@@ -6,7 +6,9 @@ a second, different drive (the other way round, 0.3 m off the first line, other 
 noise) is localized on it from map_start_pose, and a third drive is kidnapped (carried 3 m
 and turned 90 degrees, unseen by the odometry). Printed per lidar: the per-scan time of
 localization (median, p95; conversion, matching and bookkeeping) beside slam_py mapping the
-same drive, the ATE in the map frame without any alignment, and for the kidnapping the data
+same drive, the ATE in the map frame without any alignment (against the ground truth, so
+it includes the saved map's own error, printed beside it: the saved nodes against the truth
+in the same frame), and for the kidnapping the data
 seconds until the loss is declared and until the robot is found again, and the time of one
 whole-map recovery search. No peer: slam_toolbox's localization cannot recover by itself
 and runs only as a ROS node.
@@ -60,7 +62,7 @@ def main() -> None:
     print('# slam_toolbox default parameters, mode localization; per-scan time of the '
           'processed scans (conversion, matching, bookkeeping)')
     header = (f"| {'lidar':26s} | {'run':22s} | {'scans':>5s} | {'median ms':>9s} | "
-              f"{'p95 ms':>7s} | {'ATE map frame m':>15s} |")
+              f"{'p95 ms':>7s} | {'ATE map frame m':>15s} | {'map error m':>11s} |")
     rule = '|' + '|'.join('-' * len(c) for c in header.split('|')[1:-1]) + '|'
     kidnap_header = (f"| {'lidar':26s} | {'lost after s':>12s} | {'found after s':>13s} | "
                      f"{'search ms (found)':>17s} | {'search ms (all, median)':>23s} | "
@@ -68,18 +70,20 @@ def main() -> None:
     kidnap_rule = '|' + '|'.join('-' * len(c) for c in kidnap_header.split('|')[1:-1]) + '|'
     tracking, kidnapping = [], []
     for name, model in LIDARS.items():
-        record = _mapped(building_loop(model)).pose_graph_file()
+        mapper, map_error = _mapped(building_loop(model))
+        record = mapper.pose_graph_file()
         run = second_run(model)
         localizer = Localizer(record, PARAMS, start=run.true_poses[0])
         results, seconds = timed(localizer, run)
         tracking.append(f'| {name:26s} | {"localization":22s} | {len(seconds):5d} | '
                         f'{np.median(seconds) * 1e3:9.2f} | '
                         f'{np.percentile(seconds, 95) * 1e3:7.2f} | '
-                        f'{map_frame_ate(results, run.true_poses):15.3f} |')
+                        f'{map_frame_ate(results, run.true_poses):15.3f} | {map_error:11.3f} |')
         mapped, map_seconds = timed(Mapper(SlamParams()), run)
         tracking.append(f'| {name:26s} | {"mapping (for scale)":22s} | {len(map_seconds):5d} | '
                         f'{np.median(map_seconds) * 1e3:9.2f} | '
-                        f'{np.percentile(map_seconds, 95) * 1e3:7.2f} | {"-":>15s} |')
+                        f'{np.percentile(map_seconds, 95) * 1e3:7.2f} | {"-":>15s} | '
+                        f'{"-":>11s} |')
         run, k = kidnapped_run(model)
         localizer = Localizer(record, PARAMS, start=run.true_poses[0])
         results, seconds = timed(localizer, run)
@@ -110,10 +114,13 @@ def main() -> None:
     print('\n'.join(kidnapping))
 
 
-def _mapped(seq) -> Mapper:
+def _mapped(seq) -> tuple[Mapper, float]:
+    """Map a drive; return the mapper and its nodes' error in the map frame (RMSE, m)."""
     mapper = Mapper(SlamParams())
-    timed(mapper, seq)
-    return mapper
+    results, _ = timed(mapper, seq)
+    truth = seq.true_poses[[i for i, _ in results]]
+    errors = np.hypot(*(mapper.poses()[:, :2] - truth[:, :2]).T)
+    return mapper, float(np.sqrt(np.mean(errors ** 2)))
 
 
 if __name__ == '__main__':
