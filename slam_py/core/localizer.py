@@ -16,16 +16,19 @@ scans, at their saved poses, are the map. Per scan, as slam_toolbox's localizati
 
 Beyond slam_toolbox, which needs someone to publish initialpose once it is lost: when the
 match response stays below localization_minimum_response for localization_lost_scans
-scans in a row, the localizer declares itself lost and searches the whole map on each
-following scan, every position and heading, by the exact branch and bound of the loop
-search (Hess et al. 2016). A pose is taken only when it wins clearly over the whole map: the
-coarse response passes loop_match_minimum_response_coarse, no distinct pose (1 m or 20
-degrees away) scores loop_match_ambiguity_ratio of it (the runner-up test of loop
-verification, place recognition's uniqueness test on the correlation surface), and the fine
-match passes localization_minimum_response. The window is always the whole map: a pose that
-wins a smaller window around the dead-reckoned pose may have a twin outside it (the
-180-degree twin of a symmetric hall), so only the whole map can say that a pose wins
-clearly. Each loss and recovery is an event record.
+scans in a row, the localizer declares itself lost. On each following scan it goes on
+matching near its estimate (as slam_toolbox would) and searches the whole map, every
+position and heading, by the exact branch and bound of the loop search (Hess et al. 2016).
+A pose is taken only when it wins clearly over the whole map: its coarse response passes
+loop_match_minimum_response_coarse; the search's runner-up (the best pose 1 m or 20
+degrees away, matcher.runner_up_pose), refined like the winner, leaves at least
+RECOVERY_MISFIT_RATIO times as much of the scan unexplained (the uniqueness test of place
+recognition, on the correlation surface; a ratio of responses near 1 cannot tell a
+0.99 match from its 0.96 twin); and the winner's fine response passes
+localization_minimum_response. The window is always the whole map: a pose that wins a
+smaller window around the dead-reckoned pose may have a twin outside it (the 180-degree
+twin of a symmetric hall), so only the whole map can say that a pose wins clearly. Each
+loss and recovery is an event record.
 """
 
 from __future__ import annotations
@@ -258,12 +261,12 @@ class Localizer:
         events_before = len(self.events)
         if self.state == LOST:
             matched = self._recover(scan, predicted, stamp, threshold)
+            if matched is None:  # not found: go on matching locally, as slam_toolbox would
+                matched = self._matcher('sequential', threshold).match(
+                    scan.hits, predicted, self._reference(predicted))
         else:
             matched = self._track(scan, predicted, stamp, threshold)
-        if matched is None:  # lost and not found: dead reckoning
-            pose, response, covariance = predicted, 0.0, np.diag([1e2, 1e2, 1.0])
-        else:
-            pose, response, covariance = matched.pose, matched.response, matched.covariance
+        pose, response, covariance = matched.pose, matched.response, matched.covariance
         if odometry_free:
             self.map_to_odom = np.zeros(3)
             odom_pose = pose.copy()
