@@ -2,23 +2,31 @@
 Files slam_py writes: map_server maps, a picture, TUM trajectories, reports.
 
 Every file is written atomically (a temporary file in the same folder, then a rename), so
-a reader never sees half a file and an interrupted write leaves the old one. Pose graphs
-have their own module, fileio/posegraph.py.
+a reader never sees half a file and an interrupted write leaves the old one; a write that
+fails raises OutputError naming the file. Files that belong together (a replay's map,
+picture, trajectory, pose graph and report) are written as an OutputSet: all of them, or
+the previous set untouched. Pose graphs have their own module, fileio/posegraph.py.
 """
 
 from __future__ import annotations
 
+from contextlib import contextmanager
 import json
 import os
 from pathlib import Path
+import shutil
+import signal
 import struct
 import tempfile
+import threading
+from typing import Iterable
 import zlib
 
 import numpy as np
 
 from slam_py.core.grid import GridMap
 from slam_py.core.se2 import quaternion_of
+from slam_py.errors import EXIT_INTERRUPTED, InputError, os_problem, OutputError, SlamPyError
 
 # map_server's trinary image values and thresholds, as map_saver writes them
 PGM_OCCUPIED, PGM_FREE, PGM_UNKNOWN = 0, 254, 205
@@ -28,21 +36,169 @@ os.umask(_UMASK)
 
 
 def write_atomic(path: str | os.PathLike[str], data: bytes) -> Path:
-    """Write bytes to path through a temporary file and a rename; return the path."""
+    """
+    Write bytes to path through a temporary file and a rename; return the path.
+
+    A failure (a full disk, no permission, a file where a folder should be) raises
+    OutputError naming path, and leaves whatever was at path before.
+    """
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f'.{path.name}.', suffix='.tmp')
+    tmp = None
     try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f'.{path.name}.', suffix='.tmp')
         os.chmod(tmp, 0o666 & ~_UMASK)  # mkstemp makes 0600; files get the usual mode
         with os.fdopen(fd, 'wb') as stream:
             stream.write(data)
             stream.flush()
             os.fsync(stream.fileno())
         os.replace(tmp, path)
+    except OSError as err:
+        if tmp is not None:
+            Path(tmp).unlink(missing_ok=True)
+        if isinstance(err, OutputError):
+            raise
+        raise OutputError(path, f'cannot write: {os_problem(err)}') from err
     except BaseException:
-        Path(tmp).unlink(missing_ok=True)
+        if tmp is not None:
+            Path(tmp).unlink(missing_ok=True)
         raise
     return path
+
+
+class Interrupted(SlamPyError):
+    """Interrupted while a set of files was written: nothing of the new set is kept."""
+
+    exit_status = EXIT_INTERRUPTED
+
+
+@contextmanager
+def interrupts_deferred():
+    """
+    Hold SIGINT and SIGTERM back while the body runs, then deliver them.
+
+    Only the main thread can install handlers; elsewhere the body runs unprotected.
+    """
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    caught: list[int] = []
+    previous = {}
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        handler = signal.getsignal(sig)
+        if handler is not None:  # None: installed outside Python, left alone
+            previous[sig] = signal.signal(sig, lambda number, frame: caught.append(number))
+    try:
+        yield
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+        if caught:
+            signal.raise_signal(caught[0])
+
+
+STAGING_PREFIX = '.slam_py-writing-'
+
+
+class OutputSet:
+    """
+    Files that belong together, written into a folder as one set.
+
+    Made at the start of a run: it checks that the folder can be made or written
+    (InputError if not, before any work; nothing is created yet). Used as a context manager
+    at the end: the folder is made, the files are written into a hidden staging folder
+    inside it (``staging``), then moved into place together with SIGINT and SIGTERM held
+    back (a signal that came meanwhile is delivered once the set is complete), in members
+    order; members of the previous set that the new one lacks are removed. If anything
+    fails or is interrupted while writing, the staging folder is removed and the previous
+    set is untouched; the error names the file (in the folder, not the staging folder).
+
+    :param folder: where the set goes (created with its parents).
+    :param members: every name a set may hold, in the order they are moved into place.
+    """
+
+    def __init__(self, folder: str | os.PathLike[str], members: Iterable[str]) -> None:
+        self.folder = Path(folder)
+        self.members = tuple(members)
+        self.staging: Path | None = None
+        if self.folder.exists() and not self.folder.is_dir():
+            raise InputError(self.folder, 'exists and is not a folder; give --out a folder')
+        existing = next(p for p in (self.folder, *self.folder.absolute().parents)
+                        if p.exists())
+        if not existing.is_dir():
+            raise InputError(self.folder, 'cannot create the output folder: '
+                             f'{existing} is a file')
+        if not os.access(existing, os.W_OK | os.X_OK):
+            raise InputError(self.folder, 'cannot create or write the output folder: '
+                             f'{existing} is not writable')
+
+    def __enter__(self) -> OutputSet:
+        try:
+            self.folder.mkdir(parents=True, exist_ok=True)
+            for stale in self.folder.glob(STAGING_PREFIX + '*'):  # left by a killed run
+                shutil.rmtree(stale, ignore_errors=True)
+            self.staging = Path(tempfile.mkdtemp(dir=self.folder, prefix=STAGING_PREFIX))
+        except OSError as err:
+            raise OutputError(self.folder, 'cannot write: '
+                              f'{os_problem(err)}') from err
+        return self
+
+    def __exit__(self, kind, err, tb) -> None:
+        staging, self.staging = self.staging, None
+        if err is None:
+            committed = False
+            try:
+                with interrupts_deferred():
+                    self._commit(staging)
+                    committed = True
+            except BaseException as commit_err:  # the staging folder goes, see below
+                if committed:  # a signal held back while the complete set was moved in
+                    raise
+                err = commit_err
+            else:
+                return
+        shutil.rmtree(staging, ignore_errors=True)
+        kept = f'nothing written, the previous outputs in {self.folder} are untouched'
+        if isinstance(err, KeyboardInterrupt):
+            raise Interrupted(self.folder, 'interrupted while writing the outputs: '
+                              + kept) from None
+        if isinstance(err, OutputError) and err.name is not None:
+            name = Path(err.name)
+            if staging in name.parents:
+                name = self.folder / name.relative_to(staging)
+            raise OutputError(name, f'{err.problem}; {kept}') from err
+        if isinstance(err, OSError):
+            raise OutputError(self.folder, f'cannot write: {os_problem(err)}; {kept}') from err
+        if err is not None:
+            raise err
+
+    def _commit(self, staging: Path) -> None:
+        written = {p.name for p in staging.iterdir()}
+        strays = written - set(self.members)
+        if strays:  # a caller's mistake; the set is what members says
+            msg = f'not members of the set: {", ".join(sorted(strays))}'
+            raise OutputError(self.folder, msg)
+        for name in self.members:
+            if name in written:
+                os.replace(staging / name, self.folder / name)
+            else:
+                (self.folder / name).unlink(missing_ok=True)  # of the previous set
+        staging.rmdir()
+        _fsync_folder(self.folder)
+
+
+def _fsync_folder(folder: Path) -> None:
+    """Make the renames in folder durable (where the platform lets a folder be synced)."""
+    try:
+        fd = os.open(folder, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
 
 
 def map_image(grid_map: GridMap) -> np.ndarray:
