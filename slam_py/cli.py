@@ -4,17 +4,26 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import itertools
 import logging
+import math
 from pathlib import Path
 import sys
 
-from slam_py.fileio.bags import BagError, BagReader, write_recording
+from slam_py import __version__
+from slam_py.errors import run_guarded
+from slam_py.fileio.bags import BagReader, write_recording
 from slam_py.fileio.logs import LogFormatError, LogStats, read_log
-from slam_py.fileio.posegraph import GraphFileError
-from slam_py.params import load_params, ParameterError, SlamParams, specs_by_group
+from slam_py.params import load_params, SlamParams, specs_by_group
 
 PACKAGE_ROOT = Path(__file__).resolve().parent.parent
 TEXT_LOG_SUFFIXES = ('.clf', '.log', '.txt', '.dat')
+RECORDINGS = ('a rosbag2 recording (folder, or its .mcap or .db3 file), a ROS 1 .bag, or a text '
+              'laser log: CARMEN .clf/.log, DP-SLAM .log, MRPT .laser2d.txt, CoreSLAM .dat')
+TEXT_LOGS = 'CARMEN .clf/.log, DP-SLAM .log, MRPT .laser2d.txt or CoreSLAM .dat'
+EPILOG = ('Exit status: 0 done, 1 a runtime error (such as a full disk), 2 bad input or '
+          'usage, 130 interrupted. An error is one line naming the file, topic or parameter; '
+          '--debug adds the traceback.')
 
 
 def _cmd_params(args: argparse.Namespace) -> int:
@@ -46,7 +55,7 @@ def run_replay(path: Path, out: Path, params: SlamParams, *, scan_topic: str = '
         if not params.use_odometry:
             records = [dataclasses.replace(r, odom_pose=None) for r in records]
         report = replay(records, out, params=params, source=str(path), total=len(records),
-                        progress=progress)
+                        progress=progress, unreadable_lines=stats.bad_lines)
         return report
     with BagReader(path, scan_topic=scan_topic, odom_topic=odom_topic,
                    odom_frame=params.odom_frame, base_frame=params.base_frame,
@@ -54,7 +63,8 @@ def run_replay(path: Path, out: Path, params: SlamParams, *, scan_topic: str = '
                    tolerance=params.transform_timeout) as reader:
         total = reader.contents.counts.get(scan_topic)
         return replay(reader.records(), out, params=params, source=str(path), total=total,
-                      progress=progress, reader_skips=reader.skipped)
+                      progress=progress, reader_skips=reader.skipped,
+                      message_counts=reader.message_counts)
 
 
 def _print_report(report: dict, out: Path) -> None:
@@ -78,7 +88,12 @@ def _cmd_replay(args: argparse.Namespace) -> int:
 def _cmd_convert(args: argparse.Namespace) -> int:
     """Convert a text laser log into a rosbag2 (or ROS 1) recording."""
     stats = LogStats()
-    count = write_recording(args.out, read_log(args.log, stats), storage=args.storage)
+    records = read_log(args.log, stats)
+    first = next(records, None)
+    if first is None:
+        raise LogFormatError(args.log, f'no readable scan ({len(stats.bad_lines)} unreadable '
+                             'lines); nothing written')
+    count = write_recording(args.out, itertools.chain([first], records), storage=args.storage)
     print(f'{count} scans written to {args.out}'
           + (f'; {len(stats.bad_lines)} unreadable lines skipped' if stats.bad_lines else ''))
     return 0
@@ -96,7 +111,7 @@ def demo_recording() -> Path:
 def _cmd_play(args: argparse.Namespace) -> int:
     """Publish a rosbag2 recording on ROS topics with /clock."""
     from slam_py.ros.play import play
-    count = play(args.bag, rate=args.rate)
+    count = play(args.bag, rate=args.rate, delay=args.delay)
     print(f'{count} messages published')
     return 0
 
@@ -110,53 +125,90 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     return 0
 
 
+def _number(text: str, *, zero_ok: bool) -> float:
+    """Parse a finite number that is positive (or zero, with zero_ok)."""
+    try:
+        value = float(text)
+    except ValueError:
+        value = math.nan
+    if not (math.isfinite(value) and (value > 0.0 or (zero_ok and value == 0.0))):
+        msg = f'{text!r} is not a {"non-negative" if zero_ok else "positive"} number'
+        raise argparse.ArgumentTypeError(msg)
+    return value
+
+
+def _rate(text: str) -> float:
+    """Parse --rate: a positive, finite speed factor."""
+    return _number(text, zero_ok=False)
+
+
+def _seconds(text: str) -> float:
+    """Parse a duration in seconds: finite, zero or more."""
+    return _number(text, zero_ok=True)
+
+
 def build_parser() -> argparse.ArgumentParser:
     """Build the argument parser of every subcommand."""
-    parser = argparse.ArgumentParser(prog='slam_py', description=__doc__)
+    formatter = argparse.ArgumentDefaultsHelpFormatter
+    parser = argparse.ArgumentParser(prog='slam_py', description=__doc__, epilog=EPILOG,
+                                     formatter_class=formatter)
+    parser.add_argument('--version', action='version', version=f'%(prog)s {__version__}')
+    parser.add_argument('--debug', action='store_true',
+                        help='print the traceback of an error after its one line')
     sub = parser.add_subparsers(dest='command', required=True)
-    check = sub.add_parser('params', help='validate a parameter YAML and print every value')
-    check.add_argument('yaml', help='a slam_py or slam_toolbox parameter file')
-    check.add_argument('--node-name', default='slam_toolbox', help='section to read')
+
+    def command(name: str, text: str) -> argparse.ArgumentParser:
+        cmd = sub.add_parser(name, help=text, description=text, epilog=EPILOG,
+                             formatter_class=formatter)
+        cmd.add_argument('--debug', action='store_true', default=argparse.SUPPRESS,
+                         help='print the traceback of an error after its one line')
+        return cmd
+
+    check = command('params', 'validate a parameter YAML and print every value')
+    check.add_argument('yaml', help='a slam_py or slam_toolbox parameter file (ROS 2 YAML)')
+    check.add_argument('--node-name', default='slam_toolbox', help='node whose section is read')
     check.set_defaults(func=_cmd_params)
 
-    rep = sub.add_parser('replay', help='map a recording offline into files')
-    rep.add_argument('bag', help='rosbag2 folder or file (sqlite3, mcap), ROS 1 .bag, or a '
-                                 'text log (.clf, .log, .txt)')
-    rep.add_argument('--params', help='slam_toolbox-style parameter YAML')
+    rep = command('replay', 'map a recording offline into map.pgm, map.yaml, map.png, '
+                            'trajectory.tum, posegraph.npz and report.json')
+    rep.add_argument('bag', help=RECORDINGS)
+    rep.add_argument('--params', help='slam_toolbox-style parameter YAML (default: the '
+                                      'online_async defaults)')
     rep.add_argument('--out', default='slam_py_out', help='output folder')
-    rep.add_argument('--scan-topic', default='/scan')
-    rep.add_argument('--odom-topic', help='nav_msgs/Odometry topic instead of /tf')
+    rep.add_argument('--scan-topic', default='/scan', help='LaserScan or MultiEchoLaserScan '
+                                                           'topic (recordings only)')
+    rep.add_argument('--odom-topic', help='nav_msgs/Odometry topic (default: odom -> '
+                                          'base_frame on /tf)')
     rep.add_argument('--no-odometry', action='store_true', help='map without odometry')
     rep.add_argument('--no-progress', action='store_true', help='no progress bar')
     rep.set_defaults(func=_cmd_replay)
 
-    conv = sub.add_parser('convert', help='convert a text laser log into a recording')
-    conv.add_argument('log', help='CARMEN .clf/.log, DP-SLAM .log or MRPT .laser2d.txt')
-    conv.add_argument('--out', required=True, help='the recording to write')
-    conv.add_argument('--storage', choices=('mcap', 'sqlite3', 'ros1'), default='mcap')
+    conv = command('convert', 'convert a text laser log into a recording')
+    conv.add_argument('log', help=f'a text laser log: {TEXT_LOGS}')
+    conv.add_argument('--out', required=True, help='the recording to write (must not exist)')
+    conv.add_argument('--storage', choices=('mcap', 'sqlite3', 'ros1'), default='mcap',
+                      help='rosbag2 mcap or sqlite3, or a ROS 1 bag')
     conv.set_defaults(func=_cmd_convert)
 
-    player = sub.add_parser('play', help='publish a rosbag2 recording with /clock')
-    player.add_argument('bag', help='rosbag2 folder or file (sqlite3, mcap)')
-    player.add_argument('--rate', type=float, default=1.0, help='playback speed factor')
+    player = command('play', 'publish a rosbag2 recording on ROS topics with /clock')
+    player.add_argument('bag', help='a rosbag2 recording (folder, or its .mcap or .db3 file)')
+    player.add_argument('--rate', type=_rate, default=1.0, help='playback speed factor')
+    player.add_argument('--delay', type=_seconds, default=0.5,
+                        help='seconds for subscribers to connect before the first message')
     player.set_defaults(func=_cmd_play)
 
-    demo = sub.add_parser('demo', help='replay the bundled MIT CSAIL recording')
-    demo.add_argument('--out', default='slam_py_demo')
-    demo.add_argument('--no-progress', action='store_true')
+    demo = command('demo', 'replay the bundled MIT CSAIL recording')
+    demo.add_argument('--out', default='slam_py_demo', help='output folder')
+    demo.add_argument('--no-progress', action='store_true', help='no progress bar')
     demo.set_defaults(func=_cmd_demo)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Run one subcommand; errors in input end with a message and status 2."""
+    """Run one subcommand; any error ends as one line on stderr and a non-zero status."""
     logging.basicConfig(level=logging.INFO, format='%(levelname)s %(name)s: %(message)s')
     args = build_parser().parse_args(argv)
-    try:
-        return args.func(args)
-    except (ParameterError, BagError, LogFormatError, GraphFileError, OSError) as err:
-        print(f'slam_py: {err}', file=sys.stderr)
-        return 2
+    return run_guarded(lambda: args.func(args), debug=args.debug)
 
 
 if __name__ == '__main__':

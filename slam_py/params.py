@@ -17,6 +17,7 @@ import os
 import re
 from typing import Any, Iterable, Mapping
 
+from slam_py.errors import InputError, os_problem, shown
 import yaml
 
 _LOG = logging.getLogger(__name__)
@@ -33,6 +34,9 @@ EXTENSION = 'slam_py extensions'
 GROUPS = (NODE, FILTER, MATCHER, LOOP, MAP, SOLVER, LIFELONG, EXTENSION)
 
 DEFAULT_NODE_NAME = 'slam_toolbox'
+MAX_PARAMETER_FILE_BYTES = 1 << 20  # 1 MiB
+MAX_NESTING = 16  # levels of mappings under ros__parameters
+MAX_PARAMETERS = 10000  # names under ros__parameters, once nested names are flattened
 
 # ROS-level parameters every node has; accepted in a file without a warning.
 ROS_STANDARD_KEYS = frozenset({'use_sim_time', 'start_type_description_service'})
@@ -40,7 +44,7 @@ ROS_STANDARD_KEYS = frozenset({'use_sim_time', 'start_type_description_service'}
 _LOSS_TO_KERNEL = {'None': None, 'HuberLoss': 'huber', 'CauchyLoss': 'cauchy'}
 
 
-class ParameterError(ValueError):
+class ParameterError(InputError):
     """A parameter file or value that slam_py refuses to start with."""
 
 
@@ -100,7 +104,7 @@ class ParamSpec:
                 isinstance(v, (int, float)) and not isinstance(v, bool) for v in value))
             value = tuple(float(v) for v in value) if ok else value
         if not ok:
-            msg = (f"parameter '{self.name}': value {value!r} has the wrong type;"
+            msg = (f"parameter '{self.name}': value {shown(value)} has the wrong type;"
                    f' expected {self._type_name()}, allowed {self.allowed()}')
             raise ParameterError(msg)
         self._check_allowed(value)
@@ -119,7 +123,7 @@ class ParamSpec:
         elif self.kind is tuple:
             bad = not all(math.isfinite(v) for v in value)
         if bad:
-            msg = (f"parameter '{self.name}': value {value!r} is not allowed;"
+            msg = (f"parameter '{self.name}': value {shown(value)} is not allowed;"
                    f' allowed {self.allowed()}')
             raise ParameterError(msg)
 
@@ -453,7 +457,7 @@ def parse_parameter_document(document: Any, *, node_name: str = DEFAULT_NODE_NAM
     matched: list[tuple[int, dict[str, Any]]] = []
     for key, section in document.items():
         if not isinstance(section, dict) or 'ros__parameters' not in section:
-            msg = f'{source}: section {key!r} has no ros__parameters mapping'
+            msg = f'{source}: section {shown(key)} has no ros__parameters mapping'
             raise ParameterError(msg)
         if _node_pattern_matches(str(key), fqn):
             params = section['ros__parameters'] or {}
@@ -461,7 +465,11 @@ def parse_parameter_document(document: Any, *, node_name: str = DEFAULT_NODE_NAM
                 msg = f'{source}: {key}.ros__parameters is not a mapping'
                 raise ParameterError(msg)
             exact = '*' not in str(key)
-            matched.append((int(exact), _flatten(params)))
+            try:
+                matched.append((int(exact), _flatten(params)))
+            except ParameterError as err:
+                msg = f'{source}: {err}'
+                raise ParameterError(msg) from None
     if not matched:
         _LOG.warning('%s: no section applies to node %s (sections: %s)', source, fqn,
                      ', '.join(str(k) for k in document))
@@ -481,31 +489,84 @@ def _node_pattern_matches(pattern: str, fqn: str) -> bool:
     return '/' not in pattern[1:] and '*' not in pattern and fqn.rsplit('/', 1)[-1] == pattern[1:]
 
 
-def _flatten(params: Mapping[str, Any], prefix: str = '') -> dict[str, Any]:
+def _flatten(params: Mapping[str, Any], prefix: str = '', depth: int = 0) -> dict[str, Any]:
+    """Return nested mappings as dotted names; refuse self-containing or exploding ones."""
+    where = shown(prefix[:-1]) if prefix else 'ros__parameters'
+    if depth > MAX_NESTING:  # a YAML alias can make a mapping that contains itself
+        msg = f'parameters nested more than {MAX_NESTING} levels deep under {where}'
+        raise ParameterError(msg)
     flat: dict[str, Any] = {}
     for key, value in params.items():
         name = f'{prefix}{key}'
         if isinstance(value, dict):
-            flat.update(_flatten(value, name + '.'))
+            flat.update(_flatten(value, name + '.', depth + 1))
         else:
             flat[name] = value
+        if len(flat) > MAX_PARAMETERS:  # YAML aliases can multiply the entries
+            msg = f'more than {MAX_PARAMETERS} parameters under {where}'
+            raise ParameterError(msg)
     return flat
+
+
+class _Loader(yaml.SafeLoader):
+    """PyYAML's safe loader, reading 1e-2 and 1e308 as numbers as rcl does (YAML 1.2)."""
+
+
+_Loader.add_implicit_resolver(
+    'tag:yaml.org,2002:float',
+    re.compile(r'^[-+]?(?:[0-9][0-9_]*)(?:\.[0-9_]*)?[eE][-+]?[0-9]+$'),
+    list('-+0123456789'))
+
+
+def read_parameter_document(path: str | os.PathLike[str]) -> Any:
+    """
+    Read and parse a parameter YAML file, or raise ParameterError saying why it cannot be.
+
+    The file must be UTF-8 text of at most MAX_PARAMETER_FILE_BYTES (slam_toolbox's files
+    are a few kB; a larger one is not a parameter file, and parsing it would take long).
+    """
+    source = os.fspath(path)
+    try:
+        with open(path, 'rb') as stream:
+            data = stream.read(MAX_PARAMETER_FILE_BYTES + 1)
+    except IsADirectoryError:
+        msg = f'{source}: is a folder, not a parameter file'
+        raise ParameterError(msg) from None
+    except OSError as err:
+        msg = f'{source}: cannot read the parameter file: {os_problem(err)}'
+        raise ParameterError(msg) from None
+    if len(data) > MAX_PARAMETER_FILE_BYTES:
+        msg = (f'{source}: larger than {MAX_PARAMETER_FILE_BYTES // 1024} kB, too large for '
+               'a parameter file')
+        raise ParameterError(msg)
+    try:
+        text = data.decode('utf-8')
+    except UnicodeDecodeError as err:
+        line = data[:err.start].count(b'\n') + 1
+        msg = (f'{source}: not a text parameter file (byte 0x{data[err.start]:02x} on line '
+               f'{line} is not UTF-8)')
+        raise ParameterError(msg) from None
+    if '\x00' in text:
+        msg = f'{source}: not a text parameter file (it holds NUL bytes)'
+        raise ParameterError(msg)
+    try:
+        return yaml.load(text, Loader=_Loader)  # a SafeLoader: no Python objects
+    except yaml.YAMLError as err:
+        mark = getattr(err, 'problem_mark', None)
+        where = f' on line {mark.line + 1}' if mark is not None else ''
+        problem = getattr(err, 'problem', None) or str(err).splitlines()[0]
+        msg = f'{source}: not valid YAML{where}: {problem}'
+        raise ParameterError(msg) from None
+    except RecursionError:
+        msg = f'{source}: YAML nested too deeply'
+        raise ParameterError(msg) from None
 
 
 def load_parameter_file(path: str | os.PathLike[str], *,
                         node_name: str = DEFAULT_NODE_NAME) -> dict[str, Any]:
     """Read a ROS 2 parameter YAML file (slam_toolbox's own files unchanged) into values."""
-    source = os.fspath(path)
-    try:
-        with open(path, encoding='utf-8') as stream:
-            document = yaml.safe_load(stream)
-    except OSError as err:
-        msg = f'{source}: cannot read parameter file: {err.strerror}'
-        raise ParameterError(msg) from err
-    except yaml.YAMLError as err:
-        msg = f'{source}: not valid YAML: {err}'
-        raise ParameterError(msg) from err
-    return parse_parameter_document(document, node_name=node_name, source=source)
+    return parse_parameter_document(read_parameter_document(path), node_name=node_name,
+                                    source=os.fspath(path))
 
 
 def load_params(path: str | os.PathLike[str] | None = None, *,

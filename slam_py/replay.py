@@ -2,8 +2,11 @@
 Offline replay: a recording through the Mapper as fast as the CPU allows, into files.
 
 Writes map.pgm + map.yaml (map_server), map.png (map, trajectory, loop edges),
-trajectory.tum, posegraph.npz and report.json. An interrupted replay (Ctrl-C) still writes
-what it has.
+trajectory.tum, posegraph.npz and report.json, as one set (fileio.outputs.OutputSet): all
+of them, or the previous set untouched. An interrupted replay (Ctrl-C) still writes what
+it has; a recording that breaks off while its scans are read writes what came before and
+then stops with the reader's error. Messages the recording lists but the reader could not
+read (damaged chunks) are reported per topic, as a warning and in report.json.
 """
 
 from __future__ import annotations
@@ -14,17 +17,20 @@ import os
 from pathlib import Path
 import sys
 import time
-from typing import Iterable
+from typing import Callable, Iterable
 
 import numpy as np
 
 from slam_py.core.mapper import Mapper
+from slam_py.errors import InputError
 from slam_py.fileio.logs import LaserRecord
-from slam_py.fileio.outputs import render_png, write_atomic, write_json, write_map, write_tum
+from slam_py.fileio.outputs import (
+    Interrupted, OutputSet, render_png, write_atomic, write_json, write_map, write_tum)
 from slam_py.fileio.posegraph import write_pose_graph
 from slam_py.params import SlamParams
 
 _LOG = logging.getLogger(__name__)
+OUTPUTS = ('map.pgm', 'map.yaml', 'map.png', 'trajectory.tum', 'posegraph.npz', 'report.json')
 
 
 def _summary(seconds) -> dict:
@@ -46,20 +52,26 @@ def _progress(records, total, enabled):
 
 def replay(records: Iterable[LaserRecord], out_dir: str | os.PathLike[str], *,
            params: SlamParams = SlamParams(), source: str = '', total: int | None = None,
-           progress: bool = True, reader_skips: Counter | None = None) -> dict:
+           progress: bool = True, reader_skips: Counter | None = None,
+           message_counts: Callable[[], dict] | None = None,
+           unreadable_lines: list[int] | None = None) -> dict:
     """
     Map a recording and write every output; return the report (also report.json).
 
     :param records: the scans, in time order.
-    :param out_dir: where the files go (created).
+    :param out_dir: where the files go (created; checked before anything is mapped).
     :param reader_skips: scans the reader skipped, by reason (counted in the report).
+    :param message_counts: called after the scans: per topic read to its end, the messages
+        the recording lists and those read ({'listed': n, 'read': m}).
+    :param unreadable_lines: line numbers of a text log's unreadable lines.
     """
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    output_set = OutputSet(out, OUTPUTS)
     mapper = Mapper(params)
     first = last = None
     read_seconds = []
     interrupted = False
+    stopped: InputError | None = None
     iterator, bar = _progress(records, total, progress)
     started = time.perf_counter()
     try:
@@ -77,46 +89,86 @@ def replay(records: Iterable[LaserRecord], out_dir: str | os.PathLike[str], *,
     except KeyboardInterrupt:
         interrupted = True
         _LOG.warning('replay interrupted: writing what was mapped so far')
+    except InputError as err:  # the recording broke off: keep what came before, then stop
+        if not mapper.stats['scans']:
+            raise
+        stopped = err
     finally:
         if bar is not None:
             bar.close()
+    if interrupted and not mapper.stats['scans']:  # keep the previous set: nothing to add
+        raise Interrupted(out, 'interrupted before the first scan: nothing written')
     processing = time.perf_counter() - started
-    report = _write_outputs(mapper, out, source=source)
-    wall = time.perf_counter() - started
-    recording = (last - first) if first is not None else 0.0
-    skipped = {k[len('skipped_'):]: v for k, v in mapper.stats.items()
-               if k.startswith('skipped_')}
-    skipped.update({k[len('rejected_'):]: v for k, v in mapper.stats.items()
-                    if k.startswith('rejected_')})
-    skipped.update(dict(reader_skips or {}))
-    records_loop = [r.as_dict() for r in mapper.loop_records]
-    report.update({
-        'source': source,
-        'interrupted': interrupted,
-        'scans_read': int(mapper.stats['scans']) + sum((reader_skips or {}).values()),
-        'scans_accepted': int(mapper.stats['accepted']),
-        'scans_skipped': skipped,
-        'invalid_beams': int(mapper.stats['invalid_beams']),
-        'loop_closures': {
-            'accepted': sum(r['accepted'] for r in records_loop),
-            'rejected': sum(not r['accepted'] for r in records_loop),
-            'rejected_by': dict(Counter(r['rejected_by'] for r in records_loop
-                                        if not r['accepted'])),
-            'pruned': len(mapper.pruned_loops),
-            'pruned_edges': mapper.pruned_loops,
-            'candidates': records_loop,
-        },
-        'timing': {'read': _summary(read_seconds),
-                   'process_accepted_scan': _summary(mapper.timing['process']),
-                   'near_chains': _summary(mapper.timing['near_chains']),
-                   'loop_search': _summary(mapper.timing['loop_search'])},
-        'recording_s': recording,
-        'processing_s': processing,
-        'wall_s': wall,
-        'real_time_factor': recording / wall if wall > 0 else None,
-    })
-    write_json(out / 'report.json', report)
+    counts = _losses(source, message_counts, unreadable_lines)
+    with output_set:
+        report = _write_outputs(mapper, output_set.staging, source=source)
+        wall = time.perf_counter() - started
+        recording = (last - first) if first is not None else 0.0
+        skipped = {k[len('skipped_'):]: v for k, v in mapper.stats.items()
+                   if k.startswith('skipped_')}
+        skipped.update({k[len('rejected_'):]: v for k, v in mapper.stats.items()
+                        if k.startswith('rejected_')})
+        skipped.update(dict(reader_skips or {}))
+        records_loop = [r.as_dict() for r in mapper.loop_records]
+        report.update(counts)
+        report.update({
+            'source': source,
+            'interrupted': interrupted,
+            'stopped': str(stopped) if stopped is not None else None,
+            'scans_read': int(mapper.stats['scans']) + sum((reader_skips or {}).values()),
+            'scans_accepted': int(mapper.stats['accepted']),
+            'scans_skipped': skipped,
+            'invalid_beams': int(mapper.stats['invalid_beams']),
+            'loop_closures': {
+                'accepted': sum(r['accepted'] for r in records_loop),
+                'rejected': sum(not r['accepted'] for r in records_loop),
+                'rejected_by': dict(Counter(r['rejected_by'] for r in records_loop
+                                            if not r['accepted'])),
+                'pruned': len(mapper.pruned_loops),
+                'pruned_edges': mapper.pruned_loops,
+                'candidates': records_loop,
+            },
+            'timing': {'read': _summary(read_seconds),
+                       'process_accepted_scan': _summary(mapper.timing['process']),
+                       'near_chains': _summary(mapper.timing['near_chains']),
+                       'loop_search': _summary(mapper.timing['loop_search'])},
+            'recording_s': recording,
+            'processing_s': processing,
+            'wall_s': wall,
+            'real_time_factor': recording / wall if wall > 0 else None,
+        })
+        write_json(output_set.staging / 'report.json', report)
+    if stopped is not None:
+        msg = (f'{stopped}; stopped there: the outputs in {out} hold the '
+               f'{report["scans_read"]} scans read before')
+        raise InputError(msg) from stopped
     return report
+
+
+def _losses(source: str, message_counts, unreadable_lines) -> dict:
+    """Return the report's account of what the reader could not read; warn about each."""
+    found = {}
+    topics = message_counts() if message_counts is not None else {}
+    lost_total = 0
+    for topic, count in sorted(topics.items()):
+        lost = count['listed'] - count['read']
+        found.setdefault('messages', {})[topic] = dict(count, lost=lost)
+        if lost > 0:
+            lost_total += lost
+            _LOG.warning('%s: %s: %d of the %d messages the recording lists could not be read '
+                         '(damaged); replayed the %d that could', source, topic, lost,
+                         count['listed'], count['read'])
+        elif lost < 0:
+            _LOG.warning('%s: %s: %d messages read, more than the %d the recording lists',
+                         source, topic, count['read'], count['listed'])
+    if topics:
+        found['messages_lost'] = lost_total
+    if unreadable_lines:
+        found['unreadable_lines'] = {'count': len(unreadable_lines),
+                                     'first': list(unreadable_lines[:10])}
+        _LOG.warning('%s: %d unreadable lines skipped (the first on line %d)', source,
+                     len(unreadable_lines), unreadable_lines[0])
+    return found
 
 
 def _write_outputs(mapper: Mapper, out: Path, *, source: str) -> dict:

@@ -1,5 +1,10 @@
 """slam_py play: a recording published on ROS topics with /clock."""
 
+import os
+from pathlib import Path
+import subprocess
+import sys
+
 import rclpy
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import LaserScan
@@ -48,5 +53,31 @@ def test_play_refuses_ros1_bags(tmp_path):
             assert 'ROS 1' in str(err)
         else:
             raise AssertionError('a ROS 1 bag was played')
+    finally:
+        session.close()
+
+
+def test_slam_py_play_from_its_command_line(tmp_path):
+    """`slam_py play` (the installed executable) publishes the scans and /clock it reads."""
+    seq = building_loop(SCAN_360)
+    records = [LaserRecord(float(t) + 100.0, r, geometry_of(seq.model), LaserMount(), o)
+               for t, r, o in zip(seq.stamps[:30], seq.ranges, seq.odom_poses)]
+    write_recording(tmp_path / 'run', records)
+    session = Session()
+    scans, clocks = [], []
+    try:
+        session.listener.create_subscription(LaserScan, '/scan', scans.append, 50)
+        session.listener.create_subscription(Clock, '/clock', clocks.append, 50)
+        env = dict(os.environ, ROS_DOMAIN_ID=str(session.domain))
+        done = subprocess.run(
+            [str(Path(sys.prefix) / 'bin' / 'slam_py'), 'play', str(tmp_path / 'run'),
+             '--rate', '10', '--delay', '3'],
+            env=env, capture_output=True, text=True, timeout=120)
+        assert done.returncode == 0, done.stderr
+        assert f'{30 * 2 + 1} messages published' in done.stdout
+        assert wait_until(lambda: len(scans) == 30, 10.0), len(scans)
+        assert [s.header.stamp.sec for s in scans[:1]] == [100]
+        assert len(scans[0].ranges) == 360
+        assert clocks and clocks[-1].clock.sec >= 102
     finally:
         session.close()

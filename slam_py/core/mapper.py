@@ -41,6 +41,7 @@ _LOG = logging.getLogger(__name__)
 
 SKIP_NO_HITS = 'no_hits_within_max_laser_range'
 SKIP_NOT_TRACKED = 'too_soon_to_track'
+SKIP_NOT_FINITE = 'stamp_or_odometry_not_finite'  # NaN or inf would poison the filter
 LINK_TOLERANCE = 1e-6
 
 
@@ -155,6 +156,10 @@ class Mapper:
                        stamp: float, *, mount: LaserMount = LaserMount()) -> ProcessResult:
         """Convert raw ranges and process them; a rejected scan is counted with its reason."""
         self.stats['scans'] += 1
+        if not np.isfinite(stamp) or (odom_pose is not None
+                                      and not np.all(np.isfinite(odom_pose))):
+            self.stats[f'skipped_{SKIP_NOT_FINITE}'] += 1
+            return self._skipped(SKIP_NOT_FINITE)
         try:
             scan = scan_to_points(ranges, geometry, mount=mount,
                                   min_laser_range=self.params.min_laser_range,

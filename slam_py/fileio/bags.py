@@ -16,6 +16,8 @@ import logging
 import math
 import os
 from pathlib import Path
+import shutil
+import tempfile
 from typing import Iterator
 
 import numpy as np
@@ -26,6 +28,7 @@ from slam_py.core.scan import LaserMount, ScanGeometry
 from slam_py.core.se2 import compose, quaternion_of, yaw_of, z_down
 from slam_py.core.stamps import sec_nanosec, to_nanoseconds, to_seconds
 from slam_py.core.tf_buffer import odometry_at, TfBuffer
+from slam_py.errors import InputError, os_problem, OutputError
 from slam_py.fileio.logs import LaserRecord
 
 LASER_TYPES = ('sensor_msgs/msg/LaserScan', 'sensor_msgs/msg/MultiEchoLaserScan')
@@ -35,10 +38,58 @@ SKIP_NO_ODOMETRY = 'no_odometry_at_stamp'
 SKIP_STAMP_ORDER = 'stamp_not_increasing'
 TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
 _LOG = logging.getLogger(__name__)
+# How each kind of recording file begins (a rosbag2 folder holds one of the first two).
+FILE_MAGIC = {b'\x89MCAP0\r\n': 'mcap', b'SQLite format 3\x00': 'sqlite3',
+              b'#ROSBAG V2.0': 'ROS 1'}
 
 
-class BagError(ValueError):
+class BagError(InputError):
     """A recording that cannot be replayed: unreadable, or missing what is needed."""
+
+
+def check_recording(path: Path) -> None:
+    """Raise BagError saying in words why path cannot be a recording, if it cannot."""
+    if not path.exists():
+        raise BagError(path, 'no such file or folder')
+    if path.is_dir():
+        if not (path / 'metadata.yaml').is_file():
+            raise BagError(path, 'a folder without metadata.yaml, so not a rosbag2 recording')
+        return
+    try:
+        with open(path, 'rb') as stream:
+            head = stream.read(16)
+    except OSError as err:
+        raise BagError(path, f'cannot read the recording: {os_problem(err)}') from None
+    if not head:
+        raise BagError(path, 'an empty file, not a recording')
+    if not any(head.startswith(magic) for magic in FILE_MAGIC):
+        raise BagError(path, 'not a recording: neither rosbag2 (mcap, sqlite3) nor a ROS 1 '
+                       'bag (text laser logs are known by their suffix: .clf, .log, .txt, '
+                       '.dat)')
+
+
+def open_recording(path: str | os.PathLike[str]) -> AnyReader:
+    """Open a recording with rosbags, or raise BagError naming it and the problem."""
+    path = Path(path)
+    check_recording(path)
+    try:
+        reader = AnyReader([path], default_typestore=TYPESTORE)
+        reader.open()
+    except Exception as err:  # rosbags raises several types for unreadable files
+        raise BagError(path, 'cannot open the recording (damaged or cut short?): '
+                       + reader_problem(err)) from err
+    return reader
+
+
+def reader_problem(err: Exception) -> str:
+    """Return what rosbags said went wrong, or what kind of unreadable data it met."""
+    if type(err).__module__.startswith('rosbags') and str(err):
+        return str(err).splitlines()[0]
+    return f'unreadable data ({type(err).__name__})'  # struct, overflow, decode errors
+
+
+def _finite(*values) -> bool:
+    return all(math.isfinite(v) for v in values)
 
 
 def _stamp(header) -> float:
@@ -98,15 +149,15 @@ class BagReader:
         self.use_odometry = use_odometry
         self.tolerance = tolerance
         self.skipped: Counter = Counter()
-        try:
-            self._reader = AnyReader([self.path], default_typestore=TYPESTORE)
-            self._reader.open()
-        except Exception as err:  # rosbags raises several types for unreadable files
-            msg = f'{self.path}: cannot open the recording: {err}'
-            raise BagError(msg) from err
-        self.contents = BagContents(
-            {c.topic: c.msgtype for c in self._reader.connections},
-            {c.topic: c.msgcount for c in self._reader.connections})
+        self.read: Counter = Counter()  # messages read, by topic
+        self._read_to_end: set[str] = set()
+        self.ignored_transforms = 0  # odometry samples with NaN or infinite values
+        self._reader = open_recording(self.path)
+        counts: Counter = Counter()
+        for c in self._reader.connections:  # a ROS 1 topic may have several connections
+            counts[c.topic] += c.msgcount
+        self.contents = BagContents({c.topic: c.msgtype for c in self._reader.connections},
+                                    dict(counts))
         self._check_topics()
 
     def close(self) -> None:
@@ -138,16 +189,26 @@ class BagReader:
                    'odometry; pass --odom-topic or replay without odometry (--no-odometry)')
             raise BagError(msg)
 
+    def message_counts(self) -> dict[str, dict[str, int]]:
+        """Return, per topic read to its end, the messages the recording lists and read."""
+        return {topic: {'listed': self.contents.counts.get(topic, 0), 'read': self.read[topic]}
+                for topic in sorted(self._read_to_end)}
+
     def _messages(self, topics):
         connections = [c for c in self._reader.connections if c.topic in topics]
         try:
             for connection, timestamp, raw in self._reader.messages(connections=connections):
-                yield connection, timestamp, self._reader.deserialize(raw, connection.msgtype)
+                msg = self._reader.deserialize(raw, connection.msgtype)
+                self.read[connection.topic] += 1
+                yield connection, timestamp, msg
         except BagError:
             raise
         except Exception as err:
-            msg = f'{self.path}: the recording is damaged: {err}'
-            raise BagError(msg) from err
+            done = ', '.join(f'{self.read[t]} of {self.contents.counts.get(t, 0)} {t}'
+                             for t in sorted(topics))
+            raise BagError(self.path, f'the recording is damaged after {done} messages: '
+                           f'{reader_problem(err)}') from err
+        self._read_to_end.update(topics)
 
     def _static_tree(self) -> TfBuffer:
         """Return a TF buffer holding the recording's /tf_static tree."""
@@ -155,6 +216,11 @@ class BagReader:
         if '/tf_static' in self.contents.topics:
             for _, _, msg in self._messages({'/tf_static'}):
                 for t in msg.transforms:
+                    q = t.transform.rotation
+                    if not _finite(*_pose2(t.transform), q.x, q.y, q.z, q.w):
+                        raise BagError(self.path, f'/tf_static: the transform '
+                                       f'{t.header.frame_id} -> {t.child_frame_id} holds NaN '
+                                       'or infinite values')
                     tree.add_static(t.header.frame_id, t.child_frame_id, _pose2(t.transform),
                                     z_down(t.transform.rotation))
         return tree
@@ -165,8 +231,12 @@ class BagReader:
         if self.odom_topic is not None:
             for _, _, msg in self._messages({self.odom_topic}):
                 p = msg.pose.pose
+                pose = [p.position.x, p.position.y, yaw_of(p.orientation)]
+                if not _finite(*pose):
+                    self.ignored_transforms += 1
+                    continue
                 stamps.append(_stamp(msg.header))
-                poses.append([p.position.x, p.position.y, yaw_of(p.orientation)])
+                poses.append(pose)
         else:
             frames = Counter()
             for _, _, msg in self._messages({'/tf'}):
@@ -179,14 +249,21 @@ class BagReader:
                     below = tree.pose_in(self.base_frame, child)
                     if below is None:
                         continue
+                    pose = compose(_pose2(t.transform), below)
+                    if not _finite(*pose):
+                        self.ignored_transforms += 1
+                        continue
                     stamps.append(_stamp(t.header))
-                    poses.append(compose(_pose2(t.transform), below))
+                    poses.append(pose)
             if not stamps:
                 seen = ', '.join(sorted(frames)) or 'none'
                 msg = (f'{self.path}: /tf has no {self.odom_frame} -> {self.base_frame} '
                        f'transform (it has: {seen}); set base_frame/odom_frame, pass '
                        '--odom-topic, or replay without odometry (--no-odometry)')
                 raise BagError(msg)
+        if self.ignored_transforms:
+            _LOG.warning('%s: %s: %d odometry samples with NaN or infinite values ignored',
+                         self.path, self.odom_topic or '/tf', self.ignored_transforms)
         order = np.argsort(stamps, kind='stable')
         return OdometryTrack(np.array(stamps)[order], np.array(poses).reshape(-1, 3)[order])
 
@@ -305,11 +382,40 @@ def write_recording(path: str | os.PathLike[str], records, *, storage: str = 'mc
     ros1 = storage == 'ros1'
     make = _Messages(ros1)
     path = Path(path)
-    if ros1:
-        writer = Writer1(path)
-    else:
-        plugin = StoragePlugin.MCAP if storage == 'mcap' else StoragePlugin.SQLITE3
-        writer = Writer2(path, version=9, storage_plugin=plugin)
+    if path.exists() or path.is_symlink():
+        raise InputError(path, 'already exists; a new recording is written, never over one')
+    try:  # written in a hidden folder beside it, then moved into place whole
+        path.parent.mkdir(parents=True, exist_ok=True)
+        staging = Path(tempfile.mkdtemp(dir=path.parent, prefix='.slam_py-writing-'))
+    except (FileExistsError, NotADirectoryError):
+        raise InputError(path, 'cannot be made: a file is in its path') from None
+    except OSError as err:
+        raise OutputError(path, f'cannot write: {os_problem(err)}') from err
+    try:
+        target = staging / path.name
+        if ros1:
+            writer = Writer1(target)
+        else:
+            plugin = StoragePlugin.MCAP if storage == 'mcap' else StoragePlugin.SQLITE3
+            writer = Writer2(target, version=9, storage_plugin=plugin)
+        count = _write_records(writer, make, records, ros1, scan_topic, laser_frame,
+                               base_frame, odom_frame)
+        os.rename(target, path)
+    except OSError as err:
+        raise OutputError(path, f'cannot write: {os_problem(err)}') from err
+    except Exception as err:  # rosbags' WriterError wraps a full disk, for one
+        if not type(err).__module__.startswith('rosbags'):
+            raise
+        problem = str(err).splitlines()[0] if str(err) else type(err).__name__
+        raise OutputError(path, f'cannot write: {problem}') from err
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)
+    return count
+
+
+def _write_records(writer, make: _Messages, records, ros1: bool, scan_topic: str,
+                   laser_frame: str, base_frame: str, odom_frame: str) -> int:
+    """Write the connections and every record; return the scan count."""
     count = 0
     with writer:
         laser_type = 'sensor_msgs/msg/LaserScan'

@@ -20,13 +20,14 @@ import numpy as np
 
 from slam_py.core.scan import LaserMount, ScanGeometry
 from slam_py.core.se2 import relative
+from slam_py.errors import InputError, os_problem
 
 _LOG = logging.getLogger(__name__)
 
 CARMEN_NO_RETURN = 81.9  # SICK lasers in CARMEN logs report 81.91 for "no return"
 
 
-class LogFormatError(ValueError):
+class LogFormatError(InputError):
     """A file that is not a laser log of any known format."""
 
 
@@ -47,10 +48,10 @@ class LogStats:
 
     bad_lines: list[int] = field(default_factory=list)
 
-    def note(self, path: str, number: int, err: Exception) -> None:
+    def note(self, path: str, number: int, problem: str) -> None:
         """Count one bad line; warn for the first."""
         if not self.bad_lines:
-            _LOG.warning('%s:%d: skipped an unreadable line (%s)', path, number, err)
+            _LOG.warning('%s:%d: skipped an unreadable line: %s', path, number, problem)
         self.bad_lines.append(number)
 
 
@@ -88,6 +89,16 @@ def _robotlaser1(fields: list[str]) -> LaserRecord:
                        LaserMount(float(offset[0]), float(offset[1]), float(offset[2])), odom)
 
 
+def _line_problem(err: Exception, fields: list[str]) -> str:
+    """Say in words what is wrong with a line that did not parse."""
+    if isinstance(err, IndexError):
+        return f'a {fields[0]} line cut short ({len(fields)} fields)'
+    text = str(err)
+    if 'could not convert' in text or 'invalid literal' in text:
+        return f'a {fields[0]} line with a field that is not a number ({text.split(": ")[-1]})'
+    return f'a {fields[0]} line: {text}'
+
+
 def _parse_lines(path, stats: LogStats, keywords: tuple[str, ...] | None, parse
                  ) -> Iterator[LaserRecord]:
     """
@@ -103,7 +114,7 @@ def _parse_lines(path, stats: LogStats, keywords: tuple[str, ...] | None, parse
             try:
                 record = parse(fields)
             except (ValueError, IndexError) as err:
-                stats.note(os.fspath(path), number, err)
+                stats.note(os.fspath(path), number, _line_problem(err, fields))
                 continue
             if record is not None:
                 yield record
@@ -226,8 +237,15 @@ def read_mines(path: str | os.PathLike[str], stats: LogStats | None = None,
 def read_log(path: str | os.PathLike[str], stats: LogStats | None = None
              ) -> Iterator[LaserRecord]:
     """Yield the scans of a text laser log, recognising its format from its content."""
-    with open(path, encoding='ascii', errors='replace') as stream:
-        head = stream.read(65536)
+    try:
+        with open(path, encoding='ascii', errors='replace') as stream:
+            head = stream.read(65536)
+    except IsADirectoryError:
+        raise LogFormatError(path, 'is a folder, not a laser log') from None
+    except OSError as err:
+        raise LogFormatError(path, f'cannot read the log: {os_problem(err)}') from None
+    if not head.strip():
+        raise LogFormatError(path, 'an empty file, not a laser log')
     words = {line.split()[0] for line in head.splitlines() if line.split()}
     if words & {'FLASER', 'ROBOTLASER1'}:
         return read_carmen(path, stats)
@@ -238,5 +256,4 @@ def read_log(path: str | os.PathLike[str], stats: LogStats | None = None
     first = head.split('\n', 1)[0].split()
     if len(first) - MINES_BEAMS in MINES_LAYOUTS and first[0].isdigit():
         return read_mines(path, stats)
-    msg = f'{Path(path).name}: not a CARMEN, DP-SLAM, MRPT LASER2D or CoreSLAM laser log'
-    raise LogFormatError(msg)
+    raise LogFormatError(path, 'not a CARMEN, DP-SLAM, MRPT LASER2D or CoreSLAM laser log')

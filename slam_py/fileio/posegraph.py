@@ -28,6 +28,7 @@ import zlib
 
 import numpy as np
 
+from slam_py.errors import InputError
 from slam_py.fileio.outputs import write_atomic
 
 GRAPH_FORMAT = 'slam_py.posegraph.v1'
@@ -36,7 +37,7 @@ _KEYS = ('format', 'params', 'stamps', 'poses', 'odom_poses', 'origins', 'hit_of
          'edge_covariances')
 
 
-class GraphFileError(ValueError):
+class GraphFileError(InputError):
     """A pose-graph file that is not one slam_py wrote, or is damaged."""
 
 

@@ -15,6 +15,7 @@ from collections import Counter, deque
 import dataclasses
 import json
 import logging
+import math
 from pathlib import Path
 import sys
 import threading
@@ -34,6 +35,7 @@ from slam_py.core.mapper import Mapper
 from slam_py.core.scan import LaserMount
 from slam_py.core.se2 import z_down
 from slam_py.core.tf_buffer import TfBuffer
+from slam_py.errors import debug_requested, run_guarded
 from slam_py.fileio.outputs import write_map
 from slam_py.fileio.posegraph import GraphFileError, read_pose_graph, write_pose_graph
 from slam_py.params import DEFAULT_NODE_NAME, ParameterError
@@ -329,8 +331,21 @@ class SlamToolboxNode(LifecycleNode):
                 self.get_logger().warning(f'{waiting} scans queued behind processing')
             self._wake.notify()
 
+    def _finite(self, t, topic: str) -> bool:
+        """Return whether a transform holds only numbers; count and warn if not."""
+        q = t.transform.rotation
+        if all(math.isfinite(v) for v in (*conv.transform_pose2(t.transform), q.x, q.y, q.z,
+                                          q.w)):
+            return True
+        self.stats['transforms_not_finite'] += 1
+        self._warn('nan_tf', f'{topic}: ignoring transforms with NaN or infinite values '
+                             f'({t.header.frame_id} -> {t.child_frame_id})')
+        return False
+
     def _on_tf(self, msg: TFMessage) -> None:
         for t in msg.transforms:
+            if not self._finite(t, '/tf'):
+                continue
             stamp = conv.stamp_to_seconds(t.header.stamp)
             if self.tf_buffer.add(stamp, t.header.frame_id, t.child_frame_id,
                                   conv.transform_pose2(t.transform),
@@ -340,6 +355,8 @@ class SlamToolboxNode(LifecycleNode):
 
     def _on_tf_static(self, msg: TFMessage) -> None:
         for t in msg.transforms:
+            if not self._finite(t, '/tf_static'):
+                continue
             self.tf_buffer.add_static(t.header.frame_id, t.child_frame_id,
                                       conv.transform_pose2(t.transform),
                                       z_down(t.transform.rotation))
@@ -641,8 +658,11 @@ class SlamToolboxNode(LifecycleNode):
 
 
 def main(args: list[str] | None = None, processing: str = 'async') -> int:
-    """Run the SLAM node until shut down; return the process exit status."""
-    return spin_until_shutdown(lambda: SlamToolboxNode(processing), args)
+    """Run the SLAM node until shut down; return the exit status (an error is one line)."""
+    argv = sys.argv if args is None else args
+    debug = debug_requested(argv) or 'debug_logging:=true' in argv
+    return run_guarded(lambda: spin_until_shutdown(lambda: SlamToolboxNode(processing), args,
+                                                   debug=debug), debug=debug)
 
 
 def main_async(args: list[str] | None = None) -> None:

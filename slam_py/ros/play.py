@@ -10,14 +10,14 @@ from __future__ import annotations
 
 import importlib
 import logging
+import struct
 import time
 
 import rclpy
 from rclpy.node import Node
 from rclpy.qos import QoSProfile
-from rosbags.highlevel import AnyReader
 from rosgraph_msgs.msg import Clock
-from slam_py.fileio.bags import BagError, TYPESTORE
+from slam_py.fileio.bags import BagError, open_recording, reader_problem
 from slam_py.ros.common import TF_QOS, TF_STATIC_QOS
 from slam_py.ros.conversions import seconds_to_stamp
 
@@ -49,20 +49,27 @@ def play(path, *, rate: float = 1.0, node: Node | None = None, delay: float = 0.
     :param node: the node to publish from; by default one is made in a fresh context.
     :param delay: seconds for subscribers to connect before the first message.
     """
-    owned = node is None
-    if owned:
-        rclpy.init()
-        node = rclpy.create_node('slam_py_play')
-    try:
-        reader = AnyReader([path], default_typestore=TYPESTORE)
-        reader.open()
-    except Exception as err:
-        msg = f'{path}: cannot open the recording: {err}'
-        raise BagError(msg) from err
+    reader = open_recording(path)  # before ROS starts: a bad file is refused at once
     if reader.is2 is False:
         reader.close()
-        msg = f'{path}: play publishes rosbag2 recordings; convert ROS 1 bags first'
-        raise BagError(msg)
+        raise BagError(path, 'a ROS 1 bag; play publishes rosbag2 recordings (rosbags-convert '
+                       'turns a ROS 1 bag into one)')
+    owned = node is None
+    try:
+        if owned:
+            rclpy.init()
+            node = rclpy.create_node('slam_py_play')
+        return _publish(reader, node, rate, delay)
+    finally:
+        reader.close()
+        if owned:
+            if node is not None:
+                node.destroy_node()
+            rclpy.try_shutdown()
+
+
+def _publish(reader, node: Node, rate: float, delay: float) -> int:
+    """Publish the recording's messages from node at rate; return how many."""
     publishers = {}
     for connection in reader.connections:
         cls = message_class(connection.msgtype)
@@ -90,9 +97,12 @@ def play(path, *, rate: float = 1.0, node: Node | None = None, delay: float = 0.
             clock.publish(Clock(clock=seconds_to_stamp(seconds)))
             publisher.publish(bytes(raw))
             count += 1
-    finally:
-        reader.close()
-        if owned:
-            node.destroy_node()
-            rclpy.try_shutdown()
+    except BagError:
+        raise
+    except Exception as err:  # rosbags' errors, and what damaged data makes it raise
+        if not (type(err).__module__.startswith('rosbags')
+                or isinstance(err, (ValueError, LookupError, ArithmeticError, struct.error))):
+            raise
+        raise BagError(reader.paths[0], f'the recording is damaged after {count} messages: '
+                       f'{reader_problem(err)}') from err
     return count
