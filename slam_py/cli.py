@@ -147,9 +147,19 @@ def _seconds(text: str) -> float:
     return _number(text, zero_ok=True)
 
 
+class _HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
+    """argparse's help with defaults, except where none is worth showing or help has one."""
+
+    def _get_help_string(self, action):
+        text = action.help or ''
+        if '(default' in text or action.default in (None, False, argparse.SUPPRESS):
+            return text
+        return super()._get_help_string(action)
+
+
 def build_parser() -> argparse.ArgumentParser:
     """Build the argument parser of every subcommand."""
-    formatter = argparse.ArgumentDefaultsHelpFormatter
+    formatter = _HelpFormatter
     parser = argparse.ArgumentParser(prog='slam_py', description=__doc__, epilog=EPILOG,
                                      formatter_class=formatter)
     parser.add_argument('--version', action='version', version=f'%(prog)s {__version__}')
