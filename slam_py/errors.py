@@ -30,9 +30,10 @@ _SHORT.maxlist = _SHORT.maxtuple = _SHORT.maxdict = 6
 _SHORT.maxlevel = 3
 
 
-def shown(value) -> str:
+def shown(value, limit: int = 100) -> str:
     """Return a short repr of a value for a message (long or deep values are cut with ...)."""
-    return _SHORT.repr(value)
+    text = _SHORT.repr(value)
+    return text if len(text) <= limit else text[:limit - 3] + '...'
 
 
 class SlamPyError(Exception):
@@ -86,7 +87,7 @@ def describe(err: BaseException) -> tuple[str, int]:
         return f'{os_problem(err)} {DEBUG_HINT}', EXIT_RUNTIME
     if isinstance(err, MemoryError):
         return f'out of memory {DEBUG_HINT}', EXIT_RUNTIME
-    text = str(err).splitlines()[0] if str(err) else ''
+    text = next((line.strip() for line in str(err).splitlines() if line.strip()), '')
     return (f'unexpected error: {type(err).__name__}' + (f': {text}' if text else '')
             + f' {DEBUG_HINT}', EXIT_RUNTIME)
 
