@@ -403,6 +403,22 @@ def test_the_reported_damaged_chunk_is_counted_per_topic(tmp_path):
     assert counts['/tf']['read'] < 1988 and scans <= 1362
 
 
+@pytest.mark.parametrize('kind', ['rosbag2 metadata.yaml', 'mcap summary', 'sqlite3',
+                                  'ROS 1 index'])
+def test_every_kind_of_recording_lists_its_counts(kind, tmp_path, records):
+    """The counts compared with what was read come from each kind of recording's index."""
+    storage = {'sqlite3': 'sqlite3', 'ROS 1 index': 'ros1'}.get(kind, 'mcap')
+    bag = _bag(tmp_path, records[:12], name='run.bag' if storage == 'ros1' else 'run',
+               storage=storage)
+    if kind == 'mcap summary':  # the bare file, without the folder's metadata.yaml
+        bag = next(bag.glob('*.mcap'))
+    with BagReader(bag) as reader:
+        assert sum(1 for _ in reader.records()) == 12
+        counts = reader.message_counts()
+    assert counts == {'/scan': {'listed': 12, 'read': 12}, '/tf': {'listed': 12, 'read': 12},
+                      '/tf_static': {'listed': 1, 'read': 1}}
+
+
 def test_a_damaged_chunk_replays_what_it_can_with_a_warning(tmp_path, records, capsys,
                                                             caplog):
     """The replay ends 0 with what was readable, and says per topic what was lost."""
