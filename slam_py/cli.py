@@ -74,6 +74,9 @@ def _print_report(report: dict, out: Path) -> None:
           f"{loops['accepted']} loop closures ({loops['rejected']} candidates rejected), "
           f"{report['wall_s']:.1f} s" + (f', {rtf:.1f}x real time' if rtf else ''))
     print(f'outputs in {out}/: ' + ', '.join(report['outputs'].values()) + ', report.json')
+    if report.get('messages_lost'):
+        print(f"{report['messages_lost']} messages the recording lists could not be read "
+              "(damaged): see the warnings and 'messages' in report.json")
 
 
 def _cmd_replay(args: argparse.Namespace) -> int:

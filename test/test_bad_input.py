@@ -427,6 +427,7 @@ def test_a_damaged_chunk_replays_what_it_can_with_a_warning(tmp_path, records, c
     got, out, err = cli(capsys, 'replay', bag, '--out', tmp_path / 'out', '--no-progress')
     assert got == 0 and err == ''
     report = json.loads((tmp_path / 'out' / 'report.json').read_text())
+    assert f"{report['messages_lost']} messages the recording lists could not be read" in out
     lost = report['messages']['/scan']
     assert lost['listed'] == 60 and 0 < lost['read'] < 60
     assert lost['lost'] == 60 - lost['read'] and report['messages_lost'] > lost['lost']
