@@ -14,6 +14,7 @@ import struct
 import time
 
 import rclpy
+from rclpy.duration import Duration
 from rclpy.node import Node
 from rclpy.qos import QoSProfile
 from rosgraph_msgs.msg import Clock
@@ -22,6 +23,7 @@ from slam_py.ros.common import TF_QOS, TF_STATIC_QOS
 from slam_py.ros.conversions import seconds_to_stamp
 
 _LOG = logging.getLogger(__name__)
+ACK_TIMEOUT_S = 5.0  # how long the player waits for reliable subscribers at the end
 
 
 def message_class(msgtype: str):
@@ -105,4 +107,25 @@ def _publish(reader, node: Node, rate: float, delay: float) -> int:
             raise
         raise BagError(reader.paths[0], f'the recording is damaged after {count} messages: '
                        f'{reader_problem(err)}') from err
+    _wait_for_acks([*publishers.values(), clock], node)
     return count
+
+
+def _wait_for_acks(publishers, node: Node, timeout: float = ACK_TIMEOUT_S) -> None:
+    """
+    Give reliable subscribers time to take what was sent before the player goes away.
+
+    A process that exits right after publishing loses what its subscribers had not
+    acknowledged yet; this waits up to timeout for all of it, and says on which topics it
+    could not.
+    """
+    deadline = time.monotonic() + timeout
+    late = []
+    for publisher in publishers:
+        left = max(0.0, deadline - time.monotonic())
+        if not publisher.wait_for_all_acked(Duration(seconds=left)):
+            late.append(publisher.topic_name)
+    if late:
+        node.get_logger().warning(f'not every message was acknowledged within {timeout:g} s '
+                                  f'on {", ".join(sorted(set(late)))}; slow subscribers may '
+                                  'have missed the last ones')
