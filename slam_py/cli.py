@@ -114,7 +114,7 @@ def demo_recording() -> Path:
 def _cmd_play(args: argparse.Namespace) -> int:
     """Publish a rosbag2 recording on ROS topics with /clock."""
     from slam_py.ros.play import play
-    count = play(args.bag, rate=args.rate, delay=args.delay)
+    count = play(args.bag, rate=args.rate, delay=args.delay, wait_for=tuple(args.wait_for))
     print(f'{count} messages published')
     return 0
 
@@ -155,7 +155,9 @@ class _HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
 
     def _get_help_string(self, action):
         text = action.help or ''
-        if '(default' in text or action.default in (None, False, argparse.SUPPRESS):
+        default = action.default
+        if '(default' in text or default is None or default is False or default == [] \
+                or default == argparse.SUPPRESS:
             return text
         return super()._get_help_string(action)
 
@@ -208,6 +210,9 @@ def build_parser() -> argparse.ArgumentParser:
     player.add_argument('--rate', type=_rate, default=1.0, help='playback speed factor')
     player.add_argument('--delay', type=_seconds, default=0.5,
                         help='seconds for subscribers to connect before the first message')
+    player.add_argument('--wait-for', action='append', default=[], metavar='TOPIC',
+                        help='wait (up to 30 s) until TOPIC has a subscriber before the delay; '
+                             'may be given more than once')
     player.set_defaults(func=_cmd_play)
 
     demo = command('demo', 'replay the bundled MIT CSAIL recording')

@@ -238,12 +238,15 @@ PLAY_CASES = {
                    ['mit-csail-head.clf', 'not a recording']),
     'a ROS 1 bag': (lambda t: [ROOT / 'test' / 'data' / 'handheld-head.bag'],
                     ['handheld-head.bag', 'a ROS 1 bag']),
+    '--wait-for a topic it lacks': (
+        lambda t: [ROOT / 'data' / 'mit-csail', '--wait-for', '/laser'],
+        ['mit-csail', '--wait-for /laser', 'no such topic']),
 }
 
 
 @pytest.mark.parametrize('case', PLAY_CASES)
 def test_play_matrix(case, tmp_path, capsys):
-    """slam_py play refuses each bad recording in one line, before ROS starts."""
+    """slam_py play refuses each bad recording or topic in one line."""
     make, words = PLAY_CASES[case]
     got, _, err = cli(capsys, 'play', *make(tmp_path))
     assert_one_line(err, got, 2, *words)

@@ -71,7 +71,7 @@ def test_slam_py_play_from_its_command_line(tmp_path):
         env = dict(os.environ, ROS_DOMAIN_ID=str(session.domain))
         done = subprocess.run(
             [str(Path(sys.prefix) / 'bin' / 'slam_py'), 'play', str(tmp_path / 'run'),
-             '--rate', '10', '--delay', '3'],
+             '--rate', '10', '--wait-for', '/scan', '--wait-for', '/clock', '--delay', '0.5'],
             env=env, capture_output=True, text=True, timeout=120)
         assert done.returncode == 0, done.stderr
         assert f'{30 * 2 + 1} messages published' in done.stdout

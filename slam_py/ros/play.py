@@ -18,6 +18,7 @@ from rclpy.duration import Duration
 from rclpy.node import Node
 from rclpy.qos import QoSProfile
 from rosgraph_msgs.msg import Clock
+from slam_py.errors import OutputError
 from slam_py.fileio.bags import BagError, open_recording, reader_problem
 from slam_py.ros.common import TF_QOS, TF_STATIC_QOS
 from slam_py.ros.conversions import seconds_to_stamp
@@ -43,13 +44,17 @@ def _qos(topic: str):
     return QoSProfile(depth=50)
 
 
-def play(path, *, rate: float = 1.0, node: Node | None = None, delay: float = 0.5) -> int:
+def play(path, *, rate: float = 1.0, node: Node | None = None, delay: float = 0.5,
+         wait_for: tuple[str, ...] = (), wait_timeout: float = 30.0) -> int:
     """
     Publish every message of a rosbag2 recording; return how many were published.
 
     :param rate: playback speed relative to the recording (2.0: twice as fast).
     :param node: the node to publish from; by default one is made in a fresh context.
     :param delay: seconds for subscribers to connect before the first message.
+    :param wait_for: topics that must have a subscriber before the first message (each
+        waited for up to wait_timeout, then the delay); a topic still without one is an
+        error naming it (status 1).
     """
     reader = open_recording(path)  # before ROS starts: a bad file is refused at once
     if reader.is2 is False:
@@ -61,7 +66,7 @@ def play(path, *, rate: float = 1.0, node: Node | None = None, delay: float = 0.
         if owned:
             rclpy.init()
             node = rclpy.create_node('slam_py_play')
-        return _publish(reader, node, rate, delay)
+        return _publish(reader, node, rate, delay, wait_for, wait_timeout)
     finally:
         reader.close()
         if owned:
@@ -70,7 +75,8 @@ def play(path, *, rate: float = 1.0, node: Node | None = None, delay: float = 0.
             rclpy.try_shutdown()
 
 
-def _publish(reader, node: Node, rate: float, delay: float) -> int:
+def _publish(reader, node: Node, rate: float, delay: float, wait_for=(),
+             wait_timeout: float = 30.0) -> int:
     """Publish the recording's messages from node at rate; return how many."""
     publishers = {}
     for connection in reader.connections:
@@ -82,6 +88,16 @@ def _publish(reader, node: Node, rate: float, delay: float) -> int:
         publishers[connection.id] = node.create_publisher(cls, connection.topic,
                                                           _qos(connection.topic))
     clock = node.create_publisher(Clock, '/clock', 10)
+    by_topic = {p.topic_name: p for p in [*publishers.values(), clock]}
+    for topic in wait_for:
+        if topic not in by_topic:
+            raise BagError(reader.paths[0], f'--wait-for {topic}: the recording has no such '
+                           'topic (or /clock)')
+        deadline = time.monotonic() + wait_timeout
+        while by_topic[topic].get_subscription_count() == 0:
+            if time.monotonic() >= deadline:
+                raise OutputError(topic, f'no subscriber within {wait_timeout:g} s')
+            time.sleep(0.05)
     time.sleep(delay)
     count = 0
     start_wall = time.monotonic()
