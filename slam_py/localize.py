@@ -23,11 +23,13 @@ import numpy as np
 from slam_py.core.localizer import Localizer, start_pose
 from slam_py.core.mapper import Mapper
 from slam_py.fileio.logs import LaserRecord
-from slam_py.fileio.outputs import render_png, write_atomic, write_json, write_tum
+from slam_py.fileio.outputs import OutputSet, render_png, write_atomic, write_json, write_tum
 from slam_py.fileio.posegraph import read_pose_graph
 from slam_py.params import ParameterError, SlamParams
 
 _LOG = logging.getLogger(__name__)
+
+LOCALIZATION_OUTPUTS = ('trajectory.tum', 'map.png', 'report.json')  # written as one set
 
 
 def graph_file(stem: str) -> Path:
@@ -69,15 +71,18 @@ def _summary(seconds) -> dict:
 
 def localize_replay(records: Iterable[LaserRecord], out_dir: str | os.PathLike[str], *,
                     params: SlamParams, source: str = '', total: int | None = None,
-                    progress: bool = True, reader_skips: Counter | None = None) -> dict:
+                    progress: bool = True, reader_skips: Counter | None = None,
+                    message_counts=None, unreadable_lines=None) -> dict:
     """
     Localize a recording on the saved map and write the outputs; return the report.
 
-    The same arguments as replay.replay, whose place it takes in mode localization.
+    The same arguments as replay.replay, whose place it takes in mode localization; the
+    outputs are written as one set (fileio.outputs.OutputSet), as the replay's are.
     """
+    from slam_py.replay import _losses  # here: replay imports this module
     localizer = open_localizer(params)
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    output_set = OutputSet(out, LOCALIZATION_OUTPUTS)
     per_scan = []
     first = last = None
     interrupted = False
@@ -104,6 +109,19 @@ def localize_replay(records: Iterable[LaserRecord], out_dir: str | os.PathLike[s
         if bar is not None:
             bar.close()
     wall = time.perf_counter() - started
+    counts = _losses(source, message_counts, unreadable_lines)
+    with output_set:
+        report = _localization_report(localizer, output_set.staging, params, source,
+                                      interrupted, reader_skips, per_scan, first, last, wall)
+        report.update(counts)
+        write_json(output_set.staging / 'report.json', report)
+    return report
+
+
+def _localization_report(localizer, out: Path, params: SlamParams, source: str,
+                         interrupted: bool, reader_skips, per_scan, first, last,
+                         wall: float) -> dict:
+    """Write the trajectory and picture into out; return the report (not yet written)."""
     outputs = {'trajectory': write_tum(out / 'trajectory.tum', localizer.stamps(),
                                        localizer.poses()).name}
     png = write_atomic(out / 'map.png', render_png(localizer.occupancy_map(),
@@ -139,5 +157,4 @@ def localize_replay(records: Iterable[LaserRecord], out_dir: str | os.PathLike[s
         'wall_s': wall,
         'real_time_factor': recording / wall if wall > 0 else None,
     }
-    write_json(out / 'report.json', report)
     return report
