@@ -4,8 +4,11 @@ Sequential scan matching: slam_py against karto-scanmatcher, the matcher slam_to
 Both match the same synthetic sequences (a drive around a ring corridor with drifting
 odometry) at slam_toolbox's default parameters, the same scans selected by the same scan
 filter, each against its own running chain, with sequential matching only (no loop
-closure). Printed per sequence and matcher: per-scan time (median, p95) and the trajectory
-error (RMSE after rigid alignment) against the ground truth.
+closure). slam_py runs twice: with its scan refinement (core/refine.py, the default) and
+with the lattice result alone (use_scan_refinement false, Karto's exact result). Printed per
+sequence and matcher: per-scan time (median, p95), the trajectory error (RMSE after rigid
+alignment) against the ground truth, and the relative error over 1 m of path (RMS
+translation and rotation of the estimated motion against the true one).
 
 Run: make bench   (or .venv/bin/python bench/matcher.py after pip install -r
 bench/requirements.txt)
@@ -26,7 +29,7 @@ from slam_py.core.filter import ScanFilter
 from slam_py.core.mapper import Mapper
 from slam_py.core.se2 import compose, inverse
 from slam_py.params import SlamParams
-from slam_py.sim.metrics import ate_rmse
+from slam_py.sim.metrics import ate_rmse, relative_error
 from slam_py.sim.scenarios import geometry_of, SEQUENCES
 
 
@@ -119,7 +122,8 @@ def main() -> None:
     print('# slam_toolbox default parameters; sequential matching only; per-scan time covers '
           'scan conversion and matching')
     header = (f"| {'sequence':26s} | {'matcher':18s} | {'scans':>5s} | {'median ms':>9s} | "
-              f"{'p95 ms':>7s} | {'ATE m':>7s} | {'odom ATE m':>10s} |")
+              f"{'p95 ms':>7s} | {'ATE m':>7s} | {'1 m err m':>9s} | {'1 m err deg':>11s} | "
+              f"{'odom ATE m':>10s} |")
     print(header)
     print('|' + '|'.join('-' * (len(c)) for c in header.split('|')[1:-1]) + '|')
     for name, make in SEQUENCES.items():
@@ -128,11 +132,16 @@ def main() -> None:
             indices = selected_scans(seq, params)
             truth = seq.true_poses[indices]
             odom_error = ate_rmse(seq.odom_poses[indices], truth)
-            for label, run in (('slam_py', run_slam_py), ('karto-scanmatcher', run_karto)):
-                seconds, poses = run(seq, params, indices)
+            lattice = params.replace(use_scan_refinement=False)
+            for label, run, run_params in (('slam_py refined', run_slam_py, params),
+                                           ('slam_py lattice', run_slam_py, lattice),
+                                           ('karto-scanmatcher', run_karto, lattice)):
+                seconds, poses = run(seq, run_params, indices)
+                moved, turned = relative_error(poses, truth)
                 print(f'| {name:26s} | {label:18s} | {len(indices):5d} | '
                       f'{np.median(seconds) * 1e3:9.2f} | {np.percentile(seconds, 95) * 1e3:7.2f} '
-                      f'| {ate_rmse(poses, truth):7.3f} | {odom_error:10.3f} |')
+                      f'| {ate_rmse(poses, truth):7.4f} | {moved:9.4f} | '
+                      f'{np.degrees(turned):11.4f} | {odom_error:10.3f} |')
 
 
 if __name__ == '__main__':

@@ -338,6 +338,15 @@ class SlamParams:
     loop_prune_residual_angle: float = _param(
         0.0873, EXTENSION, 'After a loop solve, a loop edge still turned by more than this '
         '(rad) is switched off', 0.001, 3.2)
+    # Sub-cell scan matching (core/refine.py): every fine match, sequential and loop, is
+    # refined past Karto's search lattice by point-to-line Gauss-Newton. On by default.
+    use_scan_refinement: bool = _param(
+        True, EXTENSION, 'Refine every fine scan match past the search lattice (point-to-line '
+        "Gauss-Newton within the coarse cell); false gives Karto's lattice pose exactly")
+    scan_refinement_covariance: str = _param(
+        'hessian', EXTENSION, 'Edge covariance of a refined match: hessian (residual variance '
+        "times the inverse Gauss-Newton Hessian) or response (Karto's response surface)",
+        choices=('hessian', 'response'))
 
     # Karto's variances. slam_toolbox hands Karto the square of these YAML values, so the
     # "same" YAML means the same search; this is the only place the squaring happens.

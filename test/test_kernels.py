@@ -1,6 +1,7 @@
 """Every numba kernel agrees with a plain-numpy twin written from its definition."""
 
 import numpy as np
+import pytest
 from slam_py.core import kernels
 
 
@@ -151,3 +152,94 @@ def test_occupancy_values_matches_twin():
     with np.errstate(divide='ignore', invalid='ignore'):
         want = np.where(passes > 2, np.where(hits / passes > 0.3, 100, 0), -1)
     np.testing.assert_array_equal(got, want)
+
+
+def bins_twin(points, origin, size, nx, ny):
+    """Group points by bin: a dict from bin index to its points, about the bin's corner."""
+    cells = np.floor((points - origin) / size).astype(int)
+    groups = {}
+    for p, (bx, by) in zip(points, cells):
+        if 0 <= bx < nx and 0 <= by < ny:
+            groups.setdefault(by * nx + bx, []).append(p - origin - np.array([bx, by]) * size)
+    return groups
+
+
+def test_bin_moments_matches_twin():
+    """Each occupied bin holds its count and moments about its corner; the rest are -1."""
+    rng = np.random.default_rng(6)
+    points = rng.uniform(-1.0, 3.0, (500, 2))
+    origin, size, nx, ny = np.array([0.0, -0.5]), 0.3, 8, 9
+    slots, moments = kernels.bin_moments(points, origin[0], origin[1], size, nx, ny)
+    groups = bins_twin(points, origin, size, nx, ny)
+    assert sorted(np.nonzero(slots >= 0)[0]) == sorted(groups)
+    assert len(moments) == len(groups)
+    for b, offsets in groups.items():
+        d = np.array(offsets)
+        want = [len(d), d[:, 0].sum(), d[:, 1].sum(), (d[:, 0] ** 2).sum(),
+                (d[:, 0] * d[:, 1]).sum(), (d[:, 1] ** 2).sum()]
+        np.testing.assert_allclose(moments[slots[b]], want, atol=1e-12)
+
+
+def lines_twin(points, origin, size, nx, ny, queries, min_count, max_ratio):
+    """Fit each query's 3 x 3 bins of points with numpy's eigen-decomposition."""
+    cells = np.floor((points - origin) / size).astype(int)
+    inside = (cells[:, 0] >= 0) & (cells[:, 0] < nx) & (cells[:, 1] >= 0) & (cells[:, 1] < ny)
+    centres, normals, ok = np.zeros((len(queries), 2)), np.zeros((len(queries), 2)), []
+    for k, q in enumerate(queries):
+        bx, by = np.floor((q - origin) / size).astype(int)
+        near = inside & (np.abs(cells[:, 0] - bx) <= 1) & (np.abs(cells[:, 1] - by) <= 1)
+        pts = points[near]
+        if len(pts) < min_count:
+            ok.append(False)
+            continue
+        values, vectors = np.linalg.eigh(np.cov(pts.T, bias=True))
+        ok.append(bool(values[1] > 0 and values[0] <= max_ratio * values[1]))
+        if ok[-1]:
+            centres[k], normals[k] = pts.mean(axis=0), vectors[:, 0]
+    return centres, normals, np.array(ok)
+
+
+def test_local_lines_matches_twin():
+    """Centroid and normal of the 3 x 3 bins' points; sparse bins and corners are refused."""
+    rng = np.random.default_rng(7)
+    t = rng.uniform(0.0, 4.0, 600)
+    walls = np.concatenate([np.stack([t, 0.3 * t + 1.0], 1),  # a slanted wall
+                            np.stack([np.full(200, 2.0), t[:200] * 0.5], 1)])  # a corner
+    walls += rng.normal(0.0, 0.005, walls.shape)
+    queries = np.concatenate([walls[::7] + rng.normal(0.0, 0.02, walls[::7].shape),
+                              rng.uniform(-1.0, 5.0, (40, 2))])  # some far from any point
+    origin, size, nx, ny = np.array([-0.5, -0.5]), 0.1, 60, 40
+    slots, moments = kernels.bin_moments(walls, origin[0], origin[1], size, nx, ny)
+    got = kernels.local_lines(slots, moments, origin[0], origin[1], size, nx, ny, queries, 3,
+                              0.1)
+    want = lines_twin(walls, origin, size, nx, ny, queries, 3, 0.1)
+    np.testing.assert_array_equal(got[2], want[2])
+    assert 0.3 * len(queries) < got[2].sum() < len(queries)  # some refused, most fitted
+    ok = got[2]
+    np.testing.assert_allclose(got[0][ok], want[0][ok], atol=1e-9)
+    # a normal's sign is arbitrary: compare the lines, |n . n_twin| = 1
+    dots = np.abs((got[1][ok] * want[1][ok]).sum(axis=1))
+    np.testing.assert_allclose(dots, 1.0, atol=1e-6)
+
+
+def test_point_to_line_system_matches_twin():
+    """Residuals of every point; normal equations of the used ones only."""
+    rng = np.random.default_rng(8)
+    hits = rng.normal(0.0, 3.0, (50, 2))
+    centres = rng.normal(0.0, 3.0, (50, 2))
+    angle = rng.uniform(0.0, 2 * np.pi, 50)
+    normals = np.stack([np.cos(angle), np.sin(angle)], 1)
+    use = rng.random(50) < 0.7
+    x, y, theta = 0.3, -0.2, 0.4
+    residuals, hessian, gradient, total, used = kernels.point_to_line_system(
+        hits, x, y, theta, centres, normals, use)
+    c, s = np.cos(theta), np.sin(theta)
+    rotated = hits @ np.array([[c, s], [-s, c]])
+    want_r = ((rotated + [x, y] - centres) * normals).sum(axis=1)
+    # d(R p)/dtheta = (-ry, rx): the rotated point turned a quarter
+    jac = np.column_stack([normals, (normals * np.column_stack([-rotated[:, 1],
+                                                                rotated[:, 0]])).sum(axis=1)])
+    np.testing.assert_allclose(residuals, want_r, atol=1e-12)
+    np.testing.assert_allclose(hessian, jac[use].T @ jac[use], atol=1e-9)
+    np.testing.assert_allclose(gradient, jac[use].T @ want_r[use], atol=1e-9)
+    assert total == pytest.approx((want_r[use] ** 2).sum()) and used == use.sum()

@@ -180,11 +180,13 @@ def test_back_end_switches_off_a_contradicted_loop_edge():
     loops_before = len(mapper.loop_edges())
     assert loops_before >= 1
     good = mapper.poses()
-    # Node 40 claimed to be 1 m and 11 degrees from where node 10 sees it, by a weak match
-    # (ten times the variance of a sequential match): the graph cannot bend to it.
+    # Node 40 claimed to be 1 m and 11 degrees from where node 10 sees it, by a match as
+    # weak as the 30 sequential edges between them together: the graph cannot bend to it.
     a, b = 10, 40
     claim = good[b] + np.array([1.0, 0.5, 0.2])
-    mapper.graph.add_edge(a, b, good[a], claim, np.diag([5e-2, 1e-2, 2e-3]), EDGE_LOOP)
+    sequential = np.mean([np.diag(e.covariance) for e in mapper.graph.edges
+                          if e.kind == EDGE_SEQUENTIAL], axis=0)
+    mapper.graph.add_edge(a, b, good[a], claim, np.diag((b - a) * sequential), EDGE_LOOP)
     mapper.adjacency[a].add(b)
     mapper.adjacency[b].add(a)
     mapper.apply_poses(mapper.graph.optimize())

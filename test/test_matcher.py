@@ -16,6 +16,7 @@ from slam_py.sim.world import loop_building
 MODEL = LidarModel(360, 2 * np.pi, 0.1, 12.0, 0.0)
 WORLD = loop_building()
 CONFIG = MatcherConfig.sequential(SlamParams())
+KARTO = MatcherConfig.sequential(SlamParams().replace(use_scan_refinement=False))
 
 
 def scan_at(pose):
@@ -169,7 +170,34 @@ def test_brute_force_twin_agrees(refine):
     hits = hits + rng.normal(0, 0.01, hits.shape)
     reference = reference_at(truth + [-0.4, 0.02, -0.1], truth + [0.3, -0.04, 0.08])
     predicted = truth + np.array([0.07, -0.11, 0.12])
-    result = CorrelativeScanMatcher(CONFIG).match(hits, predicted, reference, refine=refine)
-    pose, response = brute_force_match(hits, predicted, reference, CONFIG, refine)
+    result = CorrelativeScanMatcher(KARTO).match(hits, predicted, reference, refine=refine)
+    pose, response = brute_force_match(hits, predicted, reference, KARTO, refine)
     np.testing.assert_allclose(result.pose, pose, atol=1e-9)
     assert result.response == pytest.approx(response, abs=1e-9)
+
+
+@pytest.mark.parametrize('penalize', [True, False])
+def test_refinement_off_is_the_lattice_result_exactly(penalize):
+    """
+    use_scan_refinement false gives Karto's lattice result, bit for bit.
+
+    The refined match keeps that result beside its own (lattice_pose, lattice_covariance),
+    and its responses are the lattice's; a bare MatcherConfig is Karto's matcher too.
+    """
+    truth = np.array([9.0, 1.2, -0.3])
+    rng = np.random.default_rng(12)
+    hits = scan_at(truth) + rng.normal(0, 0.01, (360, 2))
+    reference = reference_at(truth + [-0.5, 0.03, 0.04], truth + [-1.0, -0.02, -0.03])
+    predicted = truth + np.array([0.04, -0.03, 0.02])
+    off = CorrelativeScanMatcher(KARTO).match(hits, predicted, reference, penalize=penalize)
+    bare = CorrelativeScanMatcher(MatcherConfig()).match(hits, predicted, reference,
+                                                         penalize=penalize)
+    on = CorrelativeScanMatcher(CONFIG).match(hits, predicted, reference, penalize=penalize)
+    assert off.lattice_pose is None and off.lattice_covariance is None
+    np.testing.assert_array_equal(on.lattice_pose, off.pose)
+    np.testing.assert_array_equal(on.lattice_covariance, off.covariance)
+    np.testing.assert_array_equal(bare.pose, off.pose)
+    assert (on.response, on.coarse_response, on.runner_up) == (
+        off.response, off.coarse_response, off.runner_up)
+    assert not np.array_equal(on.pose, off.pose)  # the refinement did something
+    assert np.hypot(*(on.pose[:2] - truth[:2])) < 0.003 and abs(on.pose[2] - truth[2]) < 0.001

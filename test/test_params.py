@@ -49,7 +49,8 @@ SLAM_PY_EXTENSIONS = {'use_odometry': True, 'map_save_path': 'map',
                       'loop_match_ambiguity_angle': 0.0873, 'loop_consistency_distance': 0.25,
                       'loop_consistency_drift': 0.05, 'loop_consistency_angle': 0.1,
                       'loop_consistency_angle_drift': 0.005,
-                      'loop_prune_residual_distance': 0.3, 'loop_prune_residual_angle': 0.0873}
+                      'loop_prune_residual_distance': 0.3, 'loop_prune_residual_angle': 0.0873,
+                      'use_scan_refinement': True, 'scan_refinement_covariance': 'hessian'}
 
 
 def test_every_slam_toolbox_parameter_has_its_default():

@@ -314,3 +314,146 @@ def branch_and_bound(pooled, offset_rows, offset_cols, row0, col0, step, n_pos, 
                         heapq.heappush(heap, (-child, h - 1, a, cy, cx))
     return (np.array(out_a, dtype=np.int64), np.array(out_y, dtype=np.int64),
             np.array(out_x, dtype=np.int64), np.array(out_s, dtype=np.int64))
+
+
+@numba.njit(cache=True, nogil=True)
+def bin_moments(points, origin_x, origin_y, size, nx, ny):
+    """
+    Sum the points of each square bin: count and first and second moments (NDT's cells).
+
+    Biber and Strasser 2003 (NDT) keep per cell the mean and covariance of the reference
+    points; these are the sums behind them, about each bin's lower corner so that they stay
+    exact far from the origin. Bin (by, bx) covers x in [origin_x + bx * size, + size),
+    likewise y; points outside the nx x ny bins are left out.
+
+    :returns: (slots (ny * nx,) int32, -1 for an empty bin, else the bin's row of moments;
+        moments (k, 6): count, sum dx, sum dy, sum dx^2, sum dx dy, sum dy^2).
+    """
+    slots = np.full(nx * ny, -1, dtype=np.int32)
+    moments = np.zeros((points.shape[0], 6))
+    used = 0
+    for i in range(points.shape[0]):
+        fx = (points[i, 0] - origin_x) / size
+        fy = (points[i, 1] - origin_y) / size
+        bx = int(np.floor(fx))
+        by = int(np.floor(fy))
+        if bx < 0 or bx >= nx or by < 0 or by >= ny:
+            continue
+        b = by * nx + bx
+        if slots[b] < 0:
+            slots[b] = used
+            used += 1
+        row = slots[b]
+        dx = (fx - bx) * size
+        dy = (fy - by) * size
+        moments[row, 0] += 1.0
+        moments[row, 1] += dx
+        moments[row, 2] += dy
+        moments[row, 3] += dx * dx
+        moments[row, 4] += dx * dy
+        moments[row, 5] += dy * dy
+    return slots, moments[:used]
+
+
+@numba.njit(cache=True, nogil=True)
+def local_lines(slots, moments, origin_x, origin_y, size, nx, ny, queries, min_count,
+                max_ratio):
+    """
+    Fit a line to the reference points of the 3 x 3 bins around each query point.
+
+    Censi 2008 (PL-ICP) pairs each scan point with the line through its nearest reference
+    points; here the line is the principal axis of the points of the query's bin and its
+    eight neighbours (bin_moments): their centroid and the unit normal of least spread. A
+    fit counts when it has at least min_count points and its spread across the line is at
+    most max_ratio of its spread along it (not a corner).
+
+    :returns: (centres (n, 2), normals (n, 2), ok (n,) bool).
+    """
+    n = queries.shape[0]
+    centres = np.zeros((n, 2))
+    normals = np.zeros((n, 2))
+    ok = np.zeros(n, dtype=np.bool_)
+    for k in range(n):
+        bx = int(np.floor((queries[k, 0] - origin_x) / size))
+        by = int(np.floor((queries[k, 1] - origin_y) / size))
+        count = sx = sy = sxx = sxy = syy = 0.0
+        for yy in range(max(by - 1, 0), min(by + 2, ny)):
+            for xx in range(max(bx - 1, 0), min(bx + 2, nx)):
+                row = slots[yy * nx + xx]
+                if row < 0:
+                    continue
+                # the bin's sums about its own corner, moved to the query bin's corner
+                ox = (xx - bx) * size
+                oy = (yy - by) * size
+                m = moments[row]
+                count += m[0]
+                sx += m[1] + ox * m[0]
+                sy += m[2] + oy * m[0]
+                sxx += m[3] + 2.0 * ox * m[1] + ox * ox * m[0]
+                sxy += m[4] + ox * m[2] + oy * m[1] + ox * oy * m[0]
+                syy += m[5] + 2.0 * oy * m[2] + oy * oy * m[0]
+        if count < min_count:
+            continue
+        mx = sx / count
+        my = sy / count
+        a = sxx / count - mx * mx
+        c = syy / count - my * my
+        b = sxy / count - mx * my
+        half_gap = np.sqrt(0.25 * (a - c) * (a - c) + b * b)
+        low = 0.5 * (a + c) - half_gap
+        high = 0.5 * (a + c) + half_gap
+        if high <= 0.0 or low > max_ratio * high:
+            continue
+        # the eigenvector of the smaller eigenvalue: (b, low - a) or (low - c, b), the longer
+        ux = b
+        uy = low - a
+        if ux * ux + uy * uy < (low - c) * (low - c) + b * b:
+            ux = low - c
+            uy = b
+        norm = np.sqrt(ux * ux + uy * uy)
+        if norm <= 0.0:  # an axis-aligned line: b = 0 and low equals a or c
+            ux, uy, norm = (0.0, 1.0, 1.0) if a >= c else (1.0, 0.0, 1.0)
+        centres[k, 0] = origin_x + bx * size + mx
+        centres[k, 1] = origin_y + by * size + my
+        normals[k, 0] = ux / norm
+        normals[k, 1] = uy / norm
+        ok[k] = True
+    return centres, normals, ok
+
+
+@numba.njit(cache=True, nogil=True)
+def point_to_line_system(hits, x, y, theta, centres, normals, use):
+    """
+    Accumulate the Gauss-Newton normal equations of point-to-line residuals (Censi 2008).
+
+    Residual i is normals[i] . (R(theta) hits[i] + (x, y) - centres[i]); its Jacobian in
+    (x, y, theta) is (n_x, n_y, n . dR/dtheta hits[i]). Only the points where use is true
+    enter H = sum J^T J, g = sum J^T r and the squared-residual sum.
+
+    :returns: (residuals (n,) of every point, H (3, 3), g (3,), sum of used r^2, used count).
+    """
+    c = np.cos(theta)
+    s = np.sin(theta)
+    n = hits.shape[0]
+    residuals = np.empty(n)
+    hessian = np.zeros((3, 3))
+    gradient = np.zeros(3)
+    total = 0.0
+    used = 0
+    for i in range(n):
+        rx = c * hits[i, 0] - s * hits[i, 1]
+        ry = s * hits[i, 0] + c * hits[i, 1]
+        nx = normals[i, 0]
+        ny = normals[i, 1]
+        r = nx * (rx + x - centres[i, 0]) + ny * (ry + y - centres[i, 1])
+        residuals[i] = r
+        if not use[i]:
+            continue
+        jac = (nx, ny, ny * rx - nx * ry)
+        for p in range(3):
+            gradient[p] += jac[p] * r
+            for q in range(3):
+                hessian[p, q] += jac[p] * jac[q]
+        total += r * r
+        used += 1
+    return residuals, hessian, gradient, total, used

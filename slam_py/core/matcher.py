@@ -33,6 +33,7 @@ import numpy as np
 
 from slam_py.core.grid import karto_round
 from slam_py.core.kernels import branch_and_bound, correlate, OCCUPIED, smear_points
+from slam_py.core.refine import bounds_around_coarse, refine_pose
 from slam_py.core.se2 import wrap_angle
 
 MAX_VARIANCE = 500.0  # Karto's variance for a dimension the match says nothing about
@@ -65,6 +66,10 @@ class MatcherConfig:
     coarse_angle_resolution: float = 0.0349
     fine_search_angle_resolution: float = 0.00349
     use_response_expansion: bool = True
+    # slam_py extensions: the continuous refinement after the fine pass (core/refine.py),
+    # off here so that a bare config is Karto's matcher; SlamParams turns it on by default.
+    scan_refinement: bool = False
+    refinement_covariance: str = 'hessian'  # or 'response': Karto's response covariance
 
     @classmethod
     def sequential(cls, params, range_threshold: float | None = None) -> MatcherConfig:
@@ -92,7 +97,9 @@ class MatcherConfig:
             coarse_search_angle_offset=params.coarse_search_angle_offset,
             coarse_angle_resolution=params.coarse_angle_resolution,
             fine_search_angle_resolution=params.fine_search_angle_offset,
-            use_response_expansion=params.use_response_expansion)
+            use_response_expansion=params.use_response_expansion,
+            scan_refinement=params.use_scan_refinement,
+            refinement_covariance=params.scan_refinement_covariance)
 
 
 @dataclass(frozen=True)
@@ -105,6 +112,10 @@ class MatchResult:
     coarse_response: float
     # The best coarse response of a pose distinct from the optimum (see runner_up), 0 if none.
     runner_up: float = 0.0
+    # With the scan refinement (refine.py): the fine lattice's pose and Karto's covariance,
+    # which pose and covariance replace; None without it.
+    lattice_pose: np.ndarray | None = None
+    lattice_covariance: np.ndarray | None = None
 
 
 def smear_kernel(smear_deviation: float, resolution: float) -> np.ndarray:
@@ -211,10 +222,30 @@ class CorrelativeScanMatcher:
         mean, covariance, response, second = coarse
         coarse_response = response
         if refine:
+            coarse_pose = mean
             mean, angular_variance, response = self._fine(lookup, hits, mean, penalize)
             covariance[2, 2] = angular_variance
+            if cfg.scan_refinement:
+                pose, refined_covariance = self._refined(hits, reference, coarse_pose, mean,
+                                                         covariance)
+                return MatchResult(pose, refined_covariance, min(response, 1.0),
+                                   min(coarse_response, 1.0), min(second, 1.0), mean,
+                                   covariance)
         return MatchResult(mean, covariance, min(response, 1.0), min(coarse_response, 1.0),
                            min(second, 1.0))
+
+    def _refined(self, hits, reference, coarse_pose, fine_pose, covariance):
+        """Refine the fine optimum around the coarse one (refine.py): pose, covariance."""
+        cfg = self.config
+        low, high = bounds_around_coarse(coarse_pose, fine_pose, cfg.resolution,
+                                         cfg.coarse_angle_resolution)
+        refined = refine_pose(hits, reference, fine_pose, low, high,
+                              max_gate=cfg.smear_deviation, min_gate=cfg.resolution)
+        if refined is None:
+            return fine_pose, covariance
+        if cfg.refinement_covariance == 'hessian' and not refined.degenerate:
+            return refined.pose, refined.covariance
+        return refined.pose, covariance
 
     def _lookup(self, reference, centre, rows, cols) -> LookupGrid:
         """Build the grid over every cell the rotated scan can reach from the window."""

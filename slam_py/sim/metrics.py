@@ -85,3 +85,24 @@ def unclosed(revisit_runs, loop_nodes, margin: int = 3) -> int:
         hit = loop_nodes[(loop_nodes >= first - margin) & (loop_nodes <= last + margin)]
         count += len(hit) == 0
     return count
+
+
+def relative_error(estimate: np.ndarray, truth: np.ndarray,
+                   distance: float = 1.0) -> tuple[float, float]:
+    """
+    Return the RMS error (m, rad) of the motion over each stretch of distance metres.
+
+    For every node, the stretch ends at the first later node at least distance metres on
+    along the true path; the error is the estimated motion over it against the true one
+    (the relative pose error of Kuemmerle et al. 2009, after no alignment).
+    """
+    truth = np.asarray(truth)
+    estimate = np.asarray(estimate)
+    path = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(truth[:, :2], axis=0).T))])
+    ends = np.searchsorted(path, path + distance)
+    starts = np.nonzero(ends < len(path))[0]
+    if len(starts) == 0:
+        return 0.0, 0.0
+    errors = pose_difference(relative(truth[starts], truth[ends[starts]]),
+                             relative(estimate[starts], estimate[ends[starts]]))
+    return tuple(float(v) for v in np.sqrt((errors ** 2).mean(axis=0)))

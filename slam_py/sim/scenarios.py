@@ -6,7 +6,7 @@ from slam_py.core.scan import ScanGeometry
 from slam_py.sim.lidar import LidarModel, SCAN_270, SCAN_360
 from slam_py.sim.trajectory import OdometryError, SimSequence, simulate
 from slam_py.sim.world import (
-    loop_building, periodic_corridor, rooms_off_corridor, shelf_warehouse)
+    loop_building, office_floor, periodic_corridor, rooms_off_corridor, shelf_warehouse)
 
 LOOP_WAYPOINTS = [(1.0, 1.0), (15.0, 1.0), (15.0, 15.0), (1.0, 15.0), (1.0, 1.0), (6.0, 1.0)]
 DRIFT = OdometryError(scale=0.02, heading_bias=0.01, translation_noise=0.02,
@@ -19,9 +19,19 @@ def building_loop(model: LidarModel = SCAN_360, *, error: OdometryError = DRIFT,
     return simulate(loop_building(), LOOP_WAYPOINTS, model, error=error, step=step, seed=seed)
 
 
+OFFICE_WAYPOINTS = [(3.0, 3.0), (17.0, 3.0), (17.0, 9.0), (3.0, 9.0), (3.0, 3.0), (9.0, 3.0)]
+
+
+def office_loop(model: LidarModel = SCAN_270, *, error: OdometryError = DRIFT,
+                seed: int = 0, step: float = 0.1) -> SimSequence:
+    """Drive once around the corridor of office_floor(), past every office door."""
+    return simulate(office_floor(), OFFICE_WAYPOINTS, model, error=error, step=step, seed=seed)
+
+
 SEQUENCES = {
     '360 beams, 12 m': lambda seed=0: building_loop(SCAN_360, seed=seed),
     '1081 beams 270 deg, 30 m': lambda seed=0: building_loop(SCAN_270, seed=seed),
+    'office floor, 1081 beams': lambda seed=0: office_loop(SCAN_270, seed=seed),
 }
 
 

@@ -153,3 +153,46 @@ def shelf_warehouse(rows: int = 4, length: float = 16.0, aisle: float = 2.4,
             segments.append(box(x, y0 - 0.05, 0.1, 0.1))
             segments.append(box(x, y0 + shelf + 0.05, 0.1, 0.1))
     return World(np.vstack(segments), 'shelf_warehouse')
+
+
+def _wall_with_doors(x0: float, x1: float, y: float, doors, width: float = 1.0):
+    """Return a wall along x at y from x0 to x1, with door gaps centred at doors."""
+    edges = [x0]
+    for d in sorted(doors):
+        edges += [d - width / 2, d + width / 2]
+    edges.append(x1)
+    return [polyline([(a, y), (b, y)]) for a, b in zip(edges[::2], edges[1::2])]
+
+
+def office_floor(length: float = 20.0, depth: float = 12.0, room: float = 2.0,
+                 hall: float = 2.0) -> World:
+    """
+    Return an office floor: a ring corridor round a core, offices off it behind doors.
+
+    Offices of 4 m line the long sides (each with a door onto the corridor and its own desk
+    and cabinet, placed differently in every room), the core has recesses and the corridor
+    pillars, so every stretch looks different, as on a real floor.
+    """
+    s, d, r, c = length, depth, room, hall
+    segments = [box(s / 2, d / 2, s, d), box(s / 2, d / 2, s - 2 * (r + c), d - 2 * (r + c))]
+    doors = np.arange(2.0, s, 4.0)
+    for y in (r, d - r):
+        segments += _wall_with_doors(r, s - r, y, doors)
+    segments += [polyline([(r, r), (r, d - r)]), polyline([(s - r, r), (s - r, d - r)])]
+    rng = np.random.default_rng(7)  # fixed furniture: the same floor every time
+    for k, x in enumerate(np.arange(4.0, s - 1.0, 4.0)):
+        segments += [polyline([(x, 0.0), (x, r)]), polyline([(x, d - r), (x, d)])]
+    for x0 in np.arange(0.0, s - 1.0, 4.0):
+        for y0 in (0.0, d - r):
+            dx, dy = rng.uniform(0.6, 3.0), rng.uniform(0.5, 1.5)
+            segments.append(box(x0 + dx, y0 + dy, 0.8, 0.5))
+            segments.append(box(x0 + rng.uniform(0.4, 3.6), y0 + (0.25 if y0 else r - 0.25),
+                                0.5, 0.3))
+    core_low, core_high = r + c, d - r - c
+    segments += [polyline([(7.0, core_low), (7.0, core_low + 0.5), (8.2, core_low + 0.5),
+                           (8.2, core_low)]),
+                 polyline([(12.5, core_high), (12.5, core_high - 0.4), (13.3, core_high - 0.4),
+                           (13.3, core_high)]),
+                 box(r + 0.3, 6.5, 0.4, 0.4), box(s - r - 0.3, 5.0, 0.4, 0.6),
+                 box(10.0, r + 0.25, 0.3, 0.3)]
+    return World(np.vstack(segments), 'office_floor')

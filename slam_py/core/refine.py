@@ -1,0 +1,176 @@
+"""
+Sub-cell scan matching: a continuous refinement of the correlative matcher's optimum.
+
+Karto's matcher returns the best pose of a lattice (1 cm, 0.2 degrees at slam_toolbox's
+defaults), and its flat-topped response (a uint8 grid smeared 10 cm wide) often leaves the
+optimum more than a cell from the truth. This refines it as PL-ICP does (Censi 2008, "An ICP
+variant using a point-to-line metric"): every scan point is paired with the line through the
+reference points around it (their principal axis, kernels.local_lines), and Gauss-Newton
+minimises the squared point-to-line distances. Pairs are re-made a few times; points far
+from their line (a robust gate at three deviations of the residuals) are left out.
+
+The refinement starts at the lattice optimum and is bounded to the coarse optimum's cell and
+its neighbours (+-1 coarse step in x, y and theta around it, bounds_around_coarse), so it
+settles what the lattice could not resolve and never moves to another basin of the response
+(as wide as the 10 cm smear). Directions the scan cannot tell apart (a corridor's axis) keep
+the lattice's value: their steps are dropped (the degeneracy-aware solution of Zhang et al.
+2016).
+
+The covariance is the Gauss-Newton one: the residual variance times the inverse Hessian
+(as Censi 2007 and Cartographer's Ceres matcher read it), plus the squared distance to the
+unbounded optimum wherever the bound held the pose back.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from slam_py.core.kernels import bin_moments, local_lines, point_to_line_system
+from slam_py.core.se2 import transform_points, wrap_angle
+
+BIN_SIZE = 0.1  # m: a line is fitted to the reference points of the 3 x 3 bins around
+MIN_NEIGHBOURS = 3
+LINE_RATIO = 0.1  # spread across / along the line above which the fit is a corner
+ASSOCIATIONS = 3  # times the points are paired with lines, each followed by one step
+GATE_DEVIATIONS = 3.0  # residuals beyond this many robust deviations are left out
+MIN_POINTS = 20  # fewer paired points than this: no refinement
+DEGENERATE = 1e-3  # Hessian eigenvalues below this fraction of the largest: no information
+SLACK = 2.0  # the passes may roam this many boxes wide; the result is put back in the box
+BOX_STEPS = 1.0  # the box: this many coarse steps around the coarse optimum
+CONVERGED = 1e-6  # a step smaller than this (m, and rad times the scan's extent) ends
+
+
+@dataclass(frozen=True)
+class Refinement:
+    """
+    A refined pose and its Gauss-Newton covariance (x, y, theta).
+
+    degenerate: some direction was not observed (its step dropped); the covariance then
+    says nothing about that direction and the caller keeps the lattice's covariance.
+    """
+
+    pose: np.ndarray
+    covariance: np.ndarray
+    used: int
+    degenerate: bool
+    bounded: bool  # the bound held the pose back in some dimension
+
+
+class LineReference:
+    """The reference points' bin moments, for the line fits around one scan's points."""
+
+    def __init__(self, reference: np.ndarray, queries: np.ndarray, reach: float) -> None:
+        low = queries.min(axis=0) - reach - 2.0 * BIN_SIZE
+        high = queries.max(axis=0) + reach + 2.0 * BIN_SIZE
+        self.origin = low
+        self.shape = tuple(int(v) for v in np.ceil((high - low) / BIN_SIZE).astype(int) + 1)
+        self.slots, self.moments = bin_moments(np.ascontiguousarray(reference, dtype=float),
+                                               low[0], low[1], BIN_SIZE, *self.shape)
+
+    def lines(self, queries: np.ndarray):
+        """Return the fitted line (centre, unit normal, found) for each query point."""
+        return local_lines(self.slots, self.moments, self.origin[0], self.origin[1], BIN_SIZE,
+                           *self.shape, np.ascontiguousarray(queries), MIN_NEIGHBOURS,
+                           LINE_RATIO)
+
+
+def refine_pose(hits: np.ndarray, reference: np.ndarray, start: np.ndarray,
+                low: np.ndarray, high: np.ndarray, *, max_gate: float,
+                min_gate: float) -> Refinement | None:
+    """
+    Refine a matched pose by point-to-line Gauss-Newton within a box; None if it cannot.
+
+    :param hits: (N, 2) scan points in the scan's frame.
+    :param reference: (M, 2) reference points in the map frame.
+    :param start: [x, y, theta], the lattice optimum.
+    :param low: the box's lower corner as offsets from start (x, y, theta), <= 0.
+    :param high: its upper corner as offsets from start, >= 0.
+    :param max_gate: m, the widest residual gate (the first pairing's).
+    :param min_gate: m, the narrowest gate the robust deviation may set.
+    """
+    hits = np.ascontiguousarray(hits, dtype=float)
+    if len(hits) < MIN_POINTS or len(reference) < MIN_NEIGHBOURS:
+        return None
+    extent = float(np.sqrt((hits ** 2).sum(axis=1).mean()))  # metres per radian
+    scale = np.array([1.0, 1.0, extent])  # theta in metres at the scan's extent
+    reach = float(max(np.abs(low[:2]).max(), high[:2].max())
+                  + max(-low[2], high[2]) * np.sqrt((hits ** 2).sum(axis=1).max()))
+    lines = LineReference(reference, transform_points(start, hits), reach)
+    offset = np.zeros(3)
+    gate = max_gate
+    for _ in range(ASSOCIATIONS):
+        # Censi 2008: pair every point with a line at the current pose, then one
+        # Gauss-Newton step on the point-to-line distances (the problem is nearly linear).
+        pose = start + offset
+        centres, normals, found = lines.lines(transform_points(pose, hits))
+        residuals = point_to_line_system(hits, *pose, centres, normals, found)[0]
+        gate = _robust_gate(residuals[found], gate, min_gate)
+        use = found & (np.abs(residuals) <= gate)
+        _, hessian, gradient, total, used = point_to_line_system(hits, *pose, centres, normals,
+                                                                 use)
+        if used < MIN_POINTS:
+            return None
+        step, degenerate = _solve(hessian, gradient, scale)
+        free = offset + step
+        moved = np.clip(free, SLACK * low, SLACK * high)
+        done = np.abs((moved - offset) * scale).max() < CONVERGED
+        offset = moved
+        if done:
+            break
+    # The result is put back in the box; where the box held it, the error is at least the
+    # way to the free optimum.
+    offset = np.clip(free, low, high)
+    held = free - offset
+    covariance = _covariance(hessian, total / (used - 3), scale) + np.outer(held, held)
+    pose = start + offset
+    pose[2] = wrap_angle(pose[2])
+    return Refinement(pose, covariance, int(used), degenerate, bool(np.any(held != 0.0)))
+
+
+def _robust_gate(residuals: np.ndarray, gate: float, min_gate: float) -> float:
+    """Return the next gate: three robust deviations (MAD) of the residuals within it."""
+    inside = np.abs(residuals[np.abs(residuals) <= gate])
+    if len(inside) < MIN_POINTS:
+        return gate
+    deviation = 1.4826 * float(np.median(inside))
+    return float(min(max(GATE_DEVIATIONS * deviation, min_gate), gate))
+
+
+def _solve(hessian: np.ndarray, gradient: np.ndarray, scale: np.ndarray):
+    """Return the Gauss-Newton step with unobserved directions dropped, and if any were."""
+    scaled_h = hessian / np.outer(scale, scale)
+    values, vectors = np.linalg.eigh(scaled_h)
+    keep = values > DEGENERATE * max(values[-1], 0.0)
+    if values[-1] <= 0.0:
+        return np.zeros(len(gradient)), True
+    scaled_g = gradient / scale
+    coefficients = (vectors[:, keep].T @ scaled_g) / values[keep]
+    return -(vectors[:, keep] @ coefficients) / scale, not bool(keep.all())
+
+
+def _covariance(hessian: np.ndarray, variance: float, scale: np.ndarray) -> np.ndarray:
+    """Return variance * H^-1, observed directions only (the others are left at zero)."""
+    scaled_h = hessian / np.outer(scale, scale)
+    values, vectors = np.linalg.eigh(scaled_h)
+    keep = values > DEGENERATE * max(values[-1], 0.0)
+    inverse = (vectors[:, keep] / values[keep]) @ vectors[:, keep].T
+    return variance * inverse / np.outer(scale, scale)
+
+
+def bounds_around_coarse(coarse_pose: np.ndarray, start: np.ndarray, resolution: float,
+                         coarse_angle_resolution: float) -> tuple[np.ndarray, np.ndarray]:
+    """
+    Return the box the refinement may search, as offsets from start (the fine optimum).
+
+    The coarse optimum's cell and its neighbours: +-BOX_STEPS coarse steps (2 cells) in x and
+    y and +-BOX_STEPS coarse angle steps in theta around the coarse optimum. Karto's fine
+    pass covers half of that; its response, flat-topped over a 10 cm smear, often leaves the
+    coarse optimum more than half a step from the truth (test_refine's synthetic matches),
+    and a basin of the response is as wide as the smear, far wider than this.
+    """
+    half = BOX_STEPS * np.array([2.0 * resolution, 2.0 * resolution, coarse_angle_resolution])
+    centre = np.array([coarse_pose[0] - start[0], coarse_pose[1] - start[1],
+                       wrap_angle(coarse_pose[2] - start[2])])
+    return np.minimum(centre - half, 0.0), np.maximum(centre + half, 0.0)

@@ -1,0 +1,154 @@
+"""The scan refinement (core/refine.py): accuracy, calibration, its box, the lattice kept."""
+
+import numpy as np
+import pytest
+from slam_py.core.mapper import Mapper
+from slam_py.core.matcher import CorrelativeScanMatcher, MatcherConfig
+from slam_py.core.refine import refine_pose
+from slam_py.core.scan import scan_to_points
+from slam_py.core.se2 import transform_points, wrap_angle
+from slam_py.params import SlamParams
+from slam_py.sim.lidar import cast, SCAN_270, SCAN_360
+from slam_py.sim.metrics import ate_rmse, relative_error
+from slam_py.sim.scenarios import geometry_of, office_loop
+from slam_py.sim.world import office_floor
+
+WORLD = office_floor()
+
+
+def scan(pose, model, rng):
+    """Return the noisy hits (base frame) of a scan taken at pose."""
+    return scan_to_points(cast(WORLD, np.asarray(pose), model, rng), geometry_of(model),
+                          max_laser_range=20.0).hits
+
+
+def synthetic_matches(model, n, seed):
+    """
+    Match scans at known poses along the office corridor against scans taken behind them.
+
+    :returns: (truth, result) pairs, the reference scans placed at their true poses.
+    """
+    rng = np.random.default_rng(seed)
+    config = MatcherConfig.sequential(SlamParams(), min(20.0, model.range_max))
+    matcher = CorrelativeScanMatcher(config)
+    pairs = []
+    for _ in range(n):
+        x = rng.uniform(4.0, 16.0)
+        heading = rng.choice([0.0, np.pi]) + rng.normal(0.0, 0.3)
+        truth = np.array([x, 3.0 + rng.normal(0.0, 0.2), heading])
+        back = np.array([np.cos(heading), np.sin(heading), 0.0])
+        poses = [truth - 0.5 * k * back + [0.0, 0.0, rng.normal(0.0, 0.05)] for k in (1, 2, 3)]
+        reference = np.vstack([transform_points(p, scan(p, model, rng)) for p in poses])
+        predicted = truth + rng.normal(0.0, [0.03, 0.03, 0.02])
+        pairs.append((truth, matcher.match(scan(truth, model, rng), predicted, reference)))
+    return pairs
+
+
+def error(pose, truth):
+    """Return pose - truth, the heading wrapped."""
+    difference = np.asarray(pose) - truth
+    difference[2] = wrap_angle(difference[2])
+    return difference
+
+
+@pytest.fixture(scope='module', params=[SCAN_360, SCAN_270], ids=['360 beams', '1081 beams'])
+def matches(request):
+    """Synthetic matches with known truth, for one lidar."""
+    return synthetic_matches(request.param, 40, seed=21)
+
+
+def test_refined_pose_is_several_times_more_accurate(matches):
+    """Against the truth, the refined heading error is a fraction of the lattice's."""
+    refined = np.array([error(r.pose, t) for t, r in matches])
+    lattice = np.array([error(r.lattice_pose, t) for t, r in matches])
+    rms = np.sqrt((refined ** 2).mean(axis=0))
+    rms_lattice = np.sqrt((lattice ** 2).mean(axis=0))
+    assert rms[2] < 0.3 * rms_lattice[2]
+    assert np.hypot(*rms[:2]) < 0.7 * np.hypot(*rms_lattice[:2])
+
+
+def test_covariance_is_calibrated(matches):
+    """The normalised squared error averages 0.5 to 2 per degree of freedom."""
+    nees = [error(r.pose, t) @ np.linalg.solve(r.covariance, error(r.pose, t))
+            for t, r in matches]
+    assert 0.5 <= np.mean(nees) / 3 <= 2.0
+
+
+def corridor_points(length=8.0, spacing=0.01, features=True):
+    """Return the two walls of a corridor along x at y = +-1, with a pillar if features."""
+    x = np.arange(-length / 2, length / 2, spacing)
+    points = [np.stack([x, np.full_like(x, -1.0)], 1), np.stack([x, np.full_like(x, 1.0)], 1)]
+    if features:
+        y = np.arange(-1.0, -0.6, spacing)
+        points += [np.stack([np.full_like(y, 1.5), y], 1), np.stack([np.full_like(y, 1.9), y], 1)]
+    return np.vstack(points)
+
+
+def test_refinement_stays_in_its_box_and_says_so():
+    """A reference 5 cm away along y: the pose stops at the box, the covariance covers it."""
+    rng = np.random.default_rng(3)
+    hits = corridor_points() + rng.normal(0.0, 0.002, corridor_points().shape)
+    reference = corridor_points() + [0.0, 0.05]
+    low, high = np.array([-0.02, -0.02, -0.03]), np.array([0.02, 0.02, 0.03])
+    result = refine_pose(hits, reference, np.zeros(3), low, high, max_gate=0.1, min_gate=0.01)
+    assert result is not None and result.bounded
+    assert np.all(result.pose >= low - 1e-12) and np.all(result.pose <= high + 1e-12)
+    assert result.pose[1] == pytest.approx(0.02)
+    assert result.covariance[1, 1] >= 0.03 ** 2 * 0.9  # the 3 cm the box held back
+    free = refine_pose(hits, reference, np.zeros(3), -np.ones(3), np.ones(3), max_gate=0.1,
+                       min_gate=0.01)
+    assert free.pose[1] == pytest.approx(0.05, abs=0.002) and not free.bounded
+
+
+def test_unobserved_direction_keeps_the_lattice_value():
+    """In a featureless corridor x is not observed: it stays put and is marked degenerate."""
+    walls = corridor_points(features=False)
+    hits = walls[np.abs(walls[:, 0]) < 3.0]
+    start = np.array([0.013, 0.004, 0.002])
+    low, high = -np.full(3, 0.02), np.full(3, 0.02)
+    result = refine_pose(hits, walls, start, low, high, max_gate=0.1, min_gate=0.01)
+    assert result.degenerate
+    assert result.pose[0] == pytest.approx(start[0], abs=1e-9)
+    assert abs(result.pose[1]) < 1e-3 and abs(result.pose[2]) < 1e-4
+    with_pillar = refine_pose(corridor_points()[::2], corridor_points(), start,
+                              low, high, max_gate=0.1, min_gate=0.01)
+    assert not with_pillar.degenerate and np.abs(with_pillar.pose).max() < 1e-3
+
+
+def test_too_few_points_decline():
+    """With almost nothing to pair, there is no refinement."""
+    hits = np.array([[1.0, 0.0], [0.0, 1.0]])
+    assert refine_pose(hits, corridor_points(), np.zeros(3), -np.ones(3), np.ones(3),
+                       max_gate=0.1, min_gate=0.01) is None
+
+
+def mapped(params, seq):
+    """Map a whole run; return the ATE against the truth, rotation per metre and mapper."""
+    mapper = Mapper(params)
+    geometry = geometry_of(seq.model)
+    taken = [i for i in range(len(seq.stamps)) if mapper.process_ranges(
+        seq.ranges[i], geometry, seq.odom_poses[i], seq.stamps[i]).accepted]
+    truth = seq.true_poses[taken]
+    return ate_rmse(mapper.poses(), truth), relative_error(mapper.poses(), truth)[1], mapper
+
+
+@pytest.fixture(scope='module')
+def office():
+    """Once around the office floor: 1081 beams, drifting odometry."""
+    return office_loop()
+
+
+def test_office_sequential_matching_halves_the_lattice_error(office):
+    """At slam_toolbox's defaults, sequential matching alone: ATE and rotation per m halved."""
+    sequential = SlamParams().replace(do_loop_closing=False)
+    lattice_ate, lattice_turn, _ = mapped(sequential.replace(use_scan_refinement=False), office)
+    refined_ate, refined_turn, _ = mapped(sequential, office)
+    assert refined_ate <= 0.5 * lattice_ate
+    assert refined_turn <= 0.5 * lattice_turn
+
+
+def test_office_full_slam_within_a_centimetre(office):
+    """Full SLAM at slam_toolbox's defaults maps the office floor to 1 cm ATE."""
+    ate, _, mapper = mapped(SlamParams(), office)
+    assert mapper.stats['loop_closures'] >= 1
+    assert ate <= 0.010
