@@ -13,7 +13,9 @@ Every run has ground truth:
 
 Systems, side by side on the same scans (the scan filter's choice) at slam_toolbox's default
 parameters: slam_py (loop verification on, the default), slam_py with Karto's gates only
-(loop_verification: false), slam_py without loop closing, and yag-slam (Karto-style, on
+(loop_verification: false), slam_py without loop closing, slam_py with Karto's response
+covariance on its refined matches (scan_refinement_covariance: response), slam_py without
+the scan refinement (use_scan_refinement: false), and yag-slam (Karto-style, on
 slam_toolbox's own matcher). A loop edge is false when its measurement differs from the true
 relative pose of its two nodes by more than 0.3 m or 5 degrees; a revisit is a stretch of
 nodes within 1 m of a place passed more than 10 m of path before, open when no loop edge
@@ -105,7 +107,10 @@ def main() -> None:
     print('|' + '|'.join('-' * len(c) for c in header.split('|')[1:-1]) + '|')
     base = SlamParams()
     systems = [('slam_py', base), ('slam_py Karto gates', base.replace(loop_verification=False)),
-               ('slam_py no loops', base.replace(do_loop_closing=False))]
+               ('slam_py no loops', base.replace(do_loop_closing=False)),
+               # the scan refinement's covariance choice, and without the refinement
+               ('slam_py response cov', base.replace(scan_refinement_covariance='response')),
+               ('slam_py lattice', base.replace(use_scan_refinement=False))]
     for name, records, truth_all in runs(args.only):
         taken = None
         for label, params in systems:

@@ -5,10 +5,12 @@ yag-slam runs slam_toolbox's own matcher (karto-scanmatcher); both run on synthe
 with ground truth and on real recordings with odometry.
 
 Both get the same scans (the scan filter's choice at slam_toolbox's defaults) and
-slam_toolbox's default parameters. Printed per run: per-scan time (median, p95), loop
-closures accepted, trajectory error against ground truth where there is one, and the
-wall time against the recording's duration. A second table compares slam_py's loop search
-by branch and bound against the exhaustive search, and its two loop solvers.
+slam_toolbox's default parameters; slam_py runs a second time without its scan refinement
+(system "lattice": use_scan_refinement false, Karto's lattice result). Printed per run:
+per-scan time (median, p95), loop closures accepted, trajectory error against ground truth
+where there is one, and the wall time against the recording's duration. A second table
+compares slam_py's loop search by branch and bound against the exhaustive search, and its
+two loop solvers.
 
 Run: make bench   (or .venv/bin/python bench/slam.py after pip install -r
 bench/requirements.txt)
@@ -165,6 +167,12 @@ def main() -> None:
         ate = ate_rmse(mapper.poses(), truth[taken]) if truth is not None else None
         print(_row(name, 'slam_py', seconds, len(taken), mapper.stats['loop_closures'], ate,
                    wall, duration))
+        # the same without the scan refinement: Karto's lattice result (use_scan_refinement)
+        l_seconds, l_taken, lattice, l_wall = run_slam_py(
+            records, params.replace(use_scan_refinement=False))
+        l_ate = ate_rmse(lattice.poses(), truth[l_taken]) if truth is not None else None
+        print(_row(name, 'lattice', l_seconds, len(l_taken), lattice.stats['loop_closures'],
+                   l_ate, l_wall, duration))
         if not args.no_yag:
             y_seconds, y_loops, y_poses, y_wall, _ = run_yag_slam(records, params, taken)
             y_ate = ate_rmse(y_poses, truth[taken]) if truth is not None else None

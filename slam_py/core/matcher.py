@@ -15,6 +15,10 @@ of good scores gives the covariance. Karto's coarse-to-fine variant, reproduced 
    +-half a coarse angle step at fine_search_angle_offset;
 5. covariance: positional from the coarse response surface, angular from the fine one.
 
+With scan_refinement (a slam_py extension, on from SlamParams) the fine optimum is then
+refined past the lattice by point-to-line Gauss-Newton (refine.py), and the covariance is the
+fit's unless refinement_covariance is 'response'; the responses stay the lattice's.
+
 For the large loop-closure window the coarse pass can instead run as an exact
 branch-and-bound search over a max-pooled grid pyramid (Hess et al. 2016), which returns the
 same optimum, ties and covariance as the exhaustive search at a fraction of its cost.
@@ -33,7 +37,7 @@ import numpy as np
 
 from slam_py.core.grid import karto_round
 from slam_py.core.kernels import branch_and_bound, correlate, OCCUPIED, smear_points
-from slam_py.core.refine import bounds_around_coarse, refine_pose
+from slam_py.core.refine import bounds_around_coarse, DECLINE_EXCESS, refine_pose
 from slam_py.core.se2 import wrap_angle
 
 MAX_VARIANCE = 500.0  # Karto's variance for a dimension the match says nothing about
@@ -241,7 +245,8 @@ class CorrelativeScanMatcher:
                                          cfg.coarse_angle_resolution)
         refined = refine_pose(hits, reference, fine_pose, low, high,
                               max_gate=cfg.smear_deviation, min_gate=cfg.resolution)
-        if refined is None:
+        if refined is None or refined.excess > DECLINE_EXCESS:
+            # the fit's optimum lies well outside the box: the two disagree, keep Karto's
             return fine_pose, covariance
         if cfg.refinement_covariance == 'hessian' and not refined.degenerate:
             return refined.pose, refined.covariance

@@ -18,7 +18,9 @@ the lattice's value: their steps are dropped (the degeneracy-aware solution of Z
 
 The covariance is the Gauss-Newton one: the residual variance times the inverse Hessian
 (as Censi 2007 and Cartographer's Ceres matcher read it), plus the squared distance to the
-unbounded optimum wherever the bound held the pose back.
+unbounded optimum wherever the bound held the pose back, plus a floor (1 mm, 0.1 mrad). A fit
+whose unbounded optimum lies far outside the box disagrees with the lattice; the matcher then
+keeps the lattice result (DECLINE_EXCESS).
 """
 
 from __future__ import annotations
@@ -39,6 +41,11 @@ MIN_POINTS = 20  # fewer paired points than this: no refinement
 DEGENERATE = 1e-3  # Hessian eigenvalues below this fraction of the largest: no information
 SLACK = 2.0  # the passes may roam this many boxes wide; the result is put back in the box
 BOX_STEPS = 1.0  # the box: this many coarse steps around the coarse optimum
+# A fit whose free optimum lies further than this many box half-widths outside the box
+# disagrees with the lattice: the matcher keeps the lattice result (on 1-degree real scans
+# such fits made the rotation error per metre worse; on synthetic scans they are rare).
+DECLINE_EXCESS = 1.0
+MIN_VARIANCE = (1e-6, 1e-6, 1e-8)  # m^2, m^2, rad^2: no edge is surer than 1 mm, 0.1 mrad
 CONVERGED = 1e-6  # a step smaller than this (m, and rad times the scan's extent) ends
 
 
@@ -56,6 +63,7 @@ class Refinement:
     used: int
     degenerate: bool
     bounded: bool  # the bound held the pose back in some dimension
+    excess: float = 0.0  # how far beyond the box the free optimum lay, in box half-widths
 
 
 class LineReference:
@@ -123,10 +131,13 @@ def refine_pose(hits: np.ndarray, reference: np.ndarray, start: np.ndarray,
     # way to the free optimum.
     offset = np.clip(free, low, high)
     held = free - offset
-    covariance = _covariance(hessian, total / (used - 3), scale) + np.outer(held, held)
+    covariance = (_covariance(hessian, total / (used - 3), scale) + np.outer(held, held)
+                  + np.diag(MIN_VARIANCE))
     pose = start + offset
     pose[2] = wrap_angle(pose[2])
-    return Refinement(pose, covariance, int(used), degenerate, bool(np.any(held != 0.0)))
+    excess = float(np.max(np.abs(held) / np.maximum(0.5 * (high - low), 1e-12)))
+    return Refinement(pose, covariance, int(used), degenerate, bool(np.any(held != 0.0)),
+                      excess)
 
 
 def _robust_gate(residuals: np.ndarray, gate: float, min_gate: float) -> float:
