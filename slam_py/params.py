@@ -339,12 +339,14 @@ class SlamParams:
         0.0873, EXTENSION, 'After a loop solve, a loop edge still turned by more than this '
         '(rad) is switched off', 0.001, 3.2)
     # Sub-cell scan matching (core/refine.py): every fine match, sequential and loop, is
-    # refined past Karto's search lattice by point-to-line Gauss-Newton. On by default.
+    # refined past Karto's search lattice by point-to-line Gauss-Newton. On by default. The
+    # edges keep Karto's response covariance by default: on the corrected real logs of
+    # bench/loops.py it gave the better graphs than the fit's Hessian covariance (5 of 7).
     use_scan_refinement: bool = _param(
         True, EXTENSION, 'Refine every fine scan match past the search lattice (point-to-line '
         "Gauss-Newton within the coarse cell); false gives Karto's lattice pose exactly")
     scan_refinement_covariance: str = _param(
-        'hessian', EXTENSION, 'Edge covariance of a refined match: hessian (residual variance '
+        'response', EXTENSION, 'Edge covariance of a refined match: hessian (residual variance '
         "times the inverse Gauss-Newton Hessian) or response (Karto's response surface)",
         choices=('hessian', 'response'))
 

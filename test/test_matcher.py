@@ -196,6 +196,7 @@ def test_refinement_off_is_the_lattice_result_exactly(penalize):
     assert off.lattice_pose is None and off.lattice_covariance is None
     np.testing.assert_array_equal(on.lattice_pose, off.pose)
     np.testing.assert_array_equal(on.lattice_covariance, off.covariance)
+    np.testing.assert_array_equal(on.covariance, off.covariance)  # the default: Karto's
     np.testing.assert_array_equal(bare.pose, off.pose)
     assert (on.response, on.coarse_response, on.runner_up) == (
         off.response, off.coarse_response, off.runner_up)

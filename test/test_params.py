@@ -50,7 +50,7 @@ SLAM_PY_EXTENSIONS = {'use_odometry': True, 'map_save_path': 'map',
                       'loop_consistency_drift': 0.05, 'loop_consistency_angle': 0.1,
                       'loop_consistency_angle_drift': 0.005,
                       'loop_prune_residual_distance': 0.3, 'loop_prune_residual_angle': 0.0873,
-                      'use_scan_refinement': True, 'scan_refinement_covariance': 'hessian'}
+                      'use_scan_refinement': True, 'scan_refinement_covariance': 'response'}
 
 
 def test_every_slam_toolbox_parameter_has_its_default():

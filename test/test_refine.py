@@ -29,7 +29,8 @@ def synthetic_matches(model, n, seed):
     :returns: (truth, result) pairs, the reference scans placed at their true poses.
     """
     rng = np.random.default_rng(seed)
-    config = MatcherConfig.sequential(SlamParams(), min(20.0, model.range_max))
+    params = SlamParams().replace(scan_refinement_covariance='hessian')
+    config = MatcherConfig.sequential(params, min(20.0, model.range_max))
     matcher = CorrelativeScanMatcher(config)
     pairs = []
     for _ in range(n):
@@ -68,7 +69,7 @@ def test_refined_pose_is_several_times_more_accurate(matches):
 
 
 def test_covariance_is_calibrated(matches):
-    """The normalised squared error averages 0.5 to 2 per degree of freedom."""
+    """With the fit's Hessian covariance, the normalised squared error is 0.5 to 2 per DOF."""
     nees = [error(r.pose, t) @ np.linalg.solve(r.covariance, error(r.pose, t))
             for t, r in matches]
     assert 0.5 <= np.mean(nees) / 3 <= 2.0

@@ -16,8 +16,9 @@ of good scores gives the covariance. Karto's coarse-to-fine variant, reproduced 
 5. covariance: positional from the coarse response surface, angular from the fine one.
 
 With scan_refinement (a slam_py extension, on from SlamParams) the fine optimum is then
-refined past the lattice by point-to-line Gauss-Newton (refine.py), and the covariance is the
-fit's unless refinement_covariance is 'response'; the responses stay the lattice's.
+refined past the lattice by point-to-line Gauss-Newton (refine.py); the covariance stays
+Karto's unless refinement_covariance is 'hessian' (the fit's); the responses stay the
+lattice's.
 
 For the large loop-closure window the coarse pass can instead run as an exact
 branch-and-bound search over a max-pooled grid pyramid (Hess et al. 2016), which returns the
@@ -73,7 +74,7 @@ class MatcherConfig:
     # slam_py extensions: the continuous refinement after the fine pass (core/refine.py),
     # off here so that a bare config is Karto's matcher; SlamParams turns it on by default.
     scan_refinement: bool = False
-    refinement_covariance: str = 'hessian'  # or 'response': Karto's response covariance
+    refinement_covariance: str = 'response'  # Karto's response covariance, or 'hessian'
 
     @classmethod
     def sequential(cls, params, range_threshold: float | None = None) -> MatcherConfig:
