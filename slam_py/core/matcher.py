@@ -235,10 +235,11 @@ class CorrelativeScanMatcher:
                 pose, refined_covariance = self._refined(hits, reference, coarse_pose, mean,
                                                          covariance)
                 return MatchResult(pose, refined_covariance, min(response, 1.0),
-                                   min(coarse_response, 1.0), min(second, 1.0), mean,
-                                   covariance)
+                                   min(coarse_response, 1.0), min(second, 1.0),
+                                   runner_up_pose=second_pose, lattice_pose=mean,
+                                   lattice_covariance=covariance)
         return MatchResult(mean, covariance, min(response, 1.0), min(coarse_response, 1.0),
-                           min(second, 1.0), second_pose)
+                           min(second, 1.0), runner_up_pose=second_pose)
 
     def _refined(self, hits, reference, coarse_pose, fine_pose, covariance):
         """Refine the fine optimum around the coarse one (refine.py): pose, covariance."""
