@@ -122,8 +122,7 @@ def main() -> None:
     base = SlamParams()
     systems = [('slam_py', base), ('slam_py Karto gates', base.replace(loop_verification=False)),
                ('slam_py no loops', base.replace(do_loop_closing=False)),
-               # the scan refinement's covariance choice, and without the refinement
-               ('slam_py response cov', base.replace(scan_refinement_covariance='response')),
+               # without the scan refinement: Karto's lattice result
                ('slam_py lattice', base.replace(use_scan_refinement=False))]
     for name, records, truth_all in runs(args.only):
         taken = None
