@@ -26,7 +26,7 @@ of their poses are off by the width of a false edge.
 
 Run: make bench   (or .venv/bin/python bench/loops.py after pip install -r
 bench/requirements.txt); --no-yag skips yag-slam, --only NAME runs the rows whose name
-contains NAME.
+contains NAME, --seed-offset K draws other odometry noise for the corrected logs.
 """
 
 from __future__ import annotations
@@ -69,7 +69,7 @@ def noisy_log(path: Path, seed: int) -> tuple[list[LaserRecord], np.ndarray]:
     return noisy, truth
 
 
-def runs(only: str | None):
+def runs(only: str | None, seed_offset: int = 0):
     """Yield (name, records, truth) for every run; print the rows skipped."""
     synthetic = {'ring corridor loop': building_loop(error=STRONG_DRIFT)}
     synthetic.update(aliasing_runs())
@@ -84,7 +84,7 @@ def runs(only: str | None):
     for seed, path in enumerate(logs):
         name = path.name.replace('-corrected.log', '')
         if only is None or only in name:
-            records, truth = noisy_log(path, seed)
+            records, truth = noisy_log(path, seed + seed_offset)
             yield f'{name} (corrected, noisy odom)', records, truth
 
 
@@ -109,6 +109,8 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split('\n')[1])
     parser.add_argument('--no-yag', action='store_true', help='skip the yag-slam runs')
     parser.add_argument('--only', help='run only the rows whose name contains this')
+    parser.add_argument('--seed-offset', type=int, default=0,
+                        help="added to each corrected log's odometry-noise seed (its index)")
     args = parser.parse_args()
     print(f'# bench/loops.py  {datetime.date.today()}  {platform.node()}  '
           f'{platform.processor() or platform.machine()}  {os.cpu_count()} cores')
@@ -124,7 +126,7 @@ def main() -> None:
                ('slam_py no loops', base.replace(do_loop_closing=False)),
                # without the scan refinement: Karto's lattice result
                ('slam_py lattice', base.replace(use_scan_refinement=False))]
-    for name, records, truth_all in runs(args.only):
+    for name, records, truth_all in runs(args.only, args.seed_offset):
         taken = None
         for label, params in systems:
             seconds, taken, mapper, wall = run_slam_py(records, params)
