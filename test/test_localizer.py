@@ -108,6 +108,21 @@ def test_without_lost_scans_it_never_searches(saved_map):
     assert np.hypot(*(last.pose[:2] - run.true_poses[i][:2])) > 1.0
 
 
+def test_a_scan_with_nan_odometry_is_skipped_and_counted(saved_map):
+    """The Localizer converts scans as the Mapper does: NaN odometry is skipped, counted."""
+    seq = second_run(SCAN_360)
+    localizer = Localizer(read_pose_graph(saved_map), LOCALIZATION, start=seq.true_poses[0])
+    geometry = geometry_of(seq.model)
+    first = localizer.process_ranges(seq.ranges[0], geometry, seq.odom_poses[0], seq.stamps[0])
+    bad = localizer.process_ranges(seq.ranges[5], geometry, np.array([np.nan, 0.0, 0.0]),
+                                   seq.stamps[5])
+    assert first.accepted and not bad.accepted
+    assert bad.reason == 'stamp_or_odometry_not_finite'
+    assert localizer.stats['skipped_stamp_or_odometry_not_finite'] == 1
+    assert localizer.stats['scans'] == 2
+    assert np.all(np.isfinite(localizer.map_to_odom))
+
+
 def test_an_ambiguous_place_is_not_taken():
     """In a bare rectangular hall every pose has its twin turned 180 degrees: stay lost."""
     hall = World(box(4.0, 2.5, 8.0, 5.0), 'hall')

@@ -47,7 +47,7 @@ from slam_py.core.grid import GridMap, MapBuilder, OccupancyGrid
 from slam_py.core.loop import SpatialIndex
 from slam_py.core.mapper import facing_reference, SKIP_NO_HITS
 from slam_py.core.matcher import CorrelativeScanMatcher, MatcherConfig, MatchResult
-from slam_py.core.scan import LaserMount, scan_to_points, ScanGeometry, ScanPoints, ScanRejected
+from slam_py.core.scan import convert_ranges, LaserMount, ScanGeometry, ScanPoints
 from slam_py.core.se2 import compose, inverse, transform_points
 
 _LOG = logging.getLogger(__name__)
@@ -219,15 +219,10 @@ class Localizer:
     def process_ranges(self, ranges, geometry: ScanGeometry, odom_pose: np.ndarray | None,
                        stamp: float, *, mount: LaserMount = LaserMount()) -> LocalizationResult:
         """Convert raw ranges and localize them (Mapper.process_ranges' contract)."""
-        self.stats['scans'] += 1
-        try:
-            scan = scan_to_points(ranges, geometry, mount=mount,
-                                  min_laser_range=self.params.min_laser_range,
-                                  max_laser_range=self.params.max_laser_range)
-        except ScanRejected as err:
-            self.stats[f'rejected_{err.reason}'] += 1
-            return self._skipped(err.reason)
-        self.stats['invalid_beams'] += scan.n_invalid
+        scan, reason = convert_ranges(ranges, geometry, odom_pose, stamp, self.params,
+                                      self.stats, mount=mount)
+        if scan is None:
+            return self._skipped(reason)
         return self.process(scan, odom_pose, stamp,
                             range_threshold=min(self.params.max_laser_range, geometry.range_max))
 

@@ -31,7 +31,7 @@ from slam_py.core.loop import (
     REJECT_PAIR, REJECT_TOO_FAR, SpatialIndex)
 from slam_py.core.matcher import CorrelativeScanMatcher, MatcherConfig, MatchResult
 from slam_py.core.scan import (
-    LaserMount, scan_to_points, ScanGeometry, ScanPoints, ScanRejected)
+    convert_ranges, LaserMount, ScanGeometry, ScanPoints)
 from slam_py.core.se2 import compose, inverse, pose_difference, relative, transform_points
 from slam_py.fileio.posegraph import PoseGraphFile
 from slam_py.graph import EDGE_LINK, EDGE_LOOP, EDGE_SEQUENTIAL, PoseGraph
@@ -41,7 +41,6 @@ _LOG = logging.getLogger(__name__)
 
 SKIP_NO_HITS = 'no_hits_within_max_laser_range'
 SKIP_NOT_TRACKED = 'too_soon_to_track'
-SKIP_NOT_FINITE = 'stamp_or_odometry_not_finite'  # NaN or inf would poison the filter
 LINK_TOLERANCE = 1e-6
 
 
@@ -159,20 +158,11 @@ class Mapper:
     def process_ranges(self, ranges, geometry: ScanGeometry, odom_pose: np.ndarray | None,
                        stamp: float, *, mount: LaserMount = LaserMount()) -> ProcessResult:
         """Convert raw ranges and process them; a rejected scan is counted with its reason."""
-        self.stats['scans'] += 1
-        if not np.isfinite(stamp) or (odom_pose is not None
-                                      and not np.all(np.isfinite(odom_pose))):
-            self.stats[f'skipped_{SKIP_NOT_FINITE}'] += 1
-            return self._skipped(SKIP_NOT_FINITE)
-        try:
-            scan = scan_to_points(ranges, geometry, mount=mount,
-                                  min_laser_range=self.params.min_laser_range,
-                                  max_laser_range=self.params.max_laser_range)
-        except ScanRejected as err:
-            self.stats[f'rejected_{err.reason}'] += 1
-            _LOG.debug('scan at %.3f rejected: %s', stamp, err)
-            return self._skipped(err.reason)
-        self.stats['invalid_beams'] += scan.n_invalid
+        scan, reason = convert_ranges(ranges, geometry, odom_pose, stamp, self.params,
+                                      self.stats, mount=mount)
+        if scan is None:
+            _LOG.debug('scan at %.3f skipped: %s', stamp, reason)
+            return self._skipped(reason)
         return self.process(scan, odom_pose, stamp,
                             range_threshold=min(self.params.max_laser_range, geometry.range_max))
 
@@ -612,8 +602,7 @@ class Mapper:
     def map_snapshot(self) -> tuple[int, np.ndarray, list[ScanPoints]]:
         """Return (generation, poses, scans): what a map builder on another thread needs."""
         nodes = list(self.nodes)
-        return self.generation, np.array([n.pose for n in nodes]).reshape(-1, 3), [
-            n.scan for n in nodes]
+        return self.generation, self._poses[:len(nodes)].copy(), [n.scan for n in nodes]
 
     def occupancy_map(self) -> GridMap:
         """

@@ -156,3 +156,32 @@ def scan_to_points(ranges, geometry: ScanGeometry, *, mount: LaserMount = LaserM
     return ScanPoints(hits=np.ascontiguousarray(hits), free_ends=points[beyond],
                       origin=np.array([mount.x, mount.y]), invalid=invalid,
                       n_beams=int(ranges.size))
+
+
+SKIP_NOT_FINITE = 'stamp_or_odometry_not_finite'  # NaN or inf would poison the filter
+
+
+def convert_ranges(ranges, geometry: ScanGeometry, odom_pose, stamp: float, params,
+                   stats: Counter, *, mount: LaserMount = LaserMount()
+                   ) -> tuple[ScanPoints | None, str | None]:
+    """
+    Convert one message's ranges for the Mapper or the Localizer, counting what happened.
+
+    Returns (scan, None), or (None, reason) for a scan to skip: a stamp or odometry that is
+    not finite (counted as skipped_<reason>), or a scan scan_to_points rejects (counted as
+    rejected_<reason>). Every scan is counted in stats['scans'], its invalid beams in
+    stats['invalid_beams'].
+    """
+    stats['scans'] += 1
+    if not np.isfinite(stamp) or (odom_pose is not None and not np.all(np.isfinite(odom_pose))):
+        stats[f'skipped_{SKIP_NOT_FINITE}'] += 1
+        return None, SKIP_NOT_FINITE
+    try:
+        scan = scan_to_points(ranges, geometry, mount=mount,
+                              min_laser_range=params.min_laser_range,
+                              max_laser_range=params.max_laser_range)
+    except ScanRejected as err:
+        stats[f'rejected_{err.reason}'] += 1
+        return None, err.reason
+    stats['invalid_beams'] += scan.n_invalid
+    return scan, None
