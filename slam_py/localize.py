@@ -14,11 +14,8 @@ from collections import Counter
 import logging
 import os
 from pathlib import Path
-import sys
 import time
 from typing import Iterable
-
-import numpy as np
 
 from slam_py.core.localizer import Localizer, start_pose
 from slam_py.core.mapper import Mapper
@@ -61,14 +58,6 @@ def open_localizer(params: SlamParams) -> Localizer:
     return Localizer(record, params, start=pose)
 
 
-def _summary(seconds) -> dict:
-    values = np.asarray(seconds, dtype=float) * 1e3
-    if values.size == 0:
-        return {'count': 0}
-    return {'count': int(values.size), 'median_ms': float(np.median(values)),
-            'p95_ms': float(np.percentile(values, 95)), 'max_ms': float(values.max())}
-
-
 def localize_replay(records: Iterable[LaserRecord], out_dir: str | os.PathLike[str], *,
                     params: SlamParams, source: str = '', total: int | None = None,
                     progress: bool = True, reader_skips: Counter | None = None,
@@ -79,17 +68,14 @@ def localize_replay(records: Iterable[LaserRecord], out_dir: str | os.PathLike[s
     The same arguments as replay.replay, whose place it takes in mode localization; the
     outputs are written as one set (fileio.outputs.OutputSet), as the replay's are.
     """
-    from slam_py.replay import _losses  # here: replay imports this module
+    from slam_py.replay import _losses, _progress  # here: replay imports this module
     localizer = open_localizer(params)
     out = Path(out_dir)
     output_set = OutputSet(out, LOCALIZATION_OUTPUTS)
     per_scan = []
     first = last = None
     interrupted = False
-    bar = None
-    if progress and sys.stderr.isatty():
-        from tqdm import tqdm
-        records = bar = tqdm(records, total=total, unit='scan', dynamic_ncols=True)
+    records, bar = _progress(records, total, progress)
     started = time.perf_counter()
     try:
         for rec in records:
@@ -122,6 +108,7 @@ def _localization_report(localizer, out: Path, params: SlamParams, source: str,
                          interrupted: bool, reader_skips, per_scan, first, last,
                          wall: float) -> dict:
     """Write the trajectory and picture into out; return the report (not yet written)."""
+    from slam_py.replay import _summary  # here: replay imports this module
     outputs = {'trajectory': write_tum(out / 'trajectory.tum', localizer.stamps(),
                                        localizer.poses()).name}
     png = write_atomic(out / 'map.png', render_png(localizer.occupancy_map(),
