@@ -162,7 +162,7 @@ class MapBuilder:
         """Bring the grid up to the snapshot and return the map."""
         poses = np.asarray(poses, dtype=float).reshape(-1, 3)
         traced = len(self._poses)
-        if len(scans) < traced or self._generation is None and traced:
+        if len(scans) < traced:
             traced = 0  # a different graph (cleared, restored): start again
             self._poses, self._reach = np.zeros((0, 3)), np.zeros(0)
         if generation != self._generation and traced:
