@@ -17,12 +17,17 @@ from slam_py.sim.scenarios import building_loop, geometry_of
 from test_node import Session, wait_until
 
 
-def test_play_publishes_scans_and_clock(tmp_path):
-    """Every scan arrives with its recorded stamp, and /clock follows the recording."""
+def write_thirty_scans(path):
+    """Write 30 simulated scans (stamps from 100 s, 10 Hz) and their odometry as a bag."""
     seq = building_loop(SCAN_360)
     records = [LaserRecord(float(t) + 100.0, r, geometry_of(seq.model), LaserMount(), o)
                for t, r, o in zip(seq.stamps[:30], seq.ranges, seq.odom_poses)]
-    write_recording(tmp_path / 'run', records)
+    write_recording(path, records)
+
+
+def test_play_publishes_scans_and_clock(tmp_path):
+    """Every scan arrives with its recorded stamp, and /clock follows the recording."""
+    write_thirty_scans(tmp_path / 'run')
     session = Session()
     scans, clocks = [], []
     try:
@@ -59,10 +64,7 @@ def test_play_refuses_ros1_bags(tmp_path):
 
 def test_slam_py_play_from_its_command_line(tmp_path):
     """`slam_py play` (the installed executable) publishes the scans and /clock it reads."""
-    seq = building_loop(SCAN_360)
-    records = [LaserRecord(float(t) + 100.0, r, geometry_of(seq.model), LaserMount(), o)
-               for t, r, o in zip(seq.stamps[:30], seq.ranges, seq.odom_poses)]
-    write_recording(tmp_path / 'run', records)
+    write_thirty_scans(tmp_path / 'run')
     session = Session()
     scans, clocks = [], []
     try:
