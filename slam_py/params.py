@@ -322,6 +322,12 @@ class SlamParams:
     loop_match_ambiguity_ratio: float = _param(
         0.85, EXTENSION, 'A loop match is ambiguous when a distinct pose scores at least this '
         'fraction of the best coarse response', 0.5, 1.0)
+    loop_match_wide_view: bool = _param(
+        True, EXTENSION, 'An ambiguous loop match is tried again with the scan and its '
+        'own recent past matched together; unique then, it goes on through the other gates')
+    loop_match_wide_view_distance: float = _param(
+        20.0, EXTENSION, 'How far back along its own path (m) the wide view of an ambiguous '
+        'loop match reaches', 0.0, 1000.0)
     loop_match_ambiguity_distance: float = _param(
         0.3, EXTENSION, 'Poses further than this (m) from the best loop match are distinct',
         0.01, 100.0)

@@ -1,5 +1,6 @@
 """Loop verification: ambiguity, graph consistency and back-end pruning of loop edges."""
 
+from dataclasses import replace
 import math
 
 import numpy as np
@@ -7,17 +8,18 @@ import pytest
 from slam_py.core.loop import (
     consistency_limit, graph_path_at_least, path_needed, REJECT_AMBIGUOUS,
     REJECT_INCONSISTENT, REJECT_PAIR)
-from slam_py.core.mapper import Mapper
+from slam_py.core.mapper import Mapper, thin_points
 from slam_py.core.matcher import CorrelativeScanMatcher, MatcherConfig, runner_up
 from slam_py.core.scan import scan_to_points
-from slam_py.core.se2 import compose, relative, transform_points
+from slam_py.core.se2 import compose, pose_difference, relative, transform_points
 from slam_py.graph import EDGE_LOOP, EDGE_SEQUENTIAL, PoseGraph
 from slam_py.params import SlamParams
 from slam_py.sim.lidar import cast, SCAN_360
 from slam_py.sim.metrics import (ate_rmse, edge_disputed, edge_errors, false_edges,
                                  reference_disagrees, revisits, unclosed)
 from slam_py.sim.scenarios import aliasing_runs, building_loop, geometry_of, STRONG_DRIFT
-from slam_py.sim.world import periodic_corridor, room
+from slam_py.sim.trajectory import simulate
+from slam_py.sim.world import _furnish, periodic_corridor, polyline, room, World
 from test_mapper import run
 from test_matcher import reference_at, scan_at
 
@@ -355,3 +357,61 @@ def test_after_a_loop_the_candidates_are_found_again_past_the_closed_chain():
     assert mapper.stats['loop_closures'] >= 3  # every lap closes on the ones before
     assert false_loop_count(mapper, seq.true_poses[taken]) == 0
     assert ate_rmse(mapper.poses(), seq.true_poses[taken]) < 0.05
+
+
+# -- the wide view: an ambiguous scan matched with its own recent past ------------------------
+
+def _corridor_past_a_hall(length: float = 40.0, hall_at: float = 27.0) -> World:
+    """Return a plain corridor, 2 m wide, that passes a furnished hall open to one side."""
+    x = hall_at
+    return World(np.vstack([
+        polyline([(0, 0), (x, 0), (x, -6), (x + 8, -6), (x + 8, 0), (length, 0)]),
+        polyline([(0, 2), (length, 2)]), polyline([(0, 0), (0, 2)]),
+        polyline([(length, 0), (length, 2)]), *_furnish(x, -6.0, 8.0, 5.0)]),
+        'plain corridor past a hall')
+
+
+def test_thin_points_keeps_the_first_point_of_each_cell_in_order():
+    """One point per occupied cell, the first one met, in the order given."""
+    points = np.array([[0.01, 0.01], [0.5, 0.5], [0.02, 0.03], [-0.01, 0.0], [0.51, 0.52]])
+    kept = thin_points(points, 0.1)
+    assert kept.tolist() == [[0.01, 0.01], [0.5, 0.5], [-0.01, 0.0]]
+    assert thin_points(np.zeros((0, 2)), 0.1).shape == (0, 2)
+
+
+def test_wide_view_makes_a_corridor_match_unique_at_the_true_place():
+    """
+    A scan that fits a plain corridor anywhere fits one place with its own recent past.
+
+    Back down the corridor, out of range of the hall it passed, the scan fits the first
+    pass anywhere along it. The scan's own recent past saw the hall, which the first pass
+    saw too: matched together they fit one place, the true one, a metre from where the
+    graph holds the scan.
+    """
+    seq = simulate(_corridor_past_a_hall(), [(1.0, 1.0), (39.0, 1.0), (14.0, 1.0)],
+                   SCAN_360, seed=0)
+    mapper = Mapper(SlamParams().replace(do_loop_closing=False))
+    taken = run(mapper, seq)
+    truth = seq.true_poses[taken]
+    current = len(mapper.nodes) - 1
+    pose = mapper.nodes[current].pose
+    # the graph as drift leaves it: the first pass, up to the query's own past, 1 m off
+    past = mapper._own_past(current, mapper.params.loop_match_wide_view_distance)
+    for i in range(min(past)):
+        mapper.nodes[i] = replace(mapper.nodes[i], pose=mapper.nodes[i].pose + [1.0, 0, 0])
+        mapper._store_position(i)
+    chain = [i for i in range(current // 2) if abs(mapper.nodes[i].pose[0] - pose[0]) < 3.0]
+    assert len(chain) >= 5 and chain == list(range(chain[0], chain[-1] + 1))
+    # where the current scan truly is, in the frame the graph holds the first pass in
+    closest = min(chain, key=lambda i: abs(truth[i, 0] - truth[current, 0]))
+    expected = compose(mapper.nodes[closest].pose, relative(truth[closest], truth[current]))
+    assert pose_difference(pose, expected)[0] > 0.8  # the passes really are apart
+    reference = mapper._reference(chain, pose[:2])
+    loop = mapper._matcher('loop', SCAN_360.range_max)
+    alone = loop.match(mapper.nodes[current].scan.hits, pose, reference, penalize=False,
+                       refine=False, branch_and_bound=True, distinct=DISTINCT)
+    assert alone.runner_up >= 0.85 * alone.response  # the scan alone is ambiguous
+    wide = mapper._wide_match(current, chain, SCAN_360.range_max, DISTINCT)
+    assert wide.unique and len(wide.query) > 2 * len(mapper.nodes[current].scan.hits)
+    moved, turned = pose_difference(wide.pose, expected)
+    assert moved < 0.15 and turned < math.radians(2.0)

@@ -50,6 +50,7 @@ SLAM_PY_EXTENSIONS = {'use_odometry': True, 'map_save_path': 'map',
                       'loop_consistency_drift': 0.05, 'loop_consistency_angle': 0.1,
                       'loop_consistency_angle_drift': 0.005,
                       'loop_prune_residual_distance': 0.3, 'loop_prune_residual_angle': 0.0873,
+                      'loop_match_wide_view': True, 'loop_match_wide_view_distance': 20.0,
                       'localization_minimum_response': 0.7, 'localization_lost_scans': 3,
                       'use_scan_refinement': True, 'scan_refinement_covariance': 'response'}
 

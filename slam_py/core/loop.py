@@ -80,6 +80,9 @@ class LoopRecord:
     correction: tuple[float, float] | None = None  # (m, rad) the loop would move its scan
     allowed_correction: tuple[float, float] | None = None  # at the path length found
     path_length: float | None = None  # graph path between the scans, m (a lower bound)
+    # the wide view (an ambiguous scan matched with its recent past), None when not tried
+    wide_response: float | None = None
+    wide_runner_up: float | None = None
 
     def as_dict(self) -> dict:
         """Return the record as plain JSON-ready values."""

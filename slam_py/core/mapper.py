@@ -42,6 +42,7 @@ _LOG = logging.getLogger(__name__)
 SKIP_NO_HITS = 'no_hits_within_max_laser_range'
 SKIP_NOT_TRACKED = 'too_soon_to_track'
 LINK_TOLERANCE = 1e-6
+WIDE_VIEW_POINTS = 3000  # at most this many points in a wide view's query (Mapper._wide_match)
 
 
 @dataclass(frozen=True)
@@ -79,6 +80,32 @@ class ProcessResult:
     odom_pose: np.ndarray | None = None
     loop_candidates: tuple[LoopRecord, ...] = field(default_factory=tuple)  # all evaluated
     pruned_loops: tuple[dict, ...] = field(default_factory=tuple)  # switched off by the back-end
+
+
+@dataclass(frozen=True)
+class WideMatch:
+    """The coarse loop match of a scan with its own recent past (Mapper._wide_match)."""
+
+    pose: np.ndarray
+    response: float
+    runner_up: float
+    unique: bool  # no distinct pose scores near the best
+    query: np.ndarray  # the scan with its recent past, in the scan's frame, thinned
+
+
+def thin_points(points: np.ndarray, cell: float) -> np.ndarray:
+    """Keep the first point in each cell of a square grid (a voxel filter), in order."""
+    if len(points) == 0:
+        return points
+    keys = np.floor(points / cell).astype(np.int64)
+    _, first = np.unique(keys, axis=0, return_index=True)
+    return points[np.sort(first)]
+
+
+def _within(a: np.ndarray, b: np.ndarray, distinct: tuple[float, float]) -> bool:
+    """Return whether two poses are not distinct (within distance and angle)."""
+    moved, turned = pose_difference(a, b)
+    return bool(moved <= distinct[0] and turned <= distinct[1])
 
 
 def weighted_mean(means: list[np.ndarray], covariances: list[np.ndarray]) -> np.ndarray:
@@ -142,6 +169,24 @@ class Mapper:
         if key not in self._matchers:
             make = MatcherConfig.sequential if kind == 'sequential' else MatcherConfig.loop
             self._matchers[key] = CorrelativeScanMatcher(make(self.params, range_threshold))
+        return self._matchers[key]
+
+    def _wide_matcher(self, range_threshold: float) -> CorrelativeScanMatcher:
+        """
+        Return the loop matcher for wide views (Mapper._wide_match), at twice its cell size.
+
+        Karto's grid keeps the reference within the range threshold of the search centre,
+        and a wide view reaches that far from every scan of its past; the coarser lattice
+        keeps the larger grid's cost near a single scan's. Its pose only has to be right to
+        a cell: the scan alone is fine-matched from it.
+        """
+        key = ('wide', range_threshold)
+        if key not in self._matchers:
+            p = self.params
+            config = MatcherConfig.loop(p, range_threshold + p.loop_match_wide_view_distance
+                                        + 0.5 * p.loop_search_space_dimension)
+            self._matchers[key] = CorrelativeScanMatcher(
+                replace(config, resolution=2.0 * config.resolution))
         return self._matchers[key]
 
     def _reference(self, node_ids, viewpoint: np.ndarray) -> np.ndarray:
@@ -382,22 +427,31 @@ class Mapper:
         rejected = gate_coarse(coarse.response, coarse.covariance,
                                p.loop_match_minimum_response_coarse,
                                p.loop_maximum_variance_coarse)
+        wide = None
         if (rejected is None and verify
                 and coarse.runner_up >= p.loop_match_ambiguity_ratio * coarse.response):
             rejected = REJECT_AMBIGUOUS
+            if p.loop_match_wide_view:
+                wide = self._wide_match(node_id, chain, threshold, distinct)
+                if wide.unique:
+                    rejected = None
         fine = None
         if rejected is None:
+            start = coarse.pose if wide is None else wide.pose
             fine = self._matcher('sequential', threshold).match(
-                node.scan.hits, coarse.pose, reference, penalize=False)
+                node.scan.hits, start, reference, penalize=False)
             if fine.response < p.loop_match_minimum_response_fine:
                 rejected = REJECT_FINE_RESPONSE
+            elif wide is not None and not _within(fine.pose, wide.pose, distinct):
+                rejected = REJECT_AMBIGUOUS  # the scan alone slid away from the wide match
         consistency = {}
         if rejected is None and verify:
             consistency = self._consistency(node_id, chain, fine.pose)
             if not consistency['consistent']:
                 rejected = REJECT_INCONSISTENT
         if rejected is None:
-            rejected = self._link_loop(node_id, chain, fine, threshold, verify)
+            rejected = self._link_loop(node_id, chain, fine, threshold, verify,
+                                       None if wide is None else wide.query)
         return LoopRecord(
             stamp=node.stamp, node_id=node_id, chain=tuple(chain),
             coarse_response=float(coarse.response),
@@ -413,10 +467,73 @@ class Mapper:
             max_ambiguity_ratio=p.loop_match_ambiguity_ratio if verify else None,
             correction=consistency.get('correction'),
             allowed_correction=consistency.get('allowed'),
-            path_length=consistency.get('path_length'))
+            path_length=consistency.get('path_length'),
+            wide_response=None if wide is None else wide.response,
+            wide_runner_up=None if wide is None else wide.runner_up)
+
+    def _path_run(self, start: int, step: int, length: float, stop: int) -> list[int]:
+        """
+        Return the nodes from start along the trajectory (step -1: back, +1: on).
+
+        The run follows sequential edges only, ends before node stop, and covers at most
+        length metres of path beyond start.
+        """
+        run, travelled, node = [], 0.0, start
+        while 0 <= node + step < stop and node + step in self.adjacency[node]:
+            travelled += float(np.hypot(*(self._poses[node + step, :2] - self._poses[node, :2])))
+            if travelled > length:
+                break
+            node += step
+            run.append(node)
+        return run
+
+    def _own_past(self, node_id: int, length: float) -> list[int]:
+        """Return the nodes before node_id, newest first, within length metres of path."""
+        return self._path_run(node_id, -1, length, node_id)
+
+    def _wide_match(self, node_id: int, chain: list[int], threshold: float,
+                    distinct: tuple[float, float]) -> WideMatch:
+        """
+        Match an ambiguous scan with its own recent past against the chain's pass.
+
+        A scan in a corridor fits the chain anywhere along the corridor; its own recent
+        past (the scans sequential matching placed just before it, consistent with it) saw
+        further: a door, a corner, a step in the wall. Matched together, as one local map,
+        they fit one place or still several (Olson 2009, place recognition by local
+        matches; Cartographer matches against submaps for the same reason). The reference
+        is the chain's pass extended both ways by more than the query reaches plus the
+        search window, so that no shift of the query gains points merely by overlapping
+        more of the reference. Only the coarse pass runs (_wide_matcher), on points thinned
+        to one per cell.
+        """
+        p = self.params
+        node = self.nodes[node_id]
+        past = self._own_past(node_id, p.loop_match_wide_view_distance)
+        parts = [node.scan.hits]
+        for other in past:
+            parts.append(transform_points(relative(node.pose, self.nodes[other].pose),
+                                          self.nodes[other].scan.hits))
+        reach = p.loop_match_wide_view_distance + 0.5 * p.loop_search_space_dimension
+        stop = min(past) if past else node_id  # never the query's own scans
+        pass_ids = (self._path_run(chain[0], -1, reach, stop)[::-1] + list(chain)
+                    + self._path_run(chain[-1], 1, reach, stop))
+        reference = self._reference(pass_ids, node.pose[:2])
+        matcher = self._wide_matcher(threshold)
+        query = thin_points(np.vstack(parts), matcher.config.resolution)
+        if len(query) > WIDE_VIEW_POINTS:  # an even share of every part of the local map
+            query = query[np.linspace(0, len(query) - 1, WIDE_VIEW_POINTS).astype(int)]
+        coarse = matcher.match(query, node.pose, reference, penalize=False, refine=False,
+                               branch_and_bound=self.branch_and_bound, distinct=distinct)
+        # The composite reaches past what the chain's scans saw, so its response is lower
+        # than a scan's and Karto's response gates do not apply to it: it only has to be
+        # unique. The scan alone must then pass the fine gate at the pose it found.
+        unique = bool(0.0 < coarse.response
+                      and coarse.runner_up < p.loop_match_ambiguity_ratio * coarse.response)
+        return WideMatch(coarse.pose, float(coarse.response), float(coarse.runner_up), unique,
+                         query)
 
     def _link_loop(self, node_id: int, chain: list[int], fine: MatchResult, threshold: float,
-                   verify: bool) -> str | None:
+                   verify: bool, wide_query: np.ndarray | None = None) -> str | None:
         """
         Move the scan to its loop match and link it to the chain; return a refusal or None.
 
@@ -430,7 +547,8 @@ class Mapper:
         near = [(d, c) for c, d in self._distances(chain, node_id, fine.pose) if d * d < limit]
         rejected = REJECT_TOO_FAR if not near else None
         for _, candidate in sorted(near):
-            if not verify or self._pair_agrees(node_id, candidate, fine.pose, threshold):
+            if not verify or self._pair_agrees(node_id, candidate, fine.pose, threshold,
+                                               wide_query):
                 self._link(candidate, node_id, fine.pose, fine.covariance, EDGE_LOOP)
                 rejected = None
                 break
@@ -440,13 +558,23 @@ class Mapper:
         self.index.move(node_id, self._store_position(node_id))
         return rejected
 
-    def _pair_agrees(self, node_id: int, other: int, pose: np.ndarray,
-                     threshold: float) -> bool:
-        """Return whether the scan matched against one node's scan alone lands at pose."""
+    def _pair_agrees(self, node_id: int, other: int, pose: np.ndarray, threshold: float,
+                     wide_query: np.ndarray | None = None) -> bool:
+        """
+        Return whether the scan matched against one node's scan alone lands at pose.
+
+        A loop the wide view made unique is checked with the wide view too (the scan alone
+        slides along the corridor that made it ambiguous), on the loop lattice.
+        """
         p = self.params
         reference = self._reference([other], pose[:2])
-        pair = self._matcher('sequential', threshold).match(
-            self.nodes[node_id].scan.hits, pose, reference, penalize=False)
+        if wide_query is None:
+            pair = self._matcher('sequential', threshold).match(
+                self.nodes[node_id].scan.hits, pose, reference, penalize=False)
+        else:
+            pair = self._wide_matcher(threshold).match(
+                wide_query, pose, reference, penalize=False, refine=False,
+                branch_and_bound=self.branch_and_bound)
         moved, turned = pose_difference(pose, pair.pose)
         return bool(moved <= p.loop_match_ambiguity_distance
                     and turned <= p.loop_match_ambiguity_angle)
