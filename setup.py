@@ -18,6 +18,8 @@ setup(
         ('share/' + package_name + '/data/mit-csail', glob('data/mit-csail/*')),
     ],
     install_requires=['setuptools'],
+    # slam_py tune's plots, and its Ray backend (slam_py tune/replay --ray)
+    extras_require={'tune': ['matplotlib>=3.5'], 'ray': ['ray>=2.9']},
     zip_safe=True,
     maintainer='slam_py developers',
     maintainer_email='slam_py@example.com',

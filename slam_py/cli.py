@@ -7,11 +7,12 @@ import dataclasses
 import itertools
 import logging
 import math
+import os
 from pathlib import Path
 import sys
 
 from slam_py import __version__
-from slam_py.errors import run_guarded
+from slam_py.errors import InputError, run_guarded
 from slam_py.fileio.bags import BagReader, write_recording
 from slam_py.fileio.logs import LogFormatError, LogStats, read_log
 from slam_py.params import load_params, SlamParams, specs_by_group
@@ -50,19 +51,27 @@ def _params_of(args: argparse.Namespace) -> SlamParams:
 
 
 def run_replay(path: Path, out: Path, params: SlamParams, *, scan_topic: str = '/scan',
-               odom_topic: str | None = None, progress: bool = True) -> dict:
-    """Replay a bag or a text log into out (localize it in mode localization); the report."""
+               odom_topic: str | None = None, progress: bool = True, on_done=None) -> dict:
+    """
+    Replay a bag or a text log into out (localize it in mode localization); the report.
+
+    :param on_done: mapping only: called with the Mapper and the report at the end.
+    """
+    extra = {}
     if params.mode == 'localization':
         from slam_py.localize import localize_replay as replay
+        if on_done is not None:
+            raise InputError('mode', 'a localization replay cannot be measured (mapping only)')
     else:
         from slam_py.replay import replay
+        extra = {'on_done': on_done} if on_done is not None else {}
     if path.is_file() and path.suffix in TEXT_LOG_SUFFIXES:
         stats = LogStats()
         records = list(read_log(path, stats))
         if not params.use_odometry:
             records = [dataclasses.replace(r, odom_pose=None) for r in records]
         report = replay(records, out, params=params, source=str(path), total=len(records),
-                        progress=progress, unreadable_lines=stats.bad_lines)
+                        progress=progress, unreadable_lines=stats.bad_lines, **extra)
         return report
     with BagReader(path, scan_topic=scan_topic, odom_topic=odom_topic,
                    odom_frame=params.odom_frame, base_frame=params.base_frame,
@@ -71,7 +80,7 @@ def run_replay(path: Path, out: Path, params: SlamParams, *, scan_topic: str = '
         total = reader.contents.counts.get(scan_topic)
         return replay(reader.records(), out, params=params, source=str(path), total=total,
                       progress=progress, reader_skips=reader.skipped,
-                      message_counts=reader.message_counts)
+                      message_counts=reader.message_counts, **extra)
 
 
 def _print_report(report: dict, out: Path) -> None:
@@ -97,10 +106,100 @@ def _print_report(report: dict, out: Path) -> None:
 def _cmd_replay(args: argparse.Namespace) -> int:
     """Replay a recording into map, picture, trajectory, pose graph and report."""
     out = Path(args.out)
-    report = run_replay(Path(args.bag), out, _params_of(args), scan_topic=args.scan_topic,
+    if len(args.bag) > 1 or args.ray:
+        return _replay_many(args, out)
+    report = run_replay(Path(args.bag[0]), out, _params_of(args), scan_topic=args.scan_topic,
                         odom_topic=args.odom_topic, progress=not args.no_progress)
     _print_report(report, out)
     return 130 if report['interrupted'] else 0
+
+
+REPLAY_TASK = 'slam_py.cli:replay_task'
+REPLAY_ROWS = '.slam_py-rows'
+
+
+def replay_task(job) -> dict:
+    """Replay one recording of a batch into its folder; the report without candidates."""
+    from slam_py.tune import params_of_spec
+    spec = job.spec
+    report = run_replay(Path(spec['bag']), Path(spec['out']), params_of_spec(spec),
+                        scan_topic=spec['scan_topic'], odom_topic=spec['odom_topic'],
+                        progress=False)
+    loops = report.get('loop_closures')
+    if loops is not None:
+        report['loop_closures'] = {k: v for k, v in loops.items()
+                                   if k not in ('candidates', 'pruned_edges')}
+    return report
+
+
+def _replay_many(args: argparse.Namespace, out: Path) -> int:
+    """Replay several recordings, one folder each, through the batch runner."""
+    from slam_py.batch import Job, RowRecords, run_batch
+    from slam_py.fileio.outputs import OutputSet, write_json
+    from slam_py.tune import labels, replay_spec
+    _params_of(args)  # the parameters are checked once, before any run
+    overrides = {}
+    if args.map:
+        overrides['map_file_name'] = str(Path(args.map).resolve())
+    if args.start_pose:
+        overrides['map_start_pose'] = list(args.start_pose)
+    bags = [Path(b) for b in args.bag]
+    outputs = OutputSet(out, ['replays.json'])
+    jobs = []
+    for bag, label in zip(bags, labels(bags)):
+        spec = replay_spec(bag, out / label, params_file=args.params, overrides=overrides,
+                           scan_topic=args.scan_topic, odom_topic=args.odom_topic,
+                           no_odometry=args.no_odometry)
+        jobs.append(Job(label, REPLAY_TASK, spec, args.timeout))
+    rows = run_batch(jobs, records=RowRecords(out / REPLAY_ROWS), workers=_workers(args),
+                     ray_address=args.ray, progress=not args.no_progress)
+    failed = 0
+    for row in rows:
+        report = row['result']
+        if report is None:
+            failed += 1
+            print(f"{row['key']}: {row['status']}: {row['error']}")
+            continue
+        loops = report.get('loop_closures', {})
+        print(f"{row['key']}: {report['scans_read']} scans read, "
+              f"{report.get('scans_accepted', report.get('scans_localized'))} used, "
+              f"{loops.get('accepted', 0)} loop closures, {report['wall_s']:.1f} s"
+              + (' (recorded before)' if row.get('skipped') else ''))
+    with outputs:
+        write_json(outputs.staging / 'replays.json', rows)
+    print(f'outputs in {out}/<recording>/; {len(rows) - failed} of {len(rows)} replays done'
+          + (f', {failed} failed' if failed else ''))
+    return 1 if failed else 0
+
+
+def _workers(args: argparse.Namespace) -> int:
+    return args.jobs if args.jobs else max(1, os.cpu_count() or 1)
+
+
+def _cmd_tune(args: argparse.Namespace) -> int:
+    """Replay recordings over a grid of parameter values; say which values changed what."""
+    from slam_py.tune import parse_vary, tune
+    varied = parse_vary(args.vary)
+    out = Path(args.out)
+    found = tune([Path(b) for b in args.bag], varied, out, params_file=args.params,
+                 ground_truth=args.ground_truth, workers=_workers(args), ray_address=args.ray,
+                 progress=not args.no_progress, timeout_s=args.timeout,
+                 scan_topic=args.scan_topic, odom_topic=args.odom_topic,
+                 no_odometry=args.no_odometry)
+    for line in found['summary']:
+        print(line)
+    print(f'{len(found["lines"])} runs: {out}/results.csv, results.json, summary.txt, '
+          + ', '.join(f'plot_{n}.png' for n in varied))
+    return 0
+
+
+def _cmd_explain(args: argparse.Namespace) -> int:
+    """Say why a replay's loop candidates were accepted or refused, gate by gate."""
+    from slam_py.explain import explain, read_report
+    report, folder = read_report(args.report)
+    for line in explain(report, folder, shown=1 << 30 if args.all else 8):
+        print(line)
+    return 0
 
 
 def _cmd_convert(args: argparse.Namespace) -> int:
@@ -177,6 +276,31 @@ class _HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
         return super()._get_help_string(action)
 
 
+def _positive_int(text: str) -> int:
+    """Parse a count of at least 1."""
+    try:
+        value = int(text)
+    except ValueError:
+        value = 0
+    if value < 1:
+        msg = f'{text!r} is not a whole number of at least 1'
+        raise argparse.ArgumentTypeError(msg)
+    return value
+
+
+def _batch_options(cmd: argparse.ArgumentParser) -> None:
+    """Add the batch runner's options: workers, Ray, the time limit of a run."""
+    cmd.add_argument('--jobs', type=_positive_int, default=None, metavar='N',
+                     help='runs at once: local worker processes, or the CPUs of --ray local '
+                          '(default: one per CPU)')
+    cmd.add_argument('--ray', metavar='ADDRESS',
+                     help='run on a Ray cluster (its address, such as auto or '
+                          "ray://host:10001), or 'local' to start Ray here; the recordings "
+                          'and --out must be at the same paths on every node')
+    cmd.add_argument('--timeout', type=_rate, default=3600.0, metavar='SECONDS',
+                     help='time limit of one run; a run past it is a row with its error')
+
+
 def build_parser() -> argparse.ArgumentParser:
     """Build the argument parser of every subcommand."""
     formatter = _HelpFormatter
@@ -201,7 +325,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     rep = command('replay', 'map a recording offline into map.pgm, map.yaml, map.png, '
                             'trajectory.tum, posegraph.npz and report.json')
-    rep.add_argument('bag', help=RECORDINGS)
+    rep.add_argument('bag', nargs='+', help=RECORDINGS + '; with several, each goes to its '
+                                                         'own subfolder of --out, in parallel')
     rep.add_argument('--params', help='slam_toolbox-style parameter YAML (default: the '
                                       'online_async defaults)')
     rep.add_argument('--out', default='slam_py_out', help='output folder')
@@ -215,7 +340,33 @@ def build_parser() -> argparse.ArgumentParser:
                                    'with mode localization the recording is localized on it')
     rep.add_argument('--start-pose', type=float, nargs=3, metavar=('X', 'Y', 'THETA'),
                      help='where the robot starts in the saved map: map_start_pose')
+    _batch_options(rep)
     rep.set_defaults(func=_cmd_replay)
+
+    tun = command('tune', 'replay recordings over a grid of parameter values and say which '
+                          'values changed the loop closures and the trajectory')
+    tun.add_argument('bag', nargs='+', help=RECORDINGS)
+    tun.add_argument('--params', help='base parameter YAML (default: the online_async '
+                                      'defaults)')
+    tun.add_argument('--vary', action='append', required=True, metavar='NAME=V1,V2',
+                     help='a parameter and its values; repeat for more (the full grid runs)')
+    tun.add_argument('--ground-truth', nargs='+', metavar='TUM',
+                     help='true trajectories (TUM: stamp x y z qx qy qz qw), one per '
+                          'recording in order: ATE and 1 m relative error')
+    tun.add_argument('--out', default='slam_py_tune', help='output folder')
+    tun.add_argument('--scan-topic', default='/scan', help='LaserScan topic')
+    tun.add_argument('--odom-topic', help='nav_msgs/Odometry topic (default: /tf)')
+    tun.add_argument('--no-odometry', action='store_true', help='map without odometry')
+    tun.add_argument('--no-progress', action='store_true', help='no progress bar')
+    _batch_options(tun)
+    tun.set_defaults(func=_cmd_tune)
+
+    why = command('explain', 'say why a replay closed its loops or did not: per gate, the '
+                             'values measured, the thresholds and the parameter to change')
+    why.add_argument('report', help="a replay's report.json (or its output folder)")
+    why.add_argument('--all', action='store_true', help='list every refused candidate '
+                                                        '(default: 8 per gate)')
+    why.set_defaults(func=_cmd_explain)
 
     conv = command('convert', 'convert a text laser log into a recording')
     conv.add_argument('log', help=f'a text laser log: {TEXT_LOGS}')

@@ -55,7 +55,8 @@ def replay(records: Iterable[LaserRecord], out_dir: str | os.PathLike[str], *,
            params: SlamParams = SlamParams(), source: str = '', total: int | None = None,
            progress: bool = True, reader_skips: Counter | None = None,
            message_counts: Callable[[], dict] | None = None,
-           unreadable_lines: list[int] | None = None) -> dict:
+           unreadable_lines: list[int] | None = None,
+           on_done: Callable[[Mapper, dict], None] | None = None) -> dict:
     """
     Map a recording and write every output; return the report (also report.json).
 
@@ -65,6 +66,8 @@ def replay(records: Iterable[LaserRecord], out_dir: str | os.PathLike[str], *,
     :param message_counts: called after the scans: per topic read to its end, the messages
         the recording lists and those read ({'listed': n, 'read': m}).
     :param unreadable_lines: line numbers of a text log's unreadable lines.
+    :param on_done: called with the Mapper and the report once the outputs are written
+        (slam_py tune measures the map and graph there).
     """
     out = Path(out_dir)
     output_set = OutputSet(out, OUTPUTS)
@@ -143,6 +146,8 @@ def replay(records: Iterable[LaserRecord], out_dir: str | os.PathLike[str], *,
         msg = (f'{stopped}; stopped there: the outputs in {out} hold the '
                f'{report["scans_read"]} scans read before')
         raise InputError(msg) from stopped
+    if on_done is not None:
+        on_done(mapper, report)
     return report
 
 

@@ -97,6 +97,7 @@ for exe in "$venv"/lib/slam_py/*; do
 done
 "$venv/bin/python" -m pip check >/dev/null
 "$venv/bin/python" -c 'import rclpy, rclpy.lifecycle, tf2_msgs.msg, slam_toolbox.srv, gtsam, numba, rosbags'
+"$venv/bin/python" -c 'import matplotlib, ray'  # slam_py tune's plots and Ray backend
 "$venv/bin/python" -c 'import slam_py.params'
 
 echo "$want" >"$stamp"

@@ -9,7 +9,7 @@ from slam_py.core.se2 import compose, relative
 from slam_py.sim.lidar import LidarModel, SCAN_270, SCAN_360
 from slam_py.sim.trajectory import OdometryError, SimSequence, simulate
 from slam_py.sim.world import (
-    loop_building, office_floor, periodic_corridor, rooms_off_corridor, shelf_warehouse,
+    loop_building, office_floor, periodic_corridor, room, rooms_off_corridor, shelf_warehouse,
     street_grid)
 
 LOOP_WAYPOINTS = [(1.0, 1.0), (15.0, 1.0), (15.0, 15.0), (1.0, 15.0), (1.0, 1.0), (6.0, 1.0)]
@@ -175,3 +175,41 @@ def kidnapped_run(model: LidarModel = SCAN_360, *, seed: int = 2, before=KIDNAP_
                       np.vstack([first.odom_poses, odom2]),
                       np.vstack([first.ranges, second.ranges]), model, world)
     return run, len(first.stamps)
+
+
+# -- small runs for the tuning tests and benchmark --------------------------------------------
+
+SCAN_180 = LidarModel(180, 2 * np.pi, 0.1, 12.0, 0.01)
+# Around a 10 x 6 m room, then back along a line 1.4 m beside the first leg: a revisit
+# that only a loop search wider than 1.4 m finds (loop_search_maximum_distance).
+OFFSET_REVISIT_WAYPOINTS = [(1.0, 1.2), (9.0, 1.2), (9.0, 4.8), (1.0, 4.8), (1.0, 2.6),
+                            (7.0, 2.6)]
+
+
+def offset_revisit(*, seed: int = 0, model: LidarModel = SCAN_180) -> SimSequence:
+    """Drive round a furnished room and back beside the first leg, 1.4 m off it."""
+    return simulate(room(10.0, 6.0), OFFSET_REVISIT_WAYPOINTS, model, error=DRIFT,
+                    seed=seed)
+
+
+def corridor_revisit(*, seed: int = 0, model: LidarModel = SCAN_180) -> SimSequence:
+    """Drive an 18 m corridor of identical doors to its end and back to 5 m (aliasing)."""
+    return simulate(periodic_corridor(length=18.0), [(1.0, 1.0), (17.0, 1.0), (5.0, 1.0)],
+                    model, error=STRONG_DRIFT, seed=seed)
+
+
+def write_sim_recording(seq: SimSequence, path, *, storage: str = 'mcap') -> int:
+    """Write a simulated run as a recording (scans, odometry on /tf); return the scans."""
+    from slam_py.core.scan import LaserMount
+    from slam_py.fileio.bags import write_recording
+    from slam_py.fileio.logs import LaserRecord
+    geometry = geometry_of(seq.model)
+    records = [LaserRecord(float(t), r, geometry, LaserMount(), o)
+               for t, r, o in zip(seq.stamps, seq.ranges, seq.odom_poses)]
+    return write_recording(path, records, storage=storage)
+
+
+def write_truth(seq: SimSequence, path) -> None:
+    """Write a simulated run's true trajectory as a TUM file (every scan's pose)."""
+    from slam_py.fileio.outputs import write_tum
+    write_tum(path, seq.stamps, seq.true_poses)
