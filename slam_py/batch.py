@@ -20,14 +20,16 @@ The time limit is enforced inside the worker (an interval timer that raises in t
 so a job stuck in Python code stops; a worker that dies outright (a crash of native code,
 the out-of-memory killer) breaks the local pool: the jobs it held are run again, each
 alone in a fresh worker, and the one that breaks that too is a row saying its worker died.
-This module imports neither numba nor the mapper, so a worker can be configured (one
-numba thread per run: the batch's parallelism is across runs) before they load.
+Every worker maps with one numba thread (WORKER_ENVIRONMENT, in its environment from its
+start: the local pool's workers inherit it, Ray's get it through runtime_env): a batch's
+parallelism is across runs, and two runs never fight over the cores for their threads.
 """
 
 from __future__ import annotations
 
 from concurrent.futures import as_completed, ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 import hashlib
 import importlib
@@ -118,20 +120,23 @@ def run_job(job: Job) -> dict:
     Run one job in this process and return its row (never raises, except SystemExit).
 
     The row holds the key, the spec, the status (ok, error or timeout), the error's one
-    line, the task's result, the run's wall time and the worker's process id.
+    line, the task's result, the run's wall and CPU time (its task's modules imported
+    first, not counted) and the worker's process id.
     """
-    started = time.perf_counter()
+    started, cpu = time.perf_counter(), time.process_time()
     timer = (job.timeout_s is not None and job.timeout_s > 0
              and threading.current_thread() is threading.main_thread())
     previous = None
     row = {'format': ROW_FORMAT, 'key': job.key, 'spec': job.spec, 'status': STATUS_OK,
            'error': None, 'result': None, 'pid': os.getpid()}
     try:
+        task = _task(job.task)
+        started, cpu = time.perf_counter(), time.process_time()
         if timer:
             previous = signal.signal(signal.SIGALRM, _raise_timeout)
             signal.setitimer(signal.ITIMER_REAL, float(job.timeout_s))
         try:
-            row['result'] = _task(job.task)(job)
+            row['result'] = task(job)
         finally:
             if timer:
                 signal.setitimer(signal.ITIMER_REAL, 0.0)
@@ -141,6 +146,7 @@ def run_job(job: Job) -> dict:
     except Exception as err:  # the job's error becomes its row
         row.update(status=STATUS_ERROR, error=describe(err)[0])
     row['elapsed_s'] = time.perf_counter() - started
+    row['cpu_s'] = time.process_time() - cpu  # this process's CPU time over the run
     return row
 
 
@@ -153,7 +159,7 @@ def run_job_in_worker(job: Job) -> dict:
 def error_row(job: Job, message: str, status: str = STATUS_ERROR) -> dict:
     """Return the row of a job that could not run to its end, for a reason in words."""
     return {'format': ROW_FORMAT, 'key': job.key, 'spec': job.spec, 'status': status,
-            'error': message, 'result': None, 'pid': None, 'elapsed_s': None}
+            'error': message, 'result': None, 'pid': None, 'elapsed_s': None, 'cpu_s': None}
 
 
 # -- records ---------------------------------------------------------------------------------
@@ -200,8 +206,28 @@ def _progress(total: int, done: int, enabled: bool):
     return tqdm(total=total, initial=done, unit='run', dynamic_ncols=True)
 
 
+@contextmanager
+def _worker_environment():
+    """Give the workers started meanwhile WORKER_ENVIRONMENT (spawn re-imports __main__)."""
+    saved = {name: os.environ.get(name) for name in WORKER_ENVIRONMENT}
+    os.environ.update(WORKER_ENVIRONMENT)
+    try:
+        yield
+    finally:
+        for name, value in saved.items():
+            if value is None:
+                os.environ.pop(name, None)
+            else:
+                os.environ[name] = value
+
+
 def _run_local(jobs: list[Job], workers: int, emit: Callable[[dict], None]) -> None:
     """Run jobs in a spawn-context process pool; a broken pool's jobs go again, alone."""
+    with _worker_environment():
+        _run_pools(jobs, workers, emit)
+
+
+def _run_pools(jobs: list[Job], workers: int, emit: Callable[[dict], None]) -> None:
     context = multiprocessing.get_context('spawn')
     suspects: list[Job] = []
     with ProcessPoolExecutor(max_workers=max(1, min(workers, len(jobs))), mp_context=context,
@@ -349,5 +375,5 @@ def run_batch(jobs: Iterable[Job], *, records: RowRecords | None = None, workers
 
 def rows_as_dicts(rows: Iterable[dict]) -> list[dict[str, Any]]:
     """Return rows without the fields that differ between two runs of one batch."""
-    volatile = ('pid', 'elapsed_s', 'skipped')
+    volatile = ('pid', 'elapsed_s', 'cpu_s', 'skipped')
     return [{k: v for k, v in row.items() if k not in volatile} for row in rows]
