@@ -10,7 +10,7 @@ from slam_py.batch import Job, RowRecords, run_batch, STATUS_TIMEOUT
 from slam_py.cli import main
 from slam_py.sim.scenarios import (
     corridor_revisit, offset_revisit, write_sim_recording, write_truth)
-from slam_py.tune import parse_vary, tune
+from slam_py.tune import parse_vary, summarize, tune
 
 # Only the loop search radius decides the loop count here: the revisit runs 1.4 m beside
 # the first leg, and every candidate's fine response is far above both thresholds.
@@ -96,6 +96,28 @@ def test_summary_names_the_parameter_that_changed_the_loops(local_sweep):
     assert any(line.startswith('no change') and 'loop_match_minimum_response_fine' in line
                for line in summary), summary
     assert (out / 'summary.txt').read_text().splitlines() == summary
+
+
+def test_without_ground_truth_the_summary_uses_the_default_run(local_sweep):
+    """With no ATE, the trajectory's distance from the default run is the error measure."""
+    lines = [dict(line, ate_m=None, rpe_1m_m=None) for line in local_sweep[1]['lines']]
+    summary = summarize(lines, VARY)
+    assert summary[0].startswith('loop closures 0 -> ') and 'difference from the default run' \
+        in summary[0] and 'when loop_search_maximum_distance goes 1 -> 3' in summary[0]
+    wide = [line for line in lines if line['loop_search_maximum_distance'] == 3.0]
+    assert all(line['agreement_m'] < 1e-6 for line in wide)  # the default run's settings
+
+
+def test_explain_measures_link_distances_from_the_pose_graph(local_sweep, capsys):
+    """A run whose refused candidates lay too far from their chains: distances and the fix."""
+    out, found = local_sweep
+    line = next(ln for ln in found['lines'] if ln.get('rejected_link_distance'))
+    assert main(['explain', str(out / 'runs' / line['run'])]) == 0
+    text = capsys.readouterr().out
+    assert f"link_distance: refused {line['rejected_link_distance']}; parameter " \
+        'link_scan_maximum_distance' in text
+    far = [float(v) for v in re.findall(r'closest chain scan ([\d.]+) m away', text)]
+    assert far and all(d > 1.5 for d in far)  # beyond the default 1.5 m, as the gate said
 
 
 def test_local_ray_gives_the_same_table(local_sweep, local_ray, recordings, tmp_path):
