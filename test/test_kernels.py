@@ -90,6 +90,24 @@ def test_correlate_matches_twin_inside_and_at_edges():
             got, correlate_twin(grid, offset_rows, offset_cols, row0, col0, step, ny, nx))
 
 
+def test_correlate_sliced_matches_twin_for_every_step():
+    """The sliced sums agree with the twin for the inlined steps 1 and 2 and any other."""
+    rng = np.random.default_rng(15)
+    grid = rng.integers(0, 256, (70, 60)).astype(np.uint8)  # the whole uint8 range
+    offset_rows = rng.integers(-45, 45, (5, 80))
+    offset_cols = rng.integers(-45, 45, (5, 80))
+    cases = ((35, 30, 2, 6, 5), (3, 55, 2, 4, 4), (35, 30, 1, 3, 3), (68, 2, 1, 3, 3),
+             (30, 30, 1, 1, 1), (20, 25, 3, 5, 4), (35, 30, 2, 26, 26))
+    for row0, col0, step, ny, nx in cases:
+        want = correlate_twin(grid, offset_rows, offset_cols, row0, col0, step, ny, nx)
+        got = kernels.correlate_sliced(grid, offset_rows, offset_cols, row0, col0, step, ny,
+                                       nx)
+        assert got.dtype == np.int32
+        np.testing.assert_array_equal(got, want)
+        # the points that fall off the grid are the edge path's: some must, some must not
+        assert 0 < want.sum() < 255 * want.size * offset_rows.shape[1]
+
+
 def karto_line_twin(r0, c0, r1, c1):
     """Cells of Karto's TraceLine from (r0, c0) to (r1, c1), both ends, as a list."""
     x0, y0, x1, y1 = c0, r0, c1, r1

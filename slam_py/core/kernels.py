@@ -141,6 +141,53 @@ def correlate(grid, offset_rows, offset_cols, row0, col0, step, ny, nx):
     return out
 
 
+@numba.njit(cache=True, nogil=True, inline='always')
+def _window_sums(grid, offset_rows, offset_cols, a, row0, col0, step, ny, nx, acc):
+    """Add angle a's window sums into acc (ny, nx): correlate's loop for one angle."""
+    height, width = grid.shape
+    for i in range(offset_rows.shape[1]):
+        r = row0 + offset_rows[a, i]
+        c = col0 + offset_cols[a, i]
+        if r >= 0 and r + step * (ny - 1) < height and c >= 0 and c + step * (nx - 1) < width:
+            for y in range(ny):
+                source = grid[r + step * y]
+                for x in range(nx):
+                    acc[y, x] += source[c + step * x]
+        else:
+            for y in range(ny):
+                row = r + step * y
+                if row < 0 or row >= height:
+                    continue
+                for x in range(nx):
+                    col = c + step * x
+                    if 0 <= col < width:
+                        acc[y, x] += grid[row, col]
+
+
+@numba.njit(cache=True, nogil=True, parallel=True)
+def correlate_sliced(grid, offset_rows, offset_cols, row0, col0, step, ny, nx):
+    """
+    Return correlate's sums (the same int32 values), computed with vectorised row reads.
+
+    The window's positions along a grid row are step cells apart; with the step a
+    compile-time constant (1 for the fine pass, 2 for the coarse one, inlined copies of one
+    loop) LLVM turns the inner loop into strided vector loads, about 2.5 times less work
+    than correlate's run-time stride on 1081-beam scans. Parallel over angles.
+    """
+    n_angles = offset_rows.shape[0]
+    out = np.zeros((n_angles, ny, nx), dtype=np.int32)
+    for a in numba.prange(n_angles):
+        acc = np.zeros((ny, nx), dtype=np.int32)
+        if step == 1:
+            _window_sums(grid, offset_rows, offset_cols, a, row0, col0, 1, ny, nx, acc)
+        elif step == 2:
+            _window_sums(grid, offset_rows, offset_cols, a, row0, col0, 2, ny, nx, acc)
+        else:
+            _window_sums(grid, offset_rows, offset_cols, a, row0, col0, step, ny, nx, acc)
+        out[a] = acc
+    return out
+
+
 @numba.njit(cache=True, nogil=True)
 def _trace_line(pass_count, r0, c0, r1, c1, step):
     """

@@ -413,7 +413,9 @@ class Localizer:
                                  smear_deviation=smear,
                                  coarse_search_angle_offset=math.pi,
                                  use_response_expansion=False)
-            self._matchers[key] = CorrelativeScanMatcher(config)
+            # the same sums as the Mapper's matcher, for less work (kernels.correlate_sliced)
+            self._matchers[key] = CorrelativeScanMatcher(replace(config,
+                                                                 sliced_correlation=True))
         return self._matchers[key]
 
     # -- queries -----------------------------------------------------------------------------
