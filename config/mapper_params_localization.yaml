@@ -97,3 +97,7 @@ slam_toolbox:
     # search of the whole map (0: never, as slam_toolbox, which waits for initialpose)
     # localization_minimum_response: 0.7
     # localization_lost_scans: 3
+    # slam_py only: tracking searches +-localization_search_angle_offset (rad) first and
+    # coarse_search_angle_offset only when that match is poor or its near-best headings reach
+    # the narrow range's ends (0: the whole range only, as slam_toolbox)
+    # localization_search_angle_offset: 0.1745

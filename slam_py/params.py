@@ -366,6 +366,14 @@ class SlamParams:
         3, EXTENSION, 'Localization: this many poor matches in a row declare the robot lost '
         'and start the map-wide search; 0 never (slam_toolbox: wait for initialpose)',
         0, 10000)
+    # Tracking near a known pose with odometry needs no +-20 degrees: the localizer searches
+    # a narrower angle range first and slam_toolbox's only when the narrow match is poor or
+    # its near-best poses reach the range's ends (the whole range could change the match).
+    localization_search_angle_offset: float = _param(
+        0.1745, EXTENSION, 'Localization: half range in rad of the angle search tried first; '
+        'a poor match or one whose near-best poses reach its ends is searched again over '
+        'coarse_search_angle_offset; 0 or at least that: the whole range only (slam_toolbox)',
+        0.0, _PI)
 
     # Karto's variances. slam_toolbox hands Karto the square of these YAML values, so the
     # "same" YAML means the same search; this is the only place the squaring happens.

@@ -1,5 +1,6 @@
 """Localization on a saved map: a second run, the saved file, the buffer, a kidnapping."""
 
+from dataclasses import replace
 import logging
 
 import numpy as np
@@ -7,6 +8,7 @@ import pytest
 from slam_py.core.localizer import (
     EVENT_LOST, EVENT_RECOVERED, Localizer, LOST, start_pose, TRACKING)
 from slam_py.core.mapper import Mapper
+from slam_py.core.se2 import compose, inverse
 from slam_py.fileio.posegraph import read_pose_graph, write_pose_graph
 from slam_py.params import SlamParams
 from slam_py.sim.lidar import SCAN_360
@@ -167,3 +169,42 @@ def test_the_start_pose_rule():
     assert messages[0][0] == logging.ERROR and 'not supported in localization' in messages[0][1]
     pose, messages = start_pose(SlamParams(), localization=True)
     assert pose.tolist() == [0.0, 0.0, 0.0] and not messages
+
+
+def odometry_turned(seq, index, angle):
+    """Return seq with its odometry turned by angle about the pose at index, from there on."""
+    odom = seq.odom_poses.copy()
+    turn = compose(odom[index], compose(np.array([0.0, 0.0, angle]), inverse(odom[index])))
+    odom[index:] = np.array([compose(turn, p) for p in odom[index:]])
+    return replace(seq, odom_poses=odom)
+
+
+def test_the_narrow_angle_search_gives_the_whole_ranges_matches(saved_map):
+    """
+    Tracking searches +-10 degrees first, +-20 (slam_toolbox's) only when it must.
+
+    Bit for bit the whole range's poses, responses and covariances, also where an odometry
+    heading error of 14 degrees (beyond the narrow range) sends a scan to the whole range.
+    """
+    run = second_run(SCAN_360)
+    jump = 40
+    seq = odometry_turned(replace(run, stamps=run.stamps[:70], true_poses=run.true_poses[:70],
+                                  odom_poses=run.odom_poses[:70], ranges=run.ranges[:70]),
+                          jump, np.radians(14.0))
+    runs = {}
+    for offset in (LOCALIZATION.localization_search_angle_offset, 0.0):
+        localizer = Localizer(read_pose_graph(saved_map),
+                              LOCALIZATION.replace(localization_search_angle_offset=offset),
+                              start=run.true_poses[0])
+        runs[offset] = (localize(localizer, seq), localizer)
+    (narrow, narrow_localizer), (whole, whole_localizer) = runs.values()
+    assert len(narrow) == len(whole) > 10
+    for (i, a), (j, b) in zip(narrow, whole):
+        assert i == j
+        np.testing.assert_array_equal(a.pose, b.pose)
+        np.testing.assert_array_equal(a.covariance, b.covariance)
+        assert a.response == b.response
+        assert np.hypot(*(a.pose[:2] - seq.true_poses[i][:2])) < 0.1  # the jump is undone
+    searched = narrow_localizer.stats['wide_searches']
+    assert 1 <= searched < len(narrow) / 4  # the jump's scan, and few others
+    assert whole_localizer.stats['wide_searches'] == 0  # the whole range only

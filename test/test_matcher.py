@@ -220,3 +220,16 @@ def test_sliced_correlation_gives_the_same_match_bit_for_bit(penalize):
         np.testing.assert_array_equal(getattr(got, name), getattr(want, name))
     assert (got.response, got.coarse_response) == (want.response, want.coarse_response)
     assert want.response > 0.8
+
+
+def test_on_angle_border_tells_when_the_near_best_poses_reach_the_angle_range_ends():
+    """A heading error near the range's end reaches it; a good prediction does not."""
+    truth = np.array([6.0, 1.0, 0.15])
+    hits = scan_at(truth)
+    reference = reference_at(truth + [-0.4, 0.03, -0.05], truth + [0.3, -0.02, 0.04])
+    narrow = replace(CONFIG, coarse_search_angle_offset=0.1745, report_angle_border=True)
+    inside = CorrelativeScanMatcher(narrow).match(hits, truth + [0.05, -0.03, 0.02], reference)
+    edge = CorrelativeScanMatcher(narrow).match(hits, truth + [0.05, -0.03, -0.16], reference)
+    assert inside.on_angle_border is False and edge.on_angle_border is True
+    assert abs(edge.pose[2] - truth[2]) < 0.01  # found, at the range's end
+    assert CorrelativeScanMatcher(CONFIG).match(hits, truth, reference).on_angle_border is None

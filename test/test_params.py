@@ -51,6 +51,7 @@ SLAM_PY_EXTENSIONS = {'use_odometry': True, 'map_save_path': 'map',
                       'loop_consistency_angle_drift': 0.005,
                       'loop_prune_residual_distance': 0.3, 'loop_prune_residual_angle': 0.0873,
                       'localization_minimum_response': 0.7, 'localization_lost_scans': 3,
+                      'localization_search_angle_offset': 0.1745,
                       'use_scan_refinement': True, 'scan_refinement_covariance': 'response'}
 
 

@@ -288,7 +288,7 @@ class Localizer:
         """Match near the prediction; count poor matches and declare the loss."""
         p = self.params
         reference = self._reference(predicted)
-        matched = self._matcher('sequential', threshold).match(scan.hits, predicted, reference)
+        matched = self._tracking_match(scan.hits, predicted, reference, threshold)
         if self._poor(matched.response):
             self.poor += 1
             self.stats['poor_matches'] += 1
@@ -307,6 +307,28 @@ class Localizer:
         else:
             self.poor = 0
         return matched
+
+    def _tracking_match(self, hits, predicted, reference, threshold) -> MatchResult:
+        """
+        Match near the prediction: a narrow angle range first, slam_toolbox's when needed.
+
+        Between two processed scans the odometry's heading errs by a fraction of a degree,
+        so slam_toolbox's +-coarse_search_angle_offset (20 degrees) is mostly spent on
+        headings that score far below the best. The narrow range
+        (localization_search_angle_offset, 10 degrees: about half the work) is kept unless
+        its match is poor or one of its coarse poses within 0.1 of the best (the poses of
+        Karto's tie average and covariance) has its first or last heading: then the whole
+        range could change the match, and it is searched as slam_toolbox does. A kept narrow
+        match is the whole range's, pose, response and covariance, unless the whole range
+        holds a separate peak beyond the narrow one scoring within 0.1 of the best.
+        """
+        narrow = self._matcher('narrow', threshold)
+        if narrow is not None:
+            matched = narrow.match(hits, predicted, reference)
+            if not self._poor(matched.response) and not matched.on_angle_border:
+                return matched
+            self.stats['wide_searches'] += 1
+        return self._matcher('sequential', threshold).match(hits, predicted, reference)
 
     def _reference(self, pose: np.ndarray) -> np.ndarray:
         """
@@ -398,12 +420,21 @@ class Localizer:
             scan.hits, pose, self._reference(pose), penalize=False)
 
     def _matcher(self, kind: str, threshold: float, side: float = 0.0
-                 ) -> CorrelativeScanMatcher:
-        """Return the sequential matcher, or the recovery matcher of one window size."""
+                 ) -> CorrelativeScanMatcher | None:
+        """
+        Return the sequential matcher, the narrow one, or the recovery one of a window size.
+
+        The narrow one (its angle range narrower) is None when it would be no narrower.
+        """
         key = (kind, threshold, side)
         if key not in self._matchers:
             if kind == 'sequential':
                 config = MatcherConfig.sequential(self.params, threshold)
+            elif kind == 'narrow':
+                config = _narrow(MatcherConfig.sequential(self.params, threshold), self.params)
+                if config is None:
+                    self._matchers[key] = None
+                    return None
             else:
                 # The loop window's grid with the sequential smear, every heading, no angle
                 # expansion: the loop search's sharp smear (0.03 m on 0.05 m cells, 0.1 m
@@ -445,3 +476,11 @@ class Localizer:
         if self._map_builder is None:
             self._map_builder = MapBuilder(OccupancyGrid.from_params(self.params))
         return self._map_builder.update(*self.map_snapshot())
+
+
+def _narrow(config: MatcherConfig, params) -> MatcherConfig | None:
+    """Return the narrow angle range's settings, or None if it is not narrower."""
+    angle = params.localization_search_angle_offset
+    if angle <= 0.0 or angle >= config.coarse_search_angle_offset:
+        return None
+    return replace(config, coarse_search_angle_offset=angle, report_angle_border=True)

@@ -79,6 +79,8 @@ class MatcherConfig:
     # The window sums by kernels.correlate_sliced: the same sums (so the same matches) for
     # less work; off by default, the Localizer turns it on.
     sliced_correlation: bool = False
+    # Fill MatchResult.on_angle_border (exhaustive coarse pass only); off by default.
+    report_angle_border: bool = False
 
     @classmethod
     def sequential(cls, params, range_threshold: float | None = None) -> MatcherConfig:
@@ -126,6 +128,10 @@ class MatchResult:
     # which pose and covariance replace; None without it.
     lattice_pose: np.ndarray | None = None
     lattice_covariance: np.ndarray | None = None
+    # With report_angle_border: whether a coarse pose within NEAR_BEST of the best (the
+    # poses of Karto's covariance and tie average) has the first or last angle of the
+    # search, so that a wider angle range could change the match; else None.
+    on_angle_border: bool | None = None
 
 
 def smear_kernel(smear_deviation: float, resolution: float) -> np.ndarray:
@@ -230,7 +236,7 @@ class CorrelativeScanMatcher:
             if coarse[2] > TOLERANCE or attempt == tries:
                 break
             angle_offset += EXPANSION_STEP
-        mean, covariance, response, (second, second_pose) = coarse
+        mean, covariance, response, (second, second_pose), on_angle_border = coarse
         coarse_response = response
         if refine:
             coarse_pose = mean
@@ -242,9 +248,11 @@ class CorrelativeScanMatcher:
                 return MatchResult(pose, refined_covariance, min(response, 1.0),
                                    min(coarse_response, 1.0), min(second, 1.0),
                                    runner_up_pose=second_pose, lattice_pose=mean,
-                                   lattice_covariance=covariance)
+                                   lattice_covariance=covariance,
+                                   on_angle_border=on_angle_border)
         return MatchResult(mean, covariance, min(response, 1.0), min(coarse_response, 1.0),
-                           min(second, 1.0), runner_up_pose=second_pose)
+                           min(second, 1.0), runner_up_pose=second_pose,
+                           on_angle_border=on_angle_border)
 
     def _refined(self, hits, reference, coarse_pose, fine_pose, covariance):
         """Refine the fine optimum around the coarse one (refine.py): pose, covariance."""
@@ -297,7 +305,11 @@ class CorrelativeScanMatcher:
             a_idx, y_idx, x_idx = np.nonzero(response >= best - NEAR_BEST)
             second = _second_peak(centre, dxy, dth, a_idx, y_idx, x_idx,
                                   response[a_idx, y_idx, x_idx], mean, distinct)
-        return mean, covariance, best, second
+        on_angle_border = None
+        if cfg.report_angle_border:
+            ends = response[[0, -1]]
+            on_angle_border = bool(np.any(ends >= best - NEAR_BEST))
+        return mean, covariance, best, second, on_angle_border
 
     def _coarse_bnb(self, lookup, rows, cols, centre, dth, distinct=None):
         """Run the coarse pass by branch and bound: the same result as _coarse unpenalised."""
@@ -324,7 +336,7 @@ class CorrelativeScanMatcher:
         covariance = self._positional_covariance(surface, best, mean, centre, dxy, step)
         second = (0.0, None) if distinct is None else _second_peak(
             centre, dxy, dth, a_idx, y_idx, x_idx, response, mean, distinct)
-        return mean, covariance, best, second
+        return mean, covariance, best, second, None
 
     def _positional_covariance(self, surface, best, mean, centre, dxy, step):
         """Karto's ComputePositionalCovariance over the coarse response surface."""
