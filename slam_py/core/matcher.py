@@ -37,7 +37,8 @@ import math
 import numpy as np
 
 from slam_py.core.grid import karto_round
-from slam_py.core.kernels import branch_and_bound, correlate, OCCUPIED, smear_points
+from slam_py.core.kernels import (
+    branch_and_bound, correlate, correlate_sliced, OCCUPIED, smear_points)
 from slam_py.core.refine import bounds_around_coarse, DECLINE_EXCESS, refine_pose
 from slam_py.core.se2 import wrap_angle
 
@@ -75,6 +76,11 @@ class MatcherConfig:
     # off here so that a bare config is Karto's matcher; SlamParams turns it on by default.
     scan_refinement: bool = False
     refinement_covariance: str = 'response'  # Karto's response covariance, or 'hessian'
+    # The window sums by kernels.correlate_sliced: the same sums (so the same matches) for
+    # less work; off by default, the Localizer turns it on.
+    sliced_correlation: bool = False
+    # Fill MatchResult.on_angle_border (exhaustive coarse pass only); off by default.
+    report_angle_border: bool = False
 
     @classmethod
     def sequential(cls, params, range_threshold: float | None = None) -> MatcherConfig:
@@ -122,6 +128,10 @@ class MatchResult:
     # which pose and covariance replace; None without it.
     lattice_pose: np.ndarray | None = None
     lattice_covariance: np.ndarray | None = None
+    # With report_angle_border: whether a coarse pose within NEAR_BEST of the best (the
+    # poses of Karto's covariance and tie average) has the first or last angle of the
+    # search, so that a wider angle range could change the match; else None.
+    on_angle_border: bool | None = None
 
 
 def smear_kernel(smear_deviation: float, resolution: float) -> np.ndarray:
@@ -185,6 +195,7 @@ class CorrelativeScanMatcher:
         self._kernel = smear_kernel(config.smear_deviation, config.resolution)
         side = int(karto_round(config.search_size / config.resolution)) + 1
         self._window_offset = 0.5 * (side - 1) * config.resolution
+        self._correlate = correlate_sliced if config.sliced_correlation else correlate
 
     def match(self, hits: np.ndarray, predicted_pose: np.ndarray, reference: np.ndarray, *,
               penalize: bool = True, refine: bool = True,
@@ -225,7 +236,7 @@ class CorrelativeScanMatcher:
             if coarse[2] > TOLERANCE or attempt == tries:
                 break
             angle_offset += EXPANSION_STEP
-        mean, covariance, response, (second, second_pose) = coarse
+        mean, covariance, response, (second, second_pose), on_angle_border = coarse
         coarse_response = response
         if refine:
             coarse_pose = mean
@@ -237,9 +248,11 @@ class CorrelativeScanMatcher:
                 return MatchResult(pose, refined_covariance, min(response, 1.0),
                                    min(coarse_response, 1.0), min(second, 1.0),
                                    runner_up_pose=second_pose, lattice_pose=mean,
-                                   lattice_covariance=covariance)
+                                   lattice_covariance=covariance,
+                                   on_angle_border=on_angle_border)
         return MatchResult(mean, covariance, min(response, 1.0), min(coarse_response, 1.0),
-                           min(second, 1.0), runner_up_pose=second_pose)
+                           min(second, 1.0), runner_up_pose=second_pose,
+                           on_angle_border=on_angle_border)
 
     def _refined(self, hits, reference, coarse_pose, fine_pose, covariance):
         """Refine the fine optimum around the coarse one (refine.py): pose, covariance."""
@@ -278,8 +291,8 @@ class CorrelativeScanMatcher:
         dxy = symmetric_steps(self._window_offset, step)
         row0, col0 = lookup.centre_cell
         first = int(karto_round(dxy[0] / cfg.resolution))
-        sums = correlate(lookup.grid, rows, cols, row0 + first, col0 + first, 2, len(dxy),
-                         len(dxy))
+        sums = self._correlate(lookup.grid, rows, cols, row0 + first, col0 + first, 2,
+                               len(dxy), len(dxy))
         response = sums / (rows.shape[1] * float(OCCUPIED))
         if penalize:
             response = response * penalties(dxy[None, None, :], dxy[None, :, None],
@@ -292,7 +305,11 @@ class CorrelativeScanMatcher:
             a_idx, y_idx, x_idx = np.nonzero(response >= best - NEAR_BEST)
             second = _second_peak(centre, dxy, dth, a_idx, y_idx, x_idx,
                                   response[a_idx, y_idx, x_idx], mean, distinct)
-        return mean, covariance, best, second
+        on_angle_border = None
+        if cfg.report_angle_border:
+            ends = response[[0, -1]]
+            on_angle_border = bool(np.any(ends >= best - NEAR_BEST))
+        return mean, covariance, best, second, on_angle_border
 
     def _coarse_bnb(self, lookup, rows, cols, centre, dth, distinct=None):
         """Run the coarse pass by branch and bound: the same result as _coarse unpenalised."""
@@ -319,7 +336,7 @@ class CorrelativeScanMatcher:
         covariance = self._positional_covariance(surface, best, mean, centre, dxy, step)
         second = (0.0, None) if distinct is None else _second_peak(
             centre, dxy, dth, a_idx, y_idx, x_idx, response, mean, distinct)
-        return mean, covariance, best, second
+        return mean, covariance, best, second, None
 
     def _positional_covariance(self, surface, best, mean, centre, dxy, step):
         """Karto's ComputePositionalCovariance over the coarse response surface."""
@@ -355,7 +372,7 @@ class CorrelativeScanMatcher:
         angles = centre[2] + dth
         rows, cols = self._offsets(hits, angles, res)
         row0, col0 = lookup.cell_of(centre[:2] + dxy[0])
-        raw = correlate(lookup.grid, rows, cols, row0, col0, 1, len(dxy), len(dxy)) / (
+        raw = self._correlate(lookup.grid, rows, cols, row0, col0, 1, len(dxy), len(dxy)) / (
             len(hits) * float(OCCUPIED))
         response = raw
         if penalize:
@@ -364,7 +381,7 @@ class CorrelativeScanMatcher:
         mean, best = _mean_of_best(response, centre[0] + dxy, centre[1] + dxy, angles)
         # Karto's ComputeAngularCovariance: unpenalised responses at the best cell.
         row, col = lookup.cell_of(mean[:2])
-        at_best = correlate(lookup.grid, rows, cols, row, col, 1, 1, 1)[:, 0, 0]
+        at_best = self._correlate(lookup.grid, rows, cols, row, col, 1, 1, 1)[:, 0, 0]
         at_best = at_best / (len(hits) * float(OCCUPIED))
         good = at_best >= best - 0.1
         norm = at_best[good].sum()
