@@ -162,14 +162,49 @@ class PoseGraph:
 
     def update(self) -> None:
         """Fold the pending nodes and edges into iSAM2 (cheap; no estimate is read)."""
-        if self._pending_graph.size() or self._pending_values.size():
-            result = self._isam.update(self._pending_graph, self._pending_values)
-            slots = result.getNewFactorsIndices()
-            for position, edge in self._pending_edges:
+        self.fold(self.take_pending())
+
+    def take_pending(self) -> tuple:
+        """
+        Hand over the pending nodes and edges, for a fold outside the caller's lock.
+
+        The background loop closer takes them under the Mapper's lock (a consistent set: no
+        node without its edges) and folds them into iSAM2 outside it (solve_taken), while
+        new nodes and edges gather in fresh pending containers.
+        """
+        taken = (self._pending_graph, self._pending_values, self._pending_edges,
+                 self._n_nodes)
+        self._pending_edges = []
+        self._pending_graph = gtsam.NonlinearFactorGraph()
+        self._pending_values = gtsam.Values()
+        return taken
+
+    def fold(self, taken: tuple) -> None:
+        """Fold what take_pending handed over into iSAM2 (a node with its edges)."""
+        graph, values, edges, _ = taken
+        if graph.size() or values.size():
+            slots = self._isam.update(graph, values).getNewFactorsIndices()
+            for position, edge in edges:
                 self._isam_slot[id(edge)] = int(slots[position])
-            self._pending_edges = []
-            self._pending_graph = gtsam.NonlinearFactorGraph()
-            self._pending_values = gtsam.Values()
+
+    def solve_taken(self, taken: tuple, *, iterations: int = 3) -> np.ndarray:
+        """
+        Fold what take_pending handed over, solve, and return those nodes' poses (M, 3).
+
+        iSAM2 only (the loop closer's solve outside the Mapper's lock): nodes added since
+        take_pending are not in this solve; they stay pending.
+        """
+        self.fold(taken)
+        for _ in range(iterations):
+            self._isam.update()
+        return self._poses_of(self._isam.calculateEstimate(), taken[3])
+
+    def move_pending(self, poses: dict[int, np.ndarray]) -> None:
+        """Set new initial guesses for nodes that are still pending (not in iSAM2 yet)."""
+        for node_id, pose in poses.items():
+            if self._pending_values.exists(node_id):
+                self._pending_values.update(node_id, _pose(pose))
+            self._initial.update(node_id, _pose(pose))
 
     def optimize(self, *, iterations: int = 3) -> np.ndarray:
         """Solve the graph (after a loop closure) and return every node's pose (N, 3)."""
@@ -180,7 +215,7 @@ class PoseGraph:
             for _ in range(iterations):
                 self._isam.update()
             estimate = self._isam.calculateEstimate()
-        return self._poses_of(estimate)
+        return self._poses_of(estimate, self._n_nodes)
 
     def _batch(self) -> gtsam.Values:
         """Levenberg-Marquardt over the whole graph, then restart iSAM2 from its solution."""
@@ -204,10 +239,11 @@ class PoseGraph:
         self._isam_slot = {id(edge): int(slots[k + 1]) for k, edge in enumerate(self.edges)}
         return estimate
 
-    def _poses_of(self, estimate: gtsam.Values) -> np.ndarray:
-        if estimate.size() == self._n_nodes:  # keys 0..n-1, in order: read them at once
+    @staticmethod
+    def _poses_of(estimate: gtsam.Values, n_nodes: int) -> np.ndarray:
+        if estimate.size() == n_nodes:  # keys 0..n-1, in order: read them at once
             return np.asarray(gtsam.utilities.extractPose2(estimate)).reshape(-1, 3)
-        return np.array([_array(estimate.atPose2(k)) for k in range(self._n_nodes)])
+        return np.array([_array(estimate.atPose2(k)) for k in range(n_nodes)])
 
     def set_initial(self, node_id: int, pose: np.ndarray) -> None:
         """Record a better initial guess for a node (used by batch solves)."""

@@ -14,7 +14,7 @@ The occupancy grid is built on request, off the scan path.
 
 from __future__ import annotations
 
-from collections import Counter, defaultdict
+from collections import Counter, defaultdict, deque
 from dataclasses import dataclass, field, replace
 import logging
 import time
@@ -81,6 +81,20 @@ class ProcessResult:
     pruned_loops: tuple[dict, ...] = field(default_factory=tuple)  # switched off by the back-end
 
 
+@dataclass
+class LoopJob:
+    """One node's loop search between its phases (Mapper.loop_pick, loop_finish)."""
+
+    node_id: int
+    threshold: float
+    chains: list[list[int]] | None = None  # candidates left; None: to be found
+    after: int = -1  # candidates start past this node
+    chain: list[int] = field(default_factory=list)  # the chain being matched
+    poses: np.ndarray | None = None  # the chain's and the node's poses when picked
+    solve_due: bool = False
+    accepted: list[LoopRecord] = field(default_factory=list)
+
+
 def weighted_mean(means: list[np.ndarray], covariances: list[np.ndarray]) -> np.ndarray:
     """Karto's ComputeWeightedMean: information-weighted positions, circular mean heading."""
     inverses = [np.linalg.inv(c) for c in covariances]
@@ -105,12 +119,18 @@ class Mapper:
     :param solver: 'isam2' or 'batch', how loop closures are solved (graph.py).
     :param branch_and_bound: search the loop window by branch and bound (exact) rather than
         exhaustively.
+    :param background_loops: leave loop closing to a background loop closer
+        (core/loop_closer.py): process() queues each node's loop search in loop_queue and
+        does not fold the graph into iSAM2 (the loop closer does); off, process() closes
+        loops inline, the same phases in a row (offline replay, benchmarks, tests).
     """
 
     def __init__(self, params: SlamParams = SlamParams(), *, solver: str = 'isam2',
-                 branch_and_bound: bool = True) -> None:
+                 branch_and_bound: bool = True, background_loops: bool = False) -> None:
         self.params = params
         self.branch_and_bound = branch_and_bound
+        self.background_loops = background_loops
+        self.loop_queue: deque[tuple[int, float]] = deque()  # (node, range threshold)
         self.filter = ScanFilter.from_params(params)
         self.chain = RunningChain(params.scan_buffer_size,
                                   params.scan_buffer_maximum_scan_distance)
@@ -242,7 +262,8 @@ class Mapper:
             self.graph.set_initial(node_id, self.nodes[node_id].pose)
             self._store_position(node_id)
         started = time.perf_counter()
-        self.graph.update()
+        if not self._deferred:  # in the background the loop closer folds the graph
+            self.graph.update()
         self.timing['graph_update'].append(time.perf_counter() - started)
         self.chain.add(self._chain_scan(node_id))
         self.index.add(node_id, self._positions[node_id])
@@ -250,7 +271,9 @@ class Mapper:
         # 4. Loop closure.
         closures = []
         self._solve_seconds = 0.0
-        if self.params.do_loop_closing and node_id > 0:
+        if self._deferred and node_id > 0:
+            self.loop_queue.append((node_id, threshold))
+        elif self.params.do_loop_closing and node_id > 0:
             started = time.perf_counter()
             closures = self._close_loops(node_id, threshold)
             self.timing['loop_search'].append(time.perf_counter() - started)
@@ -336,25 +359,120 @@ class Mapper:
         pass already linked to the one just closed is the scan's own past now, not a new
         loop (and not another solve).
         """
-        accepted = []
-        chains = self._candidate_chains(node_id, after=-1)
-        while chains:
-            chain = chains.pop(0)
-            record = self._try_chain(node_id, chain, threshold)
-            self.loop_records.append(record)
-            self.stats['loop_candidates'] += 1
-            if not record.accepted:
-                self.stats[f'loop_rejected_{record.rejected_by}'] += 1
-                continue
-            accepted.append(record)
-            self.stats['loop_closures'] += 1
-            started = time.perf_counter()
-            self.apply_poses(self.graph.optimize())
-            if self.params.loop_verification:
-                self.prune_loops(node_id)
-            self._solve_seconds += time.perf_counter() - started
-            chains = self._candidate_chains(node_id, after=chain[-1])
-        return accepted
+        job = LoopJob(node_id, threshold)
+        while (snapshot := self.loop_pick(job)) is not None:  # the loop closer's phases
+            self.loop_finish(job, self.loop_match(*snapshot))  # in a row
+            if job.solve_due:
+                started = time.perf_counter()
+                self.apply_poses(self.graph.optimize())
+                self.loop_solved(job)
+                self._solve_seconds += time.perf_counter() - started
+        return job.accepted
+
+    # The loop search in phases, for the background loop closer (core/loop_closer.py):
+    # loop_pick and loop_finish under the Mapper's lock, loop_match (the expensive part)
+    # outside it, while new scans keep joining the graph. _close_loops runs them in a row.
+
+    def loop_pick(self, job: LoopJob) -> tuple | None:
+        """
+        Phase (a): take the job's next candidate chain; return what its match needs.
+
+        Returns (hits, pose, reference, threshold), copies the match may use outside the
+        lock, or None once no candidate is left. Candidates are found when the job starts
+        and again after each accepted loop, past the closed chain (see _close_loops).
+        """
+        if job.chains is None:
+            job.chains = self._candidate_chains(job.node_id, after=job.after)
+        if not job.chains:
+            return None
+        job.chain = job.chains.pop(0)
+        node = self.nodes[job.node_id]
+        job.poses = self._poses[job.chain + [job.node_id]].copy()
+        reference = self._reference(job.chain, node.pose[:2])
+        return node.scan.hits, node.pose.copy(), reference, job.threshold
+
+    def loop_match(self, hits: np.ndarray, pose: np.ndarray, reference: np.ndarray,
+                   threshold: float) -> tuple:
+        """Phase (b): match a scan against a chain; (coarse, fine, rejected, search_ms)."""
+        p = self.params
+        verify = p.loop_verification
+        started = time.perf_counter()
+        distinct = (p.loop_match_ambiguity_distance, p.loop_match_ambiguity_angle)
+        coarse = self._matcher('loop', threshold).match(
+            hits, pose, reference, penalize=False, refine=False,
+            branch_and_bound=self.branch_and_bound, distinct=distinct if verify else None)
+        search_ms = (time.perf_counter() - started) * 1e3
+        rejected = gate_coarse(coarse.response, coarse.covariance,
+                               p.loop_match_minimum_response_coarse,
+                               p.loop_maximum_variance_coarse)
+        if (rejected is None and verify
+                and coarse.runner_up >= p.loop_match_ambiguity_ratio * coarse.response):
+            rejected = REJECT_AMBIGUOUS
+        fine = None
+        if rejected is None:
+            fine = self._matcher('sequential', threshold).match(
+                hits, coarse.pose, reference, penalize=False)
+            if fine.response < p.loop_match_minimum_response_fine:
+                rejected = REJECT_FINE_RESPONSE
+        return coarse, fine, rejected, search_ms
+
+    def loop_finish(self, job: LoopJob, match: tuple) -> LoopRecord | None:
+        """
+        Phase (c): judge and link the matched chain; record it; say if a solve is due.
+
+        If the chain or the scan moved since loop_pick (not by the loop closer itself,
+        which solves between a chain's phases, but by a restored or reset graph), the
+        match is stale: the chain goes back to the front of the job and None is returned.
+        """
+        node_id, chain = job.node_id, job.chain
+        if not np.array_equal(self._poses[chain + [node_id]], job.poses):
+            job.chains.insert(0, chain)
+            return None
+        record = self._try_chain(node_id, chain, job.threshold, match)
+        self.loop_records.append(record)
+        self.stats['loop_candidates'] += 1
+        if not record.accepted:
+            self.stats[f'loop_rejected_{record.rejected_by}'] += 1
+            return record
+        job.accepted.append(record)
+        self.stats['loop_closures'] += 1
+        job.solve_due, job.chains, job.after = True, None, chain[-1]
+        # _link_loop moved the scan to its loop match (Karto); its edge is measured now, so
+        # it waits at its old pose and moves with everything else when the solve is applied
+        # (the same solve: the graph already holds the node): no reader sees it moved alone.
+        self.nodes[node_id] = replace(self.nodes[node_id], pose=job.poses[-1])
+        self.index.move(node_id, self._store_position(node_id))
+        return record
+
+    def loop_solved(self, job: LoopJob) -> None:
+        """After the solve the accepted loop called for (poses applied): prune, go on."""
+        job.solve_due = False
+        if self.params.loop_verification:
+            self.prune_loops(job.node_id)
+        newest = self.nodes[-1]
+        self.map_to_odom = compose(newest.pose, inverse(newest.odom_pose))
+
+    def apply_solved(self, poses: np.ndarray) -> None:
+        """
+        Apply a background solve of the first len(poses) nodes, and move the newer ones.
+
+        The nodes added while the solve ran were matched against a chain in the old poses;
+        they move rigidly with the newest solved node, as Cartographer's scans move with
+        their submap when the background optimisation moves it.
+        """
+        poses = np.asarray(poses, dtype=float).reshape(-1, 3)
+        solved, n = len(poses), len(self.nodes)
+        if n > solved:
+            correction = compose(poses[solved - 1], inverse(self._poses[solved - 1]))
+            newer = compose(correction, self._poses[solved:n])
+            self.graph.move_pending(dict(zip(range(solved, n), newer)))
+            poses = np.vstack([poses, newer])
+        self.apply_poses(poses)
+
+    @property
+    def _deferred(self) -> bool:
+        """Whether loop closing (and folding the graph into iSAM2) is left to a loop closer."""
+        return self.background_loops and self.params.do_loop_closing
 
     def _candidate_chains(self, node_id: int, after: int) -> list[list[int]]:
         """Return the candidate chains of a node that start past node `after`."""
@@ -367,30 +485,20 @@ class Mapper:
                                   p.loop_match_minimum_chain_size * p.minimum_travel_distance)
         return [c for c in chains if c[0] > after]
 
-    def _try_chain(self, node_id: int, chain: list[int], threshold: float) -> LoopRecord:
-        """Match one candidate chain through the gates and link it if it passes them all."""
+    def _try_chain(self, node_id: int, chain: list[int], threshold: float,
+                   match: tuple | None = None) -> LoopRecord:
+        """
+        Match one candidate chain through the gates and link it if it passes them all.
+
+        :param match: loop_match's result for the chain, if it was matched already.
+        """
         p = self.params
         verify = p.loop_verification
         node = self.nodes[node_id]
-        started = time.perf_counter()
-        reference = self._reference(chain, node.pose[:2])
-        distinct = (p.loop_match_ambiguity_distance, p.loop_match_ambiguity_angle)
-        coarse = self._matcher('loop', threshold).match(
-            node.scan.hits, node.pose, reference, penalize=False, refine=False,
-            branch_and_bound=self.branch_and_bound, distinct=distinct if verify else None)
-        search_ms = (time.perf_counter() - started) * 1e3
-        rejected = gate_coarse(coarse.response, coarse.covariance,
-                               p.loop_match_minimum_response_coarse,
-                               p.loop_maximum_variance_coarse)
-        if (rejected is None and verify
-                and coarse.runner_up >= p.loop_match_ambiguity_ratio * coarse.response):
-            rejected = REJECT_AMBIGUOUS
-        fine = None
-        if rejected is None:
-            fine = self._matcher('sequential', threshold).match(
-                node.scan.hits, coarse.pose, reference, penalize=False)
-            if fine.response < p.loop_match_minimum_response_fine:
-                rejected = REJECT_FINE_RESPONSE
+        if match is None:
+            match = self.loop_match(node.scan.hits, node.pose,
+                                    self._reference(chain, node.pose[:2]), threshold)
+        coarse, fine, rejected, search_ms = match
         consistency = {}
         if rejected is None and verify:
             consistency = self._consistency(node_id, chain, fine.pose)

@@ -1,0 +1,104 @@
+"""
+The background loop closer: loop closing off the scan path, as Cartographer does.
+
+Cartographer's local SLAM inserts every scan at once; its global SLAM matches loop
+constraints on a background thread pool and solves the pose graph there, then moves the
+submaps, and the scans inserted meanwhile move with their submap. The same split here, on a
+Mapper made with background_loops: process() matches the scan against the running chain,
+adds the node and queues its loop search; a LoopCloser on another thread runs each queued
+search in Mapper's phases:
+
+(a) under the lock: pick a candidate chain and copy what its match needs (loop_pick);
+(b) outside it: the loop match, coarse and fine (loop_match), the expensive part;
+(c) under the lock: check the chain did not move, judge and link it (loop_finish); an
+    accepted loop hands the pending graph over (PoseGraph.take_pending), iSAM2 solves it
+    outside the lock (solve_taken), and under the lock the poses are applied, nodes added
+    during the solve moved with the newest solved one (apply_solved), and the loop edges
+    the solve contradicts pruned (loop_solved).
+
+Only this thread touches iSAM2 (the scan path only adds pending nodes and edges), so a
+scan waits for the lock at most for a phase's bookkeeping, never for a match or a solve.
+A reader holding the lock sees the graph before or after an update, never half of one.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+import time
+
+from slam_py.core.loop import LoopRecord
+from slam_py.core.mapper import LoopJob, Mapper
+
+
+@dataclass(frozen=True)
+class LoopOutcome:
+    """What one node's loop search did: every candidate's record, pruned edges, timing."""
+
+    node_id: int
+    records: tuple[LoopRecord, ...]
+    pruned_loops: tuple[dict, ...]
+    queued: int  # loop searches still waiting after this one
+    seconds: float  # wall time of the search, its solves included
+    solve_seconds: float  # of which solving outside the lock
+
+
+class LoopCloser:
+    """
+    Runs a background Mapper's queued loop searches, phase by phase, under a lock.
+
+    :param mapper: a Mapper made with background_loops=True.
+    :param lock: the lock every user of the mapper holds (the node's mapper lock).
+    """
+
+    def __init__(self, mapper: Mapper, lock) -> None:
+        self.mapper = mapper
+        self.lock = lock
+
+    def step(self) -> LoopOutcome | None:
+        """Run the oldest queued loop search to its end; None when nothing is queued."""
+        m, lock = self.mapper, self.lock
+        with lock:
+            if not m.loop_queue:
+                return None
+            node_id, threshold = m.loop_queue.popleft()
+            taken = m.graph.take_pending()
+            records, pruned = len(m.loop_records), len(m.pruned_loops)
+        started = time.perf_counter()
+        solving = 0.0
+        m.graph.fold(taken)  # the nodes added since the last search join iSAM2
+        job = LoopJob(node_id, threshold)
+        while True:
+            with lock:
+                snapshot = m.loop_pick(job)
+            if snapshot is None:
+                break
+            match = m.loop_match(*snapshot)
+            with lock:
+                m.loop_finish(job, match)
+                if not job.solve_due:
+                    continue
+                if m.graph.solver != 'isam2':  # a batch solve reads the whole graph
+                    m.apply_poses(m.graph.optimize())
+                    m.loop_solved(job)
+                    continue
+                taken = m.graph.take_pending()
+            began = time.perf_counter()
+            poses = m.graph.solve_taken(taken)
+            solving += time.perf_counter() - began
+            with lock:
+                m.apply_solved(poses)
+                m.loop_solved(job)
+        seconds = time.perf_counter() - started
+        with lock:
+            m.timing['background_loop_search'].append(seconds)
+            m.timing['background_loop_solve'].append(solving)
+            return LoopOutcome(node_id, tuple(m.loop_records[records:]),
+                               tuple(m.pruned_loops[pruned:]), len(m.loop_queue), seconds,
+                               solving)
+
+    def run_all(self) -> list[LoopOutcome]:
+        """Run every queued loop search (tests and offline use); return their outcomes."""
+        outcomes = []
+        while (outcome := self.step()) is not None:
+            outcomes.append(outcome)
+        return outcomes

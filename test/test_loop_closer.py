@@ -1,0 +1,229 @@
+"""The background loop closer (core/loop_closer.py) against inline loop closing."""
+
+import threading
+import time
+
+import numpy as np
+import pytest
+from slam_py.core.loop_closer import LoopCloser
+from slam_py.core.mapper import Mapper
+from slam_py.core.se2 import compose, inverse, relative
+from slam_py.graph import EDGE_LOOP
+from slam_py.params import SlamParams
+from slam_py.sim.lidar import SCAN_360
+from slam_py.sim.metrics import ate_rmse
+from slam_py.sim.scenarios import building_loop, geometry_of
+from slam_py.sim.trajectory import OdometryError
+
+STRONG_DRIFT = OdometryError(scale=0.03, heading_bias=0.02, translation_noise=0.02,
+                             rotation_noise=0.005)
+
+
+@pytest.fixture(scope='module')
+def drive():
+    """Drive the building loop with metres of odometry drift: several loops to close."""
+    return building_loop(SCAN_360, error=STRONG_DRIFT, seed=0)
+
+
+def scans(seq):
+    geometry = geometry_of(seq.model)
+    for i, (stamp, odom, ranges) in enumerate(zip(seq.stamps, seq.odom_poses, seq.ranges)):
+        yield i, (ranges, geometry, odom, stamp)
+
+
+@pytest.fixture(scope='module')
+def inline(drive):
+    """Map the drive offline: loops closed inline, in process()."""
+    mapper = Mapper(SlamParams())
+    taken = [i for i, args in scans(drive) if mapper.process_ranges(*args).accepted]
+    return mapper, taken
+
+
+def record_values(mapper):
+    return [{k: v for k, v in r.as_dict().items() if k != 'search_ms'}
+            for r in mapper.loop_records]
+
+
+def test_background_closer_run_after_each_scan_gives_the_inline_graph(drive, inline):
+    """The phases, run through the loop closer after every scan, build the same graph."""
+    reference, taken = inline
+    assert reference.stats['loop_closures'] >= 2  # there are loops to close
+    mapper = Mapper(SlamParams(), background_loops=True)
+    closer = LoopCloser(mapper, threading.Lock())
+    outcomes = []
+    for _, args in scans(drive):
+        result = mapper.process_ranges(*args)
+        assert not result.loop_candidates  # the scan path searches no loop
+        outcomes += closer.run_all()
+    np.testing.assert_array_equal(mapper.poses(), reference.poses())
+    assert mapper.loop_edges() == reference.loop_edges()
+    assert record_values(mapper) == record_values(reference)
+    assert sum(len(o.records) for o in outcomes) == len(reference.loop_records)
+    np.testing.assert_array_equal(mapper.map_to_odom, reference.map_to_odom)
+    assert mapper.generation == reference.generation
+
+
+def test_scans_added_during_matches_and_solves_move_with_the_solve(drive, inline):
+    """
+    Scans that join while a loop match or a solve runs are kept, and move with the solve.
+
+    The interleaving is made deterministic: the next scans are processed from inside the
+    loop match and the solve, where the scan thread would add them.
+    """
+    reference, _ = inline
+    mapper = Mapper(SlamParams(), background_loops=True)
+    closer = LoopCloser(mapper, threading.Lock())
+    feed = scans(drive)
+    taken = []
+
+    def add_scans(count):
+        for i, args in feed:
+            if mapper.process_ranges(*args).accepted:
+                taken.append(i)
+                count -= 1
+                if count == 0:
+                    return
+
+    match, solve, apply = mapper.loop_match, mapper.graph.solve_taken, mapper.apply_solved
+    carried = []
+
+    def match_while_scanning(*args):
+        add_scans(1)
+        return match(*args)
+
+    def solve_while_scanning(pending):
+        add_scans(3)
+        return solve(pending)
+
+    def apply_and_check(poses):
+        solved = len(poses)
+        before = mapper.poses()
+        apply(poses)
+        after = mapper.poses()
+        if len(after) > solved:  # newer nodes keep their pose relative to the last solved
+            carried.append(len(after) - solved)
+            np.testing.assert_allclose(relative(after[solved - 1], after[solved:]),
+                                       relative(before[solved - 1], before[solved:]),
+                                       atol=1e-9)
+
+    mapper.loop_match, mapper.graph.solve_taken = match_while_scanning, solve_while_scanning
+    mapper.apply_solved = apply_and_check
+    while True:
+        before = len(taken)
+        add_scans(1)
+        closer.run_all()
+        if len(taken) == before:
+            break  # the run is over and every loop search done
+    assert carried and mapper.stats['loop_closures'] >= 2
+    assert len(mapper.graph) == len(mapper.nodes) == len(taken)
+    truth = drive.true_poses[taken]
+    assert ate_rmse(mapper.poses(), truth) <= 0.05  # as good as inline (test_mapper)
+    last = mapper.nodes[-1]
+    np.testing.assert_allclose(mapper.map_to_odom, compose(last.pose, inverse(last.odom_pose)))
+
+
+class OwnedLock:
+    """A lock that knows which thread holds it."""
+
+    def __init__(self):
+        self._lock = threading.Lock()
+        self.owner = None
+
+    def __enter__(self):
+        self._lock.acquire()
+        self.owner = threading.get_ident()
+        return self
+
+    def __exit__(self, *exc):
+        self.owner = None
+        self._lock.release()
+
+    def held(self) -> bool:
+        return self.owner == threading.get_ident()
+
+
+def consistent(mapper) -> list[str]:
+    """Return what in the mapper's state disagrees with itself (empty: consistent)."""
+    problems = []
+    n = len(mapper.nodes)
+    poses = np.array([node.pose for node in mapper.nodes]).reshape(-1, 3)
+    if not np.array_equal(mapper.poses(), poses):
+        problems.append('pose cache')
+    if len(mapper.graph) != n:
+        problems.append('graph size')
+    positions = np.array([node.reference_position(mapper.params.use_scan_barycenter)
+                          for node in mapper.nodes]).reshape(-1, 2)
+    if not np.array_equal(mapper.positions(), positions):
+        problems.append('position cache')
+    if any(not np.array_equal(mapper.index._xy[i], positions[i]) for i in range(n)):
+        problems.append('spatial index')
+    if any(not np.array_equal(s.pose, poses[s.node_id]) for s in mapper.chain):
+        problems.append('running chain')
+    if n and not np.allclose(mapper.map_to_odom, compose(poses[-1], inverse(
+            mapper.nodes[-1].odom_pose))):
+        problems.append('map -> odom')
+    if any(max(e.a, e.b) >= n for e in mapper.graph.edges):
+        problems.append('edge to a missing node')
+    return problems
+
+
+def test_readers_never_see_a_half_applied_update(drive):
+    """Scans, loop closing and a map reader on three threads: every read is consistent."""
+    mapper = Mapper(SlamParams(), background_loops=True)
+    lock = OwnedLock()
+    outside = []  # state changed without the lock
+
+    def guarded(owner, name):
+        original = getattr(owner, name)
+
+        def call(*args, **kwargs):
+            if not lock.held():
+                outside.append(name)
+            return original(*args, **kwargs)
+        setattr(owner, name, call)
+
+    for name in ('apply_poses', 'loop_pick', 'loop_finish', 'loop_solved', 'process_ranges'):
+        guarded(mapper, name)
+    for name in ('add_node', 'add_measured_edge', 'remove_edge', 'take_pending',
+                 'move_pending'):
+        guarded(mapper.graph, name)
+    closer = LoopCloser(mapper, lock)
+    done = threading.Event()
+    reads, problems, errors = [], [], []
+
+    def scan_thread():
+        try:
+            for _, args in scans(drive):
+                with lock:
+                    mapper.process_ranges(*args)
+        except Exception as err:  # reported by the test
+            errors.append(err)
+        finally:
+            done.set()
+
+    def loop_thread():
+        try:
+            while not done.is_set() or mapper.loop_queue:
+                if closer.step() is None:
+                    done.wait(0.005)
+        except Exception as err:
+            errors.append(err)
+
+    def reader():
+        while not done.is_set():
+            with lock:
+                problems.extend(consistent(mapper))
+                mapper.map_snapshot()
+                reads.append(len(mapper.nodes))
+            time.sleep(0.001)  # as the map thread reads now and then, not all the time
+
+    threads = [threading.Thread(target=f) for f in (scan_thread, loop_thread, reader)]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join(timeout=300)
+    assert not errors and not problems and not outside
+    assert len(set(reads)) > 10  # the reader looked many times, while the map grew
+    assert mapper.stats['loop_closures'] >= 1
+    assert any(e.kind == EDGE_LOOP for e in mapper.graph.edges)
+    assert not consistent(mapper)
