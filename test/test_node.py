@@ -21,6 +21,7 @@ import pytest
 import rclpy
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.parameter import Parameter
+from slam_py.core.mapper import Mapper
 from slam_py.core.se2 import compose, relative
 from slam_py.ros.common import MAP_QOS, TF_QOS
 from slam_py.ros.conversions import transform_pose2
@@ -118,7 +119,7 @@ def slam_node(session, processing='async', **overrides):
 
 def run_to_end(session, pub, slam, timeout=90.0):
     assert wait_until(lambda: pub.done, timeout), 'the publisher did not finish'
-    assert wait_until(lambda: slam.queue_length() == 0, 20.0)
+    assert wait_until(lambda: slam.queue_length() == 0 and slam.loops_pending() == 0, 20.0)
     time.sleep(0.5)
 
 
@@ -257,6 +258,38 @@ def test_save_map_pause_and_the_other_services(loop_session, tmp_path):
     assert names['/slam_toolbox/save_map'] == ['slam_toolbox/srv/SaveMap']
     assert names['/slam_toolbox/reset'] == ['slam_toolbox/srv/Reset']
     assert not any('std_srvs' in t for types in names.values() for t in types)
+
+
+def test_scans_go_on_while_a_loop_match_runs(monkeypatch):
+    """A loop match that takes seconds holds up the loop closer only, never the scans."""
+    started, release = threading.Event(), threading.Event()
+    original = Mapper.loop_match
+    nodes = []  # the test's node: other sessions' nodes may still be mapping
+
+    def slow_loop_match(self, *args):
+        if nodes and self is nodes[0].mapper and not started.is_set():
+            started.set()
+            release.wait(30.0)
+        return original(self, *args)
+
+    monkeypatch.setattr(Mapper, 'loop_match', slow_loop_match)
+    session = Session()
+    try:
+        pub = publisher(session, loop=True)
+        slam = slam_node(session, 'sync')
+        nodes.append(slam)
+        assert wait_until(started.is_set, 90.0), 'no loop candidate was matched'
+        accepted = slam.stats['scans_accepted']
+        assert wait_until(lambda: slam.stats['scans_accepted'] >= accepted + 10, 30.0)
+        assert not release.is_set() and slam.loops_pending() >= 1
+        assert slam.queue_length() < 5  # the scans kept up meanwhile
+        release.set()
+        assert wait_until(lambda: slam.mapper.stats['loop_candidates'] > 0, 30.0)
+        assert wait_until(lambda: session.loop_records, 10.0)  # published by the loop thread
+        assert pub.index > 0
+    finally:
+        release.set()
+        session.close()
 
 
 def service_names(session, timeout=5.0):

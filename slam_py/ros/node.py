@@ -3,10 +3,13 @@ The slam_toolbox-compatible node: async_slam_toolbox_node and sync_slam_toolbox_
 
 A lifecycle node, as slam_toolbox's are on Jazzy (see SlamToolboxNode), serving
 slam_toolbox's service types. Threads: rclpy callbacks only store messages (scans into the
-queue, transforms into the TF buffer); one worker thread runs the Mapper on queued scans; a
-timer publishes map -> odom; a map thread, woken every map_update_interval, builds the map
-from a snapshot taken under a short lock and publishes it, so a large map never stalls scan
-processing. The numba kernels release the GIL.
+queue, transforms into the TF buffer); one worker thread runs the Mapper on queued scans
+(match against the running chain, add the node); a loop-closer thread runs each new node's
+loop search and the solves of its loops in the background (core/loop_closer.py, as
+Cartographer does), so a scan never waits for a loop match or a solve; a timer publishes
+map -> odom; a map thread, woken every map_update_interval, builds the map from a snapshot
+taken under a short lock and publishes it, so a large map never stalls scan processing. The
+numba kernels and GTSAM release the GIL.
 """
 
 from __future__ import annotations
@@ -32,6 +35,7 @@ from rclpy.qos import qos_profile_sensor_data
 from sensor_msgs.msg import LaserScan
 from slam_py.core.grid import MapBuilder, OccupancyGrid as CoreGrid
 from slam_py.core.localizer import start_pose
+from slam_py.core.loop_closer import LoopCloser
 from slam_py.core.mapper import Mapper
 from slam_py.core.scan import LaserMount
 from slam_py.core.se2 import z_down
@@ -110,7 +114,8 @@ class SlamToolboxNode(LocalizationSupport, LifecycleNode):
         self._entities: list = []  # what configure made and cleanup destroys
         self._scan_sub = None
         self._running = False
-        self._worker = self._mapper_thread = None
+        self._worker = self._mapper_thread = self._loop_thread = None
+        self._loop_busy = False
         self._paused = False
         change_state = self._service_change_state
         self._answer_transition = change_state.callback
@@ -169,7 +174,7 @@ class SlamToolboxNode(LocalizationSupport, LifecycleNode):
         """Make the mapper, TF buffer, publishers, services and worker threads."""
         p = self.params
         self.tf_buffer = TfBuffer(p.odom_frame, p.base_frame, p.tf_buffer_duration)
-        self.mapper = None if self._localizing else Mapper(p)  # localization: the saved map
+        self.mapper = None if self._localizing else Mapper(p, background_loops=True)
         self._initialpose_sub = None
         self._mapper_lock = threading.Lock()
         self._map_builder = MapBuilder(CoreGrid.from_params(p))
@@ -185,6 +190,7 @@ class SlamToolboxNode(LocalizationSupport, LifecycleNode):
         self._newest_scan_stamp = float('-inf')
         self._last_warn: dict[str, float] = {}
         self._map_due = threading.Event()
+        self._loops_due = threading.Event()
         self._make_interfaces()
         self._load_start_map()
         self._worker = threading.Thread(target=self._work, name='slam_py_scans', daemon=True)
@@ -192,6 +198,9 @@ class SlamToolboxNode(LocalizationSupport, LifecycleNode):
         self._mapper_thread = threading.Thread(target=self._map_work, name='slam_py_map',
                                                daemon=True)
         self._mapper_thread.start()
+        self._loop_thread = threading.Thread(target=self._loop_work, name='slam_py_loops',
+                                             daemon=True)
+        self._loop_thread.start()
         self._configured = True
         self.get_logger().info(
             f'slam_py {self.processing} node configured: mode {p.mode}, scans from '
@@ -250,10 +259,10 @@ class SlamToolboxNode(LocalizationSupport, LifecycleNode):
         if self._configured:
             with self._wake:
                 self._wake.notify_all()
-        for thread in (self._worker, self._mapper_thread):
+        for thread in (self._worker, self._mapper_thread, self._loop_thread):
             if thread is not None:
                 thread.join(timeout=5.0)
-        self._worker = self._mapper_thread = None
+        self._worker = self._mapper_thread = self._loop_thread = None
 
     # -- set-up ------------------------------------------------------------------------------
 
@@ -459,18 +468,57 @@ class SlamToolboxNode(LocalizationSupport, LifecycleNode):
         if not result.accepted:
             return
         self.stats['scans_accepted'] += 1
+        self._loops_due.set()
         ros_stamp = msg.header.stamp
         self.pose_pub.publish(conv.pose_message(
             result.pose, result.covariance, p.map_frame, ros_stamp,
             p.position_covariance_scale, p.yaw_covariance_scale))
-        for record in result.loop_candidates:  # accepted and rejected, with the gate
-            self.loop_pub.publish(String(data=json.dumps(record.as_dict())))
-        for pruned in result.pruned_loops:  # loop edges the back-end switched off
-            self.loop_pub.publish(String(data=json.dumps({'pruned_loop_edge': pruned})))
+        self._publish_loops(result.loop_candidates, result.pruned_loops)  # inline ones
         self._report_localization(result)
         if not p.use_odometry:
             self.tf_pub.publish(TFMessage(transforms=[conv.make_transform(
                 p.odom_frame, p.base_frame, result.odom_pose, ros_stamp)]))
+
+    def _publish_loops(self, records, pruned_loops) -> None:
+        """Publish loop candidates (accepted and rejected, with the gate) and pruned edges."""
+        for record in records:
+            self.loop_pub.publish(String(data=json.dumps(record.as_dict())))
+        for pruned in pruned_loops:  # loop edges the back-end switched off
+            self.loop_pub.publish(String(data=json.dumps({'pruned_loop_edge': pruned})))
+
+    # -- the loop closer: loop searches and solves off the scan path -------------------------
+
+    def _loop_work(self) -> None:
+        """Run the mapper's queued loop searches whenever the scan worker added nodes."""
+        while self._running:
+            if not self._loops_due.wait(0.2):
+                continue
+            self._loops_due.clear()
+            while self._running:
+                mapper = self.mapper
+                if not getattr(mapper, 'background_loops', False):
+                    break  # localization: no loop closing
+                self._loop_busy = True
+                try:
+                    outcome = LoopCloser(mapper, self._mapper_lock).step()
+                except Exception as err:  # keep the node alive; the search is counted
+                    self.stats['loop_searches_failed'] += 1
+                    self.get_logger().error(f'loop closing failed: {err!r}')
+                    continue
+                finally:
+                    self._loop_busy = False
+                if outcome is None:
+                    break
+                self.stats['loop_searches'] += 1
+                self.stats['loop_queue_peak'] = max(self.stats['loop_queue_peak'],
+                                                    outcome.queued + 1)
+                if mapper is self.mapper:  # not a map that reset or deserialize replaced
+                    self._publish_loops(outcome.records, outcome.pruned_loops)
+
+    def loops_pending(self) -> int:
+        """Return the number of loop searches queued or running in the background."""
+        mapper = self.mapper if self._configured else None
+        return len(getattr(mapper, 'loop_queue', ())) + int(self._loop_busy)
 
     def _odometry_at(self, stamp: float):
         """Return True once the TF buffer holds odometry at or after stamp, else None."""
@@ -580,7 +628,7 @@ class SlamToolboxNode(LocalizationSupport, LifecycleNode):
 
     def _restore(self, path: Path, params) -> None:
         record = read_pose_graph(path)  # refuses a bad file before anything changes
-        mapper = Mapper.from_pose_graph(record, params)
+        mapper = Mapper.from_pose_graph(record, params, background_loops=True)
         self._replace_mapper(mapper)
 
     def _replace_mapper(self, mapper: Mapper) -> None:
@@ -650,7 +698,7 @@ class SlamToolboxNode(LocalizationSupport, LifecycleNode):
                                     'service): the saved map is kept')
             response.result = 255  # not RESULT_SUCCESS
             return response
-        self._replace_mapper(Mapper(self.params))
+        self._replace_mapper(Mapper(self.params, background_loops=True))
         self.tf_buffer.clear()
         self._last_scan_stamp = None
         self._paused = bool(request.pause_new_measurements)
