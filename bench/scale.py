@@ -16,16 +16,28 @@ and max milliseconds per accepted scan and per stage:
 
 then nodes, loop edges at the quarter's end, ATE over the whole run and peak RSS.
 
-Run: .venv/bin/python bench/scale.py [--nodes N] [--seed S]
+The live part runs the SLAM node (sync, in this process, launch-free) on the first scans of
+the same run, fed as fast as it keeps up: each scan (with its odometry on /tf) is published
+once the map -> odom carrying the previous scan's stamp has arrived. Per quarter of the
+scans fed: the latency from a scan's publication to the map -> odom publication carrying its
+stamp (wall clock; the run's stamps are simulated time), median, p95 and max; nodes and loop
+closures at the quarter's end and the loop searches still queued behind the background loop
+closer. It is bounded by --live-nodes and --live-seconds; it needs ROS (run it through
+tools/isolated.sh, so that nothing leaves this machine).
+
+Run: tools/isolated.sh .venv/bin/python bench/scale.py [--nodes N] [--seed S]
+         [--live-nodes M] [--live-seconds T] [--part offline|live|both]
 """
 
 from __future__ import annotations
 
 import argparse
+from dataclasses import dataclass
 import datetime
 import os
 import platform
 import resource
+import threading
 import time
 
 import numpy as np
@@ -79,18 +91,32 @@ def _stats(ms: np.ndarray) -> str:
 
 
 def main() -> None:
-    """Map the town and print the per-quarter table."""
+    """Map the town and print the per-quarter tables."""
     parser = argparse.ArgumentParser(description=__doc__.split('\n')[1])
     parser.add_argument('--nodes', type=int, default=10500, help='about this many nodes')
     parser.add_argument('--seed', type=int, default=0)
+    parser.add_argument('--live-nodes', type=int, default=1500,
+                        help='the live node maps at most this many nodes')
+    parser.add_argument('--live-seconds', type=float, default=240.0,
+                        help='the live node is fed for at most this long')
+    parser.add_argument('--part', choices=('offline', 'live', 'both'), default='both')
     args = parser.parse_args()
     print(f'# bench/scale.py  {datetime.date.today()}  {platform.node()}  '
           f'{platform.processor() or platform.machine()}  {os.cpu_count()} cores')
     began = time.perf_counter()
-    seq = street_walk(args.nodes, seed=args.seed)
+    nodes = args.nodes if args.part != 'live' else min(args.nodes, args.live_nodes + 100)
+    seq = street_walk(nodes, seed=args.seed)
     print(f'# street_walk: {len(seq.stamps)} scans of {seq.model.n_beams} beams, '
           f'{len(seq.world.segments)} segments, simulated in '
           f'{time.perf_counter() - began:.0f} s; slam_toolbox default parameters')
+    if args.part != 'live':
+        offline(seq)
+    if args.part != 'offline':
+        live(seq, args.live_nodes, args.live_seconds)
+
+
+def offline(seq) -> None:
+    """Map the run with the Mapper (loops closed inline) and print its table."""
     params = SlamParams()
     began = time.perf_counter()
     mapper, taken, loops_at, stages, map_s, map_at = map_the_run(seq, params)
@@ -116,6 +142,139 @@ def main() -> None:
         f'{loop_edges} |')
     print(f'# ATE {ate:.3f} m; peak RSS {peak_rss_mb():.0f} MB; mapping wall {wall:.0f} s; '
           f'loop closures {mapper.stats["loop_closures"]}, pruned {mapper.stats["loop_pruned"]}')
+
+
+@dataclass
+class LiveRun:
+    """Per scan fed to the live node: latency (s), nodes, loop closures, queued searches."""
+
+    latency: np.ndarray
+    nodes: list[int]
+    loops: list[int]
+    queued: list[int]
+    missed: int
+    ate: float
+    drain_s: float
+
+
+def feed_node(seq, max_nodes: int, max_seconds: float) -> LiveRun:
+    """
+    Run the SLAM node in this process and feed it the run, each scan once the last is done.
+
+    A scan is done when the map -> odom carrying its stamp arrives (the node publishes it
+    every transform_publish_period, stamped transform_timeout ahead), or after 2 s.
+    """
+    import rclpy  # the live part alone needs ROS
+    from rclpy.executors import SingleThreadedExecutor
+    from sensor_msgs.msg import LaserScan
+    from slam_py.ros import conversions as conv
+    from slam_py.ros.common import TF_QOS, TF_STATIC_QOS
+    from slam_py.ros.node import SlamToolboxNode
+    from std_msgs.msg import Header
+    from tf2_msgs.msg import TFMessage
+
+    context = rclpy.context.Context()
+    rclpy.init(context=context)
+    slam = SlamToolboxNode('sync', context=context)
+    feeder = rclpy.create_node('scale_feeder', context=context)
+    lead = slam.params.transform_timeout
+    arrived: dict[float, float] = {}
+    wake = threading.Condition()
+
+    def on_tf(msg):
+        now = time.perf_counter()
+        for t in msg.transforms:
+            if t.header.frame_id == slam.params.map_frame:
+                with wake:
+                    arrived.setdefault(round(conv.stamp_to_seconds(t.header.stamp) - lead, 6),
+                                       now)
+                    wake.notify_all()
+
+    feeder.create_subscription(TFMessage, '/tf', on_tf, TF_QOS)
+    tf_pub = feeder.create_publisher(TFMessage, '/tf', TF_QOS)
+    static_pub = feeder.create_publisher(TFMessage, '/tf_static', TF_STATIC_QOS)
+    scan_pub = feeder.create_publisher(LaserScan, slam.params.scan_topic, 10)
+    executor = SingleThreadedExecutor(context=context)
+    for node in (slam, feeder):
+        executor.add_node(node)
+    spinner = threading.Thread(target=executor.spin, daemon=True)
+    spinner.start()
+    base, odom_frame = slam.params.base_frame, slam.params.odom_frame
+    start = 1.0
+    static_pub.publish(TFMessage(transforms=[conv.make_transform(
+        base, 'laser', (0.0, 0.0, 0.0), conv.seconds_to_stamp(start))]))
+    time.sleep(1.0)  # discovery: the node hears the feeder
+    m = seq.model
+    latency, nodes, loops, queued = [], [], [], []
+    missed = 0
+    deadline = time.perf_counter() + max_seconds
+    for k in range(len(seq.stamps)):
+        if len(slam.mapper.nodes) >= max_nodes or time.perf_counter() > deadline:
+            break
+        t = round(start + float(seq.stamps[k]), 6)
+        stamp = conv.seconds_to_stamp(t)
+        tf_pub.publish(TFMessage(transforms=[conv.make_transform(
+            odom_frame, base, seq.odom_poses[k], stamp)]))
+        scan = LaserScan(header=Header(stamp=stamp, frame_id='laser'),
+                         angle_min=m.angle_min, angle_max=m.angle_max,
+                         angle_increment=m.angle_increment, range_min=m.range_min,
+                         range_max=m.range_max)
+        scan.ranges = np.where(np.isfinite(seq.ranges[k]), seq.ranges[k],
+                               np.inf).astype(np.float32).tolist()
+        sent = time.perf_counter()
+        scan_pub.publish(scan)
+        with wake:
+            got = wake.wait_for(lambda: t in arrived, timeout=2.0)
+        if not got:
+            missed += 1
+            continue
+        latency.append(arrived[t] - sent)
+        nodes.append(len(slam.mapper.nodes))
+        loops.append(slam.mapper.stats['loop_closures'])
+        queued.append(slam.loops_pending())
+    began = time.perf_counter()
+    while slam.loops_pending() and time.perf_counter() - began < 600:
+        time.sleep(0.05)
+    drain = time.perf_counter() - began
+    with slam._mapper_lock:
+        estimate = slam.mapper.poses()
+        stamps = slam.mapper.stamps()
+    taken = np.searchsorted(np.round(start + seq.stamps, 6), np.round(stamps, 6))
+    ate = ate_rmse(estimate, seq.true_poses[taken]) if len(taken) else float('nan')
+    executor.shutdown(timeout_sec=2.0)
+    for node in (feeder, slam):
+        node.destroy_node()
+    context.try_shutdown()
+    return LiveRun(np.array(latency), nodes, loops, queued, missed, ate, drain)
+
+
+def live(seq, max_nodes: int, max_seconds: float) -> None:
+    """Feed the run to the SLAM node as fast as it keeps up; print the latency table."""
+    began = time.perf_counter()
+    run = feed_node(seq, max_nodes, max_seconds)
+    wall = time.perf_counter() - began
+    n = len(run.latency)
+    print(f'# live node (sync, background loop closer): {n} scans fed in {wall:.0f} s, '
+          f'{run.nodes[-1] if n else 0} nodes; latency: scan published -> map -> odom '
+          'carrying its stamp (wall clock)')
+    print('| quarter | scans | nodes | latency ms median / p95 / max | loop closures | '
+          'loop searches queued |')
+    print('|---------|-------|-------|-------------------------------|---------------|'
+          '----------------------|')
+    bounds = [round(k * n / 4) for k in range(5)]
+    for k in range(4):
+        lo, hi = bounds[k], bounds[k + 1]
+        if hi <= lo:
+            continue
+        print(f'| {k + 1} | {hi:5d} | {run.nodes[hi - 1]:5d} | '
+              f'{_stats(run.latency[lo:hi] * 1e3)} | {run.loops[hi - 1]} | '
+              f'{run.queued[hi - 1]} |')
+    if n:
+        print(f'| all | {n:5d} | {run.nodes[-1]:5d} | {_stats(run.latency * 1e3)} | '
+              f'{run.loops[-1]} | max {max(run.queued)} |')
+    print(f'# live: ATE {run.ate:.3f} m after the loop closer caught up ({run.drain_s:.1f} s); '
+          f'scans without a map -> odom in 2 s: {run.missed}; peak RSS {peak_rss_mb():.0f} MB '
+          '(this process: the offline part too)')
 
 
 if __name__ == '__main__':
