@@ -103,6 +103,7 @@ class SpatialIndex:
         self.cell = max(cell, 1e-3)
         self._cells: dict[tuple[int, int], list[int]] = defaultdict(list)
         self._xy: dict[int, np.ndarray] = {}
+        self._keys: dict[int, tuple[int, int]] = {}  # each node's cell
 
     def _key(self, xy) -> tuple[int, int]:
         return int(math.floor(xy[0] / self.cell)), int(math.floor(xy[1] / self.cell))
@@ -110,21 +111,37 @@ class SpatialIndex:
     def add(self, node_id: int, xy: np.ndarray) -> None:
         """Index one node at a position."""
         self._xy[node_id] = np.array(xy, dtype=float)  # a copy: callers pass views
-        self._cells[self._key(xy)].append(node_id)
+        self._keys[node_id] = self._key(xy)
+        self._cells[self._keys[node_id]].append(node_id)
 
     def move(self, node_id: int, xy: np.ndarray) -> None:
         """Re-index one node at a new position."""
-        old = self._key(self._xy[node_id])
+        old = self._keys[node_id]
         new = self._key(xy)
         if old != new:
             self._cells[old].remove(node_id)
             self._cells[new].append(node_id)
+            self._keys[node_id] = new
         self._xy[node_id] = np.array(xy, dtype=float)  # a copy: callers pass views
+
+    def move_many(self, node_ids: np.ndarray, xy: np.ndarray) -> None:
+        """Re-index nodes at new positions (N, 2), as move() one by one, in that order."""
+        xy = np.array(xy, dtype=float)  # a copy: its rows are kept
+        keys = np.floor(xy / self.cell).astype(np.int64).tolist()
+        for node_id, key, row in zip(np.asarray(node_ids).tolist(), keys, xy):
+            new = (key[0], key[1])
+            old = self._keys[node_id]
+            if old != new:
+                self._cells[old].remove(node_id)
+                self._cells[new].append(node_id)
+                self._keys[node_id] = new
+            self._xy[node_id] = row
 
     def rebuild(self, positions: np.ndarray) -> None:
         """Re-index every node at new positions (after an optimisation)."""
         self._cells.clear()
         self._xy.clear()
+        self._keys.clear()
         for node_id, xy in enumerate(positions):
             self.add(node_id, xy)
 

@@ -9,7 +9,8 @@ adds the node and queues its loop search; a LoopCloser on another thread runs ea
 search in Mapper's phases:
 
 (a) under the lock: pick a candidate chain and copy what its match needs (loop_pick);
-(b) outside it: the loop match, coarse and fine (loop_match), the expensive part;
+(b) outside it: the loop match, coarse and fine (loop_match), the expensive part, and
+    the pair checks its link will need (loop_prematch);
 (c) under the lock: check the chain did not move, judge and link it (loop_finish); an
     accepted loop hands the pending graph over (PoseGraph.take_pending), iSAM2 solves it
     outside the lock (solve_taken), and under the lock the poses are applied, nodes added
@@ -73,6 +74,7 @@ class LoopCloser:
             if snapshot is None:
                 break
             match = m.loop_match(*snapshot)
+            m.loop_prematch(job, match)
             with lock:
                 m.loop_finish(job, match)
                 if not job.solve_due:
@@ -86,8 +88,10 @@ class LoopCloser:
             poses = m.graph.solve_taken(taken)
             solving += time.perf_counter() - began
             with lock:
+                began = time.perf_counter()
                 m.apply_solved(poses)
                 m.loop_solved(job)
+                m.timing['background_apply'].append(time.perf_counter() - began)
         seconds = time.perf_counter() - started
         with lock:
             m.timing['background_loop_search'].append(seconds)

@@ -57,6 +57,13 @@ class Node:
     covariance: np.ndarray
     barycenter: np.ndarray  # mean of the hits, base frame
 
+    def moved(self, pose: np.ndarray) -> Node:
+        """Return the node at another pose (dataclasses.replace, without its checks)."""
+        node = object.__new__(Node)
+        node.__dict__.update(self.__dict__)
+        node.__dict__['pose'] = pose
+        return node
+
     def reference_position(self, use_barycenter: bool) -> np.ndarray:
         """Return where the node is for distance tests: its barycentre or its position."""
         if use_barycenter:
@@ -93,6 +100,7 @@ class LoopJob:
     poses: np.ndarray | None = None  # the chain's and the node's poses when picked
     solve_due: bool = False
     accepted: list[LoopRecord] = field(default_factory=list)
+    pairs: dict = field(default_factory=dict)  # (node, pose) -> pair agreement, prematched
 
 
 def weighted_mean(means: list[np.ndarray], covariances: list[np.ndarray]) -> np.ndarray:
@@ -152,7 +160,9 @@ class Mapper:
         self._tracked: list[tuple[float, np.ndarray]] = []  # odometry-free: recent matches
         self._positions = np.zeros((64, 2))  # reference positions, grown by doubling
         self._poses = np.zeros((64, 3))  # every node's pose, as the nodes hold it
+        self._barycenters = np.zeros((64, 2))  # every node's barycentre, base frame
         self._anchor: np.ndarray | None = None  # restored map: where the next scan starts
+        self._pair_memo: dict = {}  # pair agreements the loop closer prematched
 
     # -- matchers ----------------------------------------------------------------------------
 
@@ -427,8 +437,13 @@ class Mapper:
         node_id, chain = job.node_id, job.chain
         if not np.array_equal(self._poses[chain + [node_id]], job.poses):
             job.chains.insert(0, chain)
+            job.pairs = {}
             return None
-        record = self._try_chain(node_id, chain, job.threshold, match)
+        self._pair_memo = job.pairs
+        try:
+            record = self._try_chain(node_id, chain, job.threshold, match)
+        finally:
+            self._pair_memo, job.pairs = {}, {}
         self.loop_records.append(record)
         self.stats['loop_candidates'] += 1
         if not record.accepted:
@@ -443,6 +458,33 @@ class Mapper:
         self.nodes[node_id] = replace(self.nodes[node_id], pose=job.poses[-1])
         self.index.move(node_id, self._store_position(node_id))
         return record
+
+    def loop_prematch(self, job: LoopJob, match: tuple) -> None:
+        """
+        Phase (b), continued: the pair checks _link_loop will ask for, outside the lock.
+
+        The chain's nodes within link distance of the match, closest first, until one
+        agrees (as _link_loop tries them); loop_finish's link then finds them done.
+        """
+        fine, rejected = match[1], match[2]
+        if rejected is not None or not self.params.loop_verification:
+            return
+        limit = self.params.link_scan_maximum_distance ** 2 + LINK_TOLERANCE
+        near = sorted((d, c) for c, d in self._distances(job.chain, job.node_id, fine.pose)
+                      if d * d < limit)
+        for _, candidate in near:
+            agrees = self._pair_agrees(job.node_id, candidate, fine.pose, job.threshold)
+            job.pairs[(candidate, tuple(fine.pose))] = agrees
+            if agrees:
+                return
+
+    def _pair_check(self, node_id: int, other: int, pose: np.ndarray,
+                    threshold: float) -> bool:
+        """Return _pair_agrees, prematched outside the lock (loop_prematch) if it was."""
+        known = self._pair_memo.get((other, tuple(pose)))
+        if known is not None:
+            return known
+        return self._pair_agrees(node_id, other, pose, threshold)
 
     def loop_solved(self, job: LoopJob) -> None:
         """After the solve the accepted loop called for (poses applied): prune, go on."""
@@ -538,7 +580,7 @@ class Mapper:
         near = [(d, c) for c, d in self._distances(chain, node_id, fine.pose) if d * d < limit]
         rejected = REJECT_TOO_FAR if not near else None
         for _, candidate in sorted(near):
-            if not verify or self._pair_agrees(node_id, candidate, fine.pose, threshold):
+            if not verify or self._pair_check(node_id, candidate, fine.pose, threshold):
                 self._link(candidate, node_id, fine.pose, fine.covariance, EDGE_LOOP)
                 rejected = None
                 break
@@ -612,13 +654,19 @@ class Mapper:
         """
         poses = np.asarray(poses, dtype=float).reshape(-1, 3)
         current = self._poses[:len(poses)]
-        changed = np.nonzero((poses != current).any(axis=1))[0]
-        for i in changed:
-            self.nodes[i] = replace(self.nodes[i], pose=poses[i])
-            self.index.move(int(i), self._store_position(int(i)))
-        if len(changed):
-            moved = {int(i): poses[i] for i in changed}
-            self.chain.replace_poses(moved, lambda i, _: self._chain_scan(i))
+        is_changed = (poses != current).any(axis=1)
+        changed = np.nonzero(is_changed)[0]
+        if len(changed):  # array work for all moved nodes at once: a loop moves thousands
+            moved = poses[changed]
+            self._poses[changed] = moved
+            self._positions[changed] = self._reference_positions(changed, moved)
+            nodes = self.nodes
+            for i, pose in zip(changed.tolist(), moved):
+                nodes[i] = nodes[i].moved(pose)
+            self.index.move_many(changed, self._positions[changed])
+            in_chain = {i: poses[i] for i in self.chain.node_ids
+                        if i < len(poses) and is_changed[i]}
+            self.chain.replace_poses(in_chain, lambda i, _: self._chain_scan(i))
             self.generation += 1  # poses moved: the next map request retraces them
         self._tracked = []  # odometry-free tracking restarts from the corrected nodes
 
@@ -675,10 +723,22 @@ class Mapper:
         if node_id >= len(self._positions):
             self._positions = np.vstack([self._positions, np.zeros_like(self._positions)])
             self._poses = np.vstack([self._poses, np.zeros_like(self._poses)])
+            self._barycenters = np.vstack([self._barycenters,
+                                           np.zeros_like(self._barycenters)])
         self._poses[node_id] = self.nodes[node_id].pose
+        self._barycenters[node_id] = self.nodes[node_id].barycenter
         position = self.nodes[node_id].reference_position(self.params.use_scan_barycenter)
         self._positions[node_id] = position
         return position
+
+    def _reference_positions(self, node_ids: np.ndarray, poses: np.ndarray) -> np.ndarray:
+        """Return nodes' reference positions at poses, as Node.reference_position (vectorised)."""
+        if not self.params.use_scan_barycenter:
+            return poses[:, :2].copy()
+        bary = self._barycenters[node_ids]
+        c, s = np.cos(poses[:, 2]), np.sin(poses[:, 2])  # transform_points' arithmetic
+        return np.stack([poses[:, 0] + c * bary[:, 0] - s * bary[:, 1],
+                         poses[:, 1] + s * bary[:, 0] + c * bary[:, 1]], axis=1)
 
     def _chain_scan(self, node_id: int) -> ChainScan:
         """Return a node as a running-chain entry, its hits in the map frame."""
