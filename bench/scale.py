@@ -155,6 +155,7 @@ class LiveRun:
     missed: int
     ate: float
     drain_s: float
+    timing: dict
 
 
 def feed_node(seq, max_nodes: int, max_seconds: float) -> LiveRun:
@@ -245,7 +246,8 @@ def feed_node(seq, max_nodes: int, max_seconds: float) -> LiveRun:
     for node in (feeder, slam):
         node.destroy_node()
     context.try_shutdown()
-    return LiveRun(np.array(latency), nodes, loops, queued, missed, ate, drain)
+    timing = {k: list(v) for k, v in slam.mapper.timing.items()}
+    return LiveRun(np.array(latency), nodes, loops, queued, missed, ate, drain, timing)
 
 
 def live(seq, max_nodes: int, max_seconds: float) -> None:
@@ -272,6 +274,11 @@ def live(seq, max_nodes: int, max_seconds: float) -> None:
     if n:
         print(f'| all | {n:5d} | {run.nodes[-1]:5d} | {_stats(run.latency * 1e3)} | '
               f'{run.loops[-1]} | max {max(run.queued)} |')
+    for key, label in (('background_loop_search', 'loop search (its solves included)'),
+                       ('background_loop_solve', 'solves outside the lock'),
+                       ('background_apply', 'applying a solve, under the lock')):
+        print(f'# live loop closer, {label}: ms median / p95 / max '
+              f'{_stats(np.array(run.timing.get(key, [])) * 1e3)}')
     print(f'# live: ATE {run.ate:.3f} m after the loop closer caught up ({run.drain_s:.1f} s); '
           f'scans without a map -> odom in 2 s: {run.missed}; peak RSS {peak_rss_mb():.0f} MB '
           '(this process: the offline part too)')
