@@ -379,6 +379,17 @@ class Mapper:
                 self._solve_seconds += time.perf_counter() - started
         return job.accepted
 
+    def _candidate_chains(self, node_id: int, after: int) -> list[list[int]]:
+        """Return the candidate chains of a node that start past node `after`."""
+        p = self.params
+        # The chain may also qualify by the path its scans would cover at the filter's
+        # spacing (10 x 0.5 m at the defaults): see loop.candidate_chains.
+        chains = candidate_chains(node_id, self.index, self.adjacency, self.positions(),
+                                  p.loop_search_maximum_distance,
+                                  p.loop_match_minimum_chain_size,
+                                  p.loop_match_minimum_chain_size * p.minimum_travel_distance)
+        return [c for c in chains if c[0] > after]
+
     # The loop search in phases, for the background loop closer (core/loop_closer.py):
     # loop_pick and loop_finish under the Mapper's lock, loop_match (the expensive part)
     # outside it, while new scans keep joining the graph. _close_loops runs them in a row.
@@ -515,17 +526,6 @@ class Mapper:
     def _deferred(self) -> bool:
         """Whether loop closing (and folding the graph into iSAM2) is left to a loop closer."""
         return self.background_loops and self.params.do_loop_closing
-
-    def _candidate_chains(self, node_id: int, after: int) -> list[list[int]]:
-        """Return the candidate chains of a node that start past node `after`."""
-        p = self.params
-        # The chain may also qualify by the path its scans would cover at the filter's
-        # spacing (10 x 0.5 m at the defaults): see loop.candidate_chains.
-        chains = candidate_chains(node_id, self.index, self.adjacency, self.positions(),
-                                  p.loop_search_maximum_distance,
-                                  p.loop_match_minimum_chain_size,
-                                  p.loop_match_minimum_chain_size * p.minimum_travel_distance)
-        return [c for c in chains if c[0] > after]
 
     def _try_chain(self, node_id: int, chain: list[int], threshold: float,
                    match: tuple | None = None) -> LoopRecord:
