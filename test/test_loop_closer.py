@@ -95,10 +95,10 @@ def test_scans_added_during_matches_and_solves_move_with_the_solve(drive, inline
         add_scans(3)
         return solve(pending)
 
-    def apply_and_check(poses):
-        solved = len(poses)
+    def apply_and_check(moved):
+        solved = moved.end
         before = mapper.poses()
-        apply(poses)
+        apply(moved)
         after = mapper.poses()
         if len(after) > solved:  # newer nodes keep their pose relative to the last solved
             carried.append(len(after) - solved)
@@ -182,7 +182,8 @@ def test_readers_never_see_a_half_applied_update(drive):
             return original(*args, **kwargs)
         setattr(owner, name, call)
 
-    for name in ('apply_poses', 'loop_pick', 'loop_finish', 'loop_solved', 'process_ranges'):
+    for name in ('_commit_poses', 'apply_solved', 'loop_pick', 'loop_finish', 'loop_solved',
+                 'process_ranges'):
         guarded(mapper, name)
     for name in ('add_node', 'add_measured_edge', 'remove_edge', 'take_pending',
                  'move_pending'):

@@ -124,18 +124,18 @@ class SpatialIndex:
             self._keys[node_id] = new
         self._xy[node_id] = np.array(xy, dtype=float)  # a copy: callers pass views
 
-    def move_many(self, node_ids: np.ndarray, xy: np.ndarray) -> None:
-        """Re-index nodes at new positions (N, 2), as move() one by one, in that order."""
+    def move_many(self, node_ids: np.ndarray, xy: np.ndarray, old_xy: np.ndarray) -> None:
+        """Re-index nodes (ascending) from old_xy to xy (N, 2), as move() one by one."""
         xy = np.array(xy, dtype=float)  # a copy: its rows are kept
-        keys = np.floor(xy / self.cell).astype(np.int64).tolist()
-        for node_id, key, row in zip(np.asarray(node_ids).tolist(), keys, xy):
-            new = (key[0], key[1])
-            old = self._keys[node_id]
-            if old != new:
-                self._cells[old].remove(node_id)
-                self._cells[new].append(node_id)
-                self._keys[node_id] = new
-            self._xy[node_id] = row
+        new_keys = np.floor(xy / self.cell).astype(np.int64)
+        old_keys = np.floor(np.asarray(old_xy) / self.cell).astype(np.int64)
+        ids = np.asarray(node_ids).tolist()
+        for k in np.nonzero((new_keys != old_keys).any(axis=1))[0].tolist():
+            node_id, new = ids[k], (int(new_keys[k, 0]), int(new_keys[k, 1]))
+            self._cells[self._keys[node_id]].remove(node_id)
+            self._cells[new].append(node_id)
+            self._keys[node_id] = new
+        self._xy.update(zip(ids, xy))
 
     def rebuild(self, positions: np.ndarray) -> None:
         """Re-index every node at new positions (after an optimisation)."""

@@ -13,9 +13,10 @@ search in Mapper's phases:
     the pair checks its link will need (loop_prematch);
 (c) under the lock: check the chain did not move, judge and link it (loop_finish); an
     accepted loop hands the pending graph over (PoseGraph.take_pending), iSAM2 solves it
-    outside the lock (solve_taken), and under the lock the poses are applied, nodes added
-    during the solve moved with the newest solved one (apply_solved), and the loop edges
-    the solve contradicts pruned (loop_solved).
+    and the moved nodes are prepared outside the lock (solve_taken, prepare_poses), and
+    under the lock the poses are applied, nodes added during the solve moved with the
+    newest solved one (apply_solved), and the loop edges the solve contradicts pruned
+    (loop_solved).
 
 Only this thread touches iSAM2 (the scan path only adds pending nodes and edges), so a
 scan waits for the lock at most for a phase's bookkeeping, never for a match or a solve.
@@ -85,11 +86,11 @@ class LoopCloser:
                     continue
                 taken = m.graph.take_pending()
             began = time.perf_counter()
-            poses = m.graph.solve_taken(taken)
+            moved = m.prepare_poses(m.graph.solve_taken(taken))
             solving += time.perf_counter() - began
             with lock:
                 began = time.perf_counter()
-                m.apply_solved(poses)
+                m.apply_solved(moved)
                 m.loop_solved(job)
                 m.timing['background_apply'].append(time.perf_counter() - began)
         seconds = time.perf_counter() - started

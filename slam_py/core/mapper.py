@@ -88,6 +88,18 @@ class ProcessResult:
     pruned_loops: tuple[dict, ...] = field(default_factory=tuple)  # switched off by the back-end
 
 
+@dataclass(frozen=True)
+class MovedNodes:
+    """Nodes moved by a solve, prepared (Mapper.prepare_poses) and not applied yet."""
+
+    ids: np.ndarray  # the nodes that move, ascending
+    poses: np.ndarray  # their new poses
+    positions: np.ndarray  # their new reference positions
+    nodes: list[Node]  # the nodes at their new poses
+    end: int  # the poses covered nodes up to here (exclusive)
+    last: np.ndarray | None  # the new pose of node end - 1
+
+
 @dataclass
 class LoopJob:
     """One node's loop search between its phases (Mapper.loop_pick, loop_finish)."""
@@ -505,22 +517,23 @@ class Mapper:
         newest = self.nodes[-1]
         self.map_to_odom = compose(newest.pose, inverse(newest.odom_pose))
 
-    def apply_solved(self, poses: np.ndarray) -> None:
+    def apply_solved(self, moved: MovedNodes) -> None:
         """
-        Apply a background solve of the first len(poses) nodes, and move the newer ones.
+        Apply a background solve of the first nodes (prepare_poses), and move the newer ones.
 
         The nodes added while the solve ran were matched against a chain in the old poses;
         they move rigidly with the newest solved node, as Cartographer's scans move with
         their submap when the background optimisation moves it.
         """
-        poses = np.asarray(poses, dtype=float).reshape(-1, 3)
-        solved, n = len(poses), len(self.nodes)
+        solved, n = moved.end, len(self.nodes)
+        newer = None
         if n > solved:
-            correction = compose(poses[solved - 1], inverse(self._poses[solved - 1]))
+            correction = compose(moved.last, inverse(self._poses[solved - 1]))
             newer = compose(correction, self._poses[solved:n])
             self.graph.move_pending(dict(zip(range(solved, n), newer)))
-            poses = np.vstack([poses, newer])
-        self.apply_poses(poses)
+        self._commit_poses(moved)
+        if newer is not None:
+            self._commit_poses(self.prepare_poses(newer, start=solved))
 
     @property
     def _deferred(self) -> bool:
@@ -652,20 +665,39 @@ class Mapper:
         Only the nodes the solve moved are touched (iSAM2 updates the part of the graph a
         loop reaches), so a loop closure costs what it moved, not the size of the map.
         """
+        self._commit_poses(self.prepare_poses(poses))
+
+    def prepare_poses(self, poses: np.ndarray, start: int = 0) -> MovedNodes:
+        """
+        Do the work of moving nodes start, start + 1, ... to poses, changing nothing yet.
+
+        Array work for all moved nodes at once (a loop moves thousands); the background
+        loop closer runs it outside the lock, as only it moves existing nodes.
+        """
         poses = np.asarray(poses, dtype=float).reshape(-1, 3)
-        current = self._poses[:len(poses)]
-        is_changed = (poses != current).any(axis=1)
-        changed = np.nonzero(is_changed)[0]
-        if len(changed):  # array work for all moved nodes at once: a loop moves thousands
-            moved = poses[changed]
-            self._poses[changed] = moved
-            self._positions[changed] = self._reference_positions(changed, moved)
+        rows = np.nonzero((poses != self._poses[start:start + len(poses)]).any(axis=1))[0]
+        ids = rows + start
+        moved = poses[rows]
+        positions = self._reference_positions(ids, moved)
+        nodes = [self.nodes[i].moved(pose) for i, pose in zip(ids.tolist(), moved)]
+        return MovedNodes(ids, moved, positions, nodes, start + len(poses),
+                          poses[-1].copy() if len(poses) else None)
+
+    def _commit_poses(self, moved: MovedNodes) -> None:
+        """Apply prepare_poses' work: nodes, caches, index, running chain, generation."""
+        ids = moved.ids
+        if len(ids):
+            self.index.move_many(ids, moved.positions, self._positions[ids])
+            self._poses[ids] = moved.poses
+            self._positions[ids] = moved.positions
             nodes = self.nodes
-            for i, pose in zip(changed.tolist(), moved):
-                nodes[i] = nodes[i].moved(pose)
-            self.index.move_many(changed, self._positions[changed])
-            in_chain = {i: poses[i] for i in self.chain.node_ids
-                        if i < len(poses) and is_changed[i]}
+            for i, node in zip(ids.tolist(), moved.nodes):
+                nodes[i] = node
+            in_chain = {}
+            for i in self.chain.node_ids:
+                k = int(np.searchsorted(ids, i))
+                if k < len(ids) and ids[k] == i:
+                    in_chain[i] = moved.poses[k]
             self.chain.replace_poses(in_chain, lambda i, _: self._chain_scan(i))
             self.generation += 1  # poses moved: the next map request retraces them
         self._tracked = []  # odometry-free tracking restarts from the corrected nodes
