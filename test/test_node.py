@@ -119,7 +119,7 @@ def slam_node(session, processing='async', **overrides):
 
 def run_to_end(session, pub, slam, timeout=90.0):
     assert wait_until(lambda: pub.done, timeout), 'the publisher did not finish'
-    assert wait_until(lambda: slam.queue_length() == 0 and slam.loops_pending() == 0, 20.0)
+    assert wait_until(slam.idle, 20.0)
     time.sleep(0.5)
 
 

@@ -115,7 +115,7 @@ class SlamToolboxNode(LocalizationSupport, LifecycleNode):
         self._scan_sub = None
         self._running = False
         self._worker = self._mapper_thread = self._loop_thread = None
-        self._loop_busy = False
+        self._loop_busy = self._scan_busy = False
         self._paused = False
         change_state = self._service_change_state
         self._answer_transition = change_state.callback
@@ -398,12 +398,15 @@ class SlamToolboxNode(LocalizationSupport, LifecycleNode):
                     self._wake.wait(0.2)
                 if not self._running:
                     return
+                self._scan_busy = True  # before the queue shrinks: idle() never misses it
                 msg = self._queue.popleft()
             try:
                 self._process(msg)
             except Exception as err:  # keep the node alive; a bad scan is counted
                 self.stats['scans_failed'] += 1
                 self.get_logger().error(f'scan processing failed: {err!r}')
+            finally:
+                self._scan_busy = False
 
     def _warn(self, key: str, text: str) -> None:
         now = time.monotonic()
@@ -514,6 +517,11 @@ class SlamToolboxNode(LocalizationSupport, LifecycleNode):
                                                     outcome.queued + 1)
                 if mapper is self.mapper:  # not a map that reset or deserialize replaced
                     self._publish_loops(outcome.records, outcome.pruned_loops)
+
+    def idle(self) -> bool:
+        """Return whether every received scan and its loop search has been processed."""
+        scans_done = self.queue_length() == 0 and not self._scan_busy
+        return scans_done and self.loops_pending() == 0  # a done scan queued its search
 
     def loops_pending(self) -> int:
         """Return the number of loop searches queued or running in the background."""
