@@ -14,7 +14,7 @@ The occupancy grid is built on request, off the scan path.
 
 from __future__ import annotations
 
-from collections import Counter, defaultdict
+from collections import Counter, defaultdict, deque
 from dataclasses import dataclass, field, replace
 import logging
 import time
@@ -57,6 +57,13 @@ class Node:
     response: float
     covariance: np.ndarray
     barycenter: np.ndarray  # mean of the hits, base frame
+
+    def moved(self, pose: np.ndarray) -> Node:
+        """Return the node at another pose (dataclasses.replace, without its checks)."""
+        node = object.__new__(Node)
+        node.__dict__.update(self.__dict__)
+        node.__dict__['pose'] = pose
+        return node
 
     def reference_position(self, use_barycenter: bool) -> np.ndarray:
         """Return where the node is for distance tests: its barycentre or its position."""
@@ -108,6 +115,33 @@ def _within(a: np.ndarray, b: np.ndarray, distinct: tuple[float, float]) -> bool
     return bool(moved <= distinct[0] and turned <= distinct[1])
 
 
+@dataclass(frozen=True)
+class MovedNodes:
+    """Nodes moved by a solve, prepared (Mapper.prepare_poses) and not applied yet."""
+
+    ids: np.ndarray  # the nodes that move, ascending
+    poses: np.ndarray  # their new poses
+    positions: np.ndarray  # their new reference positions
+    nodes: list[Node]  # the nodes at their new poses
+    end: int  # the poses covered nodes up to here (exclusive)
+    last: np.ndarray | None  # the new pose of node end - 1
+
+
+@dataclass
+class LoopJob:
+    """One node's loop search between its phases (Mapper.loop_pick, loop_finish)."""
+
+    node_id: int
+    threshold: float
+    chains: list[list[int]] | None = None  # candidates left; None: to be found
+    after: int = -1  # candidates start past this node
+    chain: list[int] = field(default_factory=list)  # the chain being matched
+    poses: np.ndarray | None = None  # the chain's and the node's poses when picked
+    solve_due: bool = False
+    accepted: list[LoopRecord] = field(default_factory=list)
+    pairs: dict = field(default_factory=dict)  # (node, pose) -> pair agreement, prematched
+
+
 def weighted_mean(means: list[np.ndarray], covariances: list[np.ndarray]) -> np.ndarray:
     """Karto's ComputeWeightedMean: information-weighted positions, circular mean heading."""
     inverses = [np.linalg.inv(c) for c in covariances]
@@ -132,12 +166,18 @@ class Mapper:
     :param solver: 'isam2' or 'batch', how loop closures are solved (graph.py).
     :param branch_and_bound: search the loop window by branch and bound (exact) rather than
         exhaustively.
+    :param background_loops: leave loop closing to a background loop closer
+        (core/loop_closer.py): process() queues each node's loop search in loop_queue and
+        does not fold the graph into iSAM2 (the loop closer does); off, process() closes
+        loops inline, the same phases in a row (offline replay, benchmarks, tests).
     """
 
     def __init__(self, params: SlamParams = SlamParams(), *, solver: str = 'isam2',
-                 branch_and_bound: bool = True) -> None:
+                 branch_and_bound: bool = True, background_loops: bool = False) -> None:
         self.params = params
         self.branch_and_bound = branch_and_bound
+        self.background_loops = background_loops
+        self.loop_queue: deque[tuple[int, float]] = deque()  # (node, range threshold)
         self.filter = ScanFilter.from_params(params)
         self.chain = RunningChain(params.scan_buffer_size,
                                   params.scan_buffer_maximum_scan_distance)
@@ -159,7 +199,9 @@ class Mapper:
         self._tracked: list[tuple[float, np.ndarray]] = []  # odometry-free: recent matches
         self._positions = np.zeros((64, 2))  # reference positions, grown by doubling
         self._poses = np.zeros((64, 3))  # every node's pose, as the nodes hold it
+        self._barycenters = np.zeros((64, 2))  # every node's barycentre, base frame
         self._anchor: np.ndarray | None = None  # restored map: where the next scan starts
+        self._pair_memo: dict = {}  # pair agreements the loop closer prematched
 
     # -- matchers ----------------------------------------------------------------------------
 
@@ -287,7 +329,8 @@ class Mapper:
             self.graph.set_initial(node_id, self.nodes[node_id].pose)
             self._store_position(node_id)
         started = time.perf_counter()
-        self.graph.update()
+        if not self._deferred:  # in the background the loop closer folds the graph
+            self.graph.update()
         self.timing['graph_update'].append(time.perf_counter() - started)
         self.chain.add(self._chain_scan(node_id))
         self.index.add(node_id, self._positions[node_id])
@@ -295,7 +338,9 @@ class Mapper:
         # 4. Loop closure.
         closures = []
         self._solve_seconds = 0.0
-        if self.params.do_loop_closing and node_id > 0:
+        if self._deferred and node_id > 0:
+            self.loop_queue.append((node_id, threshold))
+        elif self.params.do_loop_closing and node_id > 0:
             started = time.perf_counter()
             closures = self._close_loops(node_id, threshold)
             self.timing['loop_search'].append(time.perf_counter() - started)
@@ -381,25 +426,15 @@ class Mapper:
         pass already linked to the one just closed is the scan's own past now, not a new
         loop (and not another solve).
         """
-        accepted = []
-        chains = self._candidate_chains(node_id, after=-1)
-        while chains:
-            chain = chains.pop(0)
-            record = self._try_chain(node_id, chain, threshold)
-            self.loop_records.append(record)
-            self.stats['loop_candidates'] += 1
-            if not record.accepted:
-                self.stats[f'loop_rejected_{record.rejected_by}'] += 1
-                continue
-            accepted.append(record)
-            self.stats['loop_closures'] += 1
-            started = time.perf_counter()
-            self.apply_poses(self.graph.optimize())
-            if self.params.loop_verification:
-                self.prune_loops(node_id)
-            self._solve_seconds += time.perf_counter() - started
-            chains = self._candidate_chains(node_id, after=chain[-1])
-        return accepted
+        job = LoopJob(node_id, threshold)
+        while (snapshot := self.loop_pick(job)) is not None:  # the loop closer's phases
+            self.loop_finish(job, self.loop_match(*snapshot))  # in a row
+            if job.solve_due:
+                started = time.perf_counter()
+                self.apply_poses(self.graph.optimize())
+                self.loop_solved(job)
+                self._solve_seconds += time.perf_counter() - started
+        return job.accepted
 
     def _candidate_chains(self, node_id: int, after: int) -> list[list[int]]:
         """Return the candidate chains of a node that start past node `after`."""
@@ -412,16 +447,44 @@ class Mapper:
                                   p.loop_match_minimum_chain_size * p.minimum_travel_distance)
         return [c for c in chains if c[0] > after]
 
-    def _try_chain(self, node_id: int, chain: list[int], threshold: float) -> LoopRecord:
-        """Match one candidate chain through the gates and link it if it passes them all."""
+    # The loop search in phases, for the background loop closer (core/loop_closer.py):
+    # loop_pick and loop_finish under the Mapper's lock, loop_match (the expensive part)
+    # outside it, while new scans keep joining the graph. _close_loops runs them in a row.
+
+    def loop_pick(self, job: LoopJob) -> tuple | None:
+        """
+        Phase (a): take the job's next candidate chain; return what its match needs.
+
+        Returns (hits, pose, reference, threshold, node, chain), copies the match may use
+        outside the lock, or None once no candidate is left. Candidates are found when the
+        job starts and again after each accepted loop, past the closed chain (see
+        _close_loops).
+        """
+        if job.chains is None:
+            job.chains = self._candidate_chains(job.node_id, after=job.after)
+        if not job.chains:
+            return None
+        job.chain = job.chains.pop(0)
+        node = self.nodes[job.node_id]
+        job.poses = self._poses[job.chain + [job.node_id]].copy()
+        reference = self._reference(job.chain, node.pose[:2])
+        return (node.scan.hits, node.pose.copy(), reference, job.threshold, job.node_id,
+                list(job.chain))
+
+    def loop_match(self, hits: np.ndarray, pose: np.ndarray, reference: np.ndarray,
+                   threshold: float, node_id: int, chain: list[int]) -> tuple:
+        """
+        Phase (b): match a scan against a chain; (coarse, fine, rejected, search_ms, wide).
+
+        An ambiguous match is tried again as a wide view (_wide_match), which reads older
+        nodes only: the loop closer is the only one that moves them.
+        """
         p = self.params
         verify = p.loop_verification
-        node = self.nodes[node_id]
         started = time.perf_counter()
-        reference = self._reference(chain, node.pose[:2])
         distinct = (p.loop_match_ambiguity_distance, p.loop_match_ambiguity_angle)
         coarse = self._matcher('loop', threshold).match(
-            node.scan.hits, node.pose, reference, penalize=False, refine=False,
+            hits, pose, reference, penalize=False, refine=False,
             branch_and_bound=self.branch_and_bound, distinct=distinct if verify else None)
         search_ms = (time.perf_counter() - started) * 1e3
         rejected = gate_coarse(coarse.response, coarse.covariance,
@@ -439,11 +502,120 @@ class Mapper:
         if rejected is None:
             start = coarse.pose if wide is None else wide.pose
             fine = self._matcher('sequential', threshold).match(
-                node.scan.hits, start, reference, penalize=False)
+                hits, start, reference, penalize=False)
             if fine.response < p.loop_match_minimum_response_fine:
                 rejected = REJECT_FINE_RESPONSE
             elif wide is not None and not _within(fine.pose, wide.pose, distinct):
                 rejected = REJECT_AMBIGUOUS  # the scan alone slid away from the wide match
+        return coarse, fine, rejected, search_ms, wide
+
+    def loop_finish(self, job: LoopJob, match: tuple) -> LoopRecord | None:
+        """
+        Phase (c): judge and link the matched chain; record it; say if a solve is due.
+
+        If the chain or the scan moved since loop_pick (not by the loop closer itself,
+        which solves between a chain's phases, but by a restored or reset graph), the
+        match is stale: the chain goes back to the front of the job and None is returned.
+        """
+        node_id, chain = job.node_id, job.chain
+        if not np.array_equal(self._poses[chain + [node_id]], job.poses):
+            job.chains.insert(0, chain)
+            job.pairs = {}
+            return None
+        self._pair_memo = job.pairs
+        try:
+            record = self._try_chain(node_id, chain, job.threshold, match)
+        finally:
+            self._pair_memo, job.pairs = {}, {}
+        self.loop_records.append(record)
+        self.stats['loop_candidates'] += 1
+        if not record.accepted:
+            self.stats[f'loop_rejected_{record.rejected_by}'] += 1
+            return record
+        job.accepted.append(record)
+        self.stats['loop_closures'] += 1
+        job.solve_due, job.chains, job.after = True, None, chain[-1]
+        # _link_loop moved the scan to its loop match (Karto); its edge is measured now, so
+        # it waits at its old pose and moves with everything else when the solve is applied
+        # (the same solve: the graph already holds the node): no reader sees it moved alone.
+        self.nodes[node_id] = replace(self.nodes[node_id], pose=job.poses[-1])
+        self.index.move(node_id, self._store_position(node_id))
+        return record
+
+    def loop_prematch(self, job: LoopJob, match: tuple) -> None:
+        """
+        Phase (b), continued: the pair checks _link_loop will ask for, outside the lock.
+
+        The chain's nodes within link distance of the match, closest first, until one
+        agrees (as _link_loop tries them); loop_finish's link then finds them done.
+        """
+        fine, rejected, wide = match[1], match[2], match[4]
+        if rejected is not None or not self.params.loop_verification:
+            return
+        limit = self.params.link_scan_maximum_distance ** 2 + LINK_TOLERANCE
+        near = sorted((d, c) for c, d in self._distances(job.chain, job.node_id, fine.pose)
+                      if d * d < limit)
+        for _, candidate in near:
+            agrees = self._pair_agrees(job.node_id, candidate, fine.pose, job.threshold,
+                                       None if wide is None else wide.query)
+            job.pairs[(candidate, tuple(fine.pose))] = agrees
+            if agrees:
+                return
+
+    def _pair_check(self, node_id: int, other: int, pose: np.ndarray, threshold: float,
+                    wide_query: np.ndarray | None = None) -> bool:
+        """Return _pair_agrees, prematched outside the lock (loop_prematch) if it was."""
+        known = self._pair_memo.get((other, tuple(pose)))
+        if known is not None:
+            return known
+        return self._pair_agrees(node_id, other, pose, threshold, wide_query)
+
+    def loop_solved(self, job: LoopJob) -> None:
+        """After the solve the accepted loop called for (poses applied): prune, go on."""
+        job.solve_due = False
+        if self.params.loop_verification:
+            self.prune_loops(job.node_id)
+        newest = self.nodes[-1]
+        self.map_to_odom = compose(newest.pose, inverse(newest.odom_pose))
+
+    def apply_solved(self, moved: MovedNodes) -> None:
+        """
+        Apply a background solve of the first nodes (prepare_poses), and move the newer ones.
+
+        The nodes added while the solve ran were matched against a chain in the old poses;
+        they move rigidly with the newest solved node, as Cartographer's scans move with
+        their submap when the background optimisation moves it.
+        """
+        solved, n = moved.end, len(self.nodes)
+        newer = None
+        if n > solved:
+            correction = compose(moved.last, inverse(self._poses[solved - 1]))
+            newer = compose(correction, self._poses[solved:n])
+            self.graph.move_pending(dict(zip(range(solved, n), newer)))
+        self._commit_poses(moved)
+        if newer is not None:
+            self._commit_poses(self.prepare_poses(newer, start=solved))
+
+    @property
+    def _deferred(self) -> bool:
+        """Whether loop closing (and folding the graph into iSAM2) is left to a loop closer."""
+        return self.background_loops and self.params.do_loop_closing
+
+    def _try_chain(self, node_id: int, chain: list[int], threshold: float,
+                   match: tuple | None = None) -> LoopRecord:
+        """
+        Match one candidate chain through the gates and link it if it passes them all.
+
+        :param match: loop_match's result for the chain, if it was matched already.
+        """
+        p = self.params
+        verify = p.loop_verification
+        node = self.nodes[node_id]
+        if match is None:
+            match = self.loop_match(node.scan.hits, node.pose,
+                                    self._reference(chain, node.pose[:2]), threshold,
+                                    node_id, chain)
+        coarse, fine, rejected, search_ms, wide = match
         consistency = {}
         if rejected is None and verify:
             consistency = self._consistency(node_id, chain, fine.pose)
@@ -479,7 +651,7 @@ class Mapper:
         length metres of path beyond start.
         """
         run, travelled, node = [], 0.0, start
-        while 0 <= node + step < stop and node + step in self.adjacency[node]:
+        while 0 <= node + step < stop and node + step in self.adjacency.get(node, ()):
             travelled += float(np.hypot(*(self._poses[node + step, :2] - self._poses[node, :2])))
             if travelled > length:
                 break
@@ -547,8 +719,8 @@ class Mapper:
         near = [(d, c) for c, d in self._distances(chain, node_id, fine.pose) if d * d < limit]
         rejected = REJECT_TOO_FAR if not near else None
         for _, candidate in sorted(near):
-            if not verify or self._pair_agrees(node_id, candidate, fine.pose, threshold,
-                                               wide_query):
+            if not verify or self._pair_check(node_id, candidate, fine.pose, threshold,
+                                              wide_query):
                 self._link(candidate, node_id, fine.pose, fine.covariance, EDGE_LOOP)
                 rejected = None
                 break
@@ -630,15 +802,40 @@ class Mapper:
         Only the nodes the solve moved are touched (iSAM2 updates the part of the graph a
         loop reaches), so a loop closure costs what it moved, not the size of the map.
         """
+        self._commit_poses(self.prepare_poses(poses))
+
+    def prepare_poses(self, poses: np.ndarray, start: int = 0) -> MovedNodes:
+        """
+        Do the work of moving nodes start, start + 1, ... to poses, changing nothing yet.
+
+        Array work for all moved nodes at once (a loop moves thousands); the background
+        loop closer runs it outside the lock, as only it moves existing nodes.
+        """
         poses = np.asarray(poses, dtype=float).reshape(-1, 3)
-        current = self._poses[:len(poses)]
-        changed = np.nonzero((poses != current).any(axis=1))[0]
-        for i in changed:
-            self.nodes[i] = replace(self.nodes[i], pose=poses[i])
-            self.index.move(int(i), self._store_position(int(i)))
-        if len(changed):
-            moved = {int(i): poses[i] for i in changed}
-            self.chain.replace_poses(moved, lambda i, _: self._chain_scan(i))
+        rows = np.nonzero((poses != self._poses[start:start + len(poses)]).any(axis=1))[0]
+        ids = rows + start
+        moved = poses[rows]
+        positions = self._reference_positions(ids, moved)
+        nodes = [self.nodes[i].moved(pose) for i, pose in zip(ids.tolist(), moved)]
+        return MovedNodes(ids, moved, positions, nodes, start + len(poses),
+                          poses[-1].copy() if len(poses) else None)
+
+    def _commit_poses(self, moved: MovedNodes) -> None:
+        """Apply prepare_poses' work: nodes, caches, index, running chain, generation."""
+        ids = moved.ids
+        if len(ids):
+            self.index.move_many(ids, moved.positions, self._positions[ids])
+            self._poses[ids] = moved.poses
+            self._positions[ids] = moved.positions
+            nodes = self.nodes
+            for i, node in zip(ids.tolist(), moved.nodes):
+                nodes[i] = node
+            in_chain = {}
+            for i in self.chain.node_ids:
+                k = int(np.searchsorted(ids, i))
+                if k < len(ids) and ids[k] == i:
+                    in_chain[i] = moved.poses[k]
+            self.chain.replace_poses(in_chain, lambda i, _: self._chain_scan(i))
             self.generation += 1  # poses moved: the next map request retraces them
         self._tracked = []  # odometry-free tracking restarts from the corrected nodes
 
@@ -695,10 +892,22 @@ class Mapper:
         if node_id >= len(self._positions):
             self._positions = np.vstack([self._positions, np.zeros_like(self._positions)])
             self._poses = np.vstack([self._poses, np.zeros_like(self._poses)])
+            self._barycenters = np.vstack([self._barycenters,
+                                           np.zeros_like(self._barycenters)])
         self._poses[node_id] = self.nodes[node_id].pose
+        self._barycenters[node_id] = self.nodes[node_id].barycenter
         position = self.nodes[node_id].reference_position(self.params.use_scan_barycenter)
         self._positions[node_id] = position
         return position
+
+    def _reference_positions(self, node_ids: np.ndarray, poses: np.ndarray) -> np.ndarray:
+        """Return nodes' reference positions at poses, as Node.reference_position (vectorised)."""
+        if not self.params.use_scan_barycenter:
+            return poses[:, :2].copy()
+        bary = self._barycenters[node_ids]
+        c, s = np.cos(poses[:, 2]), np.sin(poses[:, 2])  # transform_points' arithmetic
+        return np.stack([poses[:, 0] + c * bary[:, 0] - s * bary[:, 1],
+                         poses[:, 1] + s * bary[:, 0] + c * bary[:, 1]], axis=1)
 
     def _chain_scan(self, node_id: int) -> ChainScan:
         """Return a node as a running-chain entry, its hits in the map frame."""
