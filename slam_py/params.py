@@ -15,7 +15,7 @@ import logging
 import math
 import os
 import re
-from typing import Any, Iterable, Mapping
+from typing import Any, Collection, Iterable, Mapping
 
 from slam_py.errors import InputError, os_problem, shown
 import yaml
@@ -407,7 +407,7 @@ class SlamParams:
         """Return a copy with some values changed, validated like a file."""
         values = self.as_dict()
         values.update(changes)
-        return make_params(values)
+        return make_params(values, noted=changes)
 
     def as_dict(self) -> dict[str, Any]:
         """Return every parameter's value by name."""
@@ -423,7 +423,8 @@ SPECS: tuple[ParamSpec, ...] = tuple(
 SPEC_BY_NAME: dict[str, ParamSpec] = {s.name: s for s in SPECS}
 
 
-def make_params(values: Mapping[str, Any], *, source: str = 'parameters') -> SlamParams:
+def make_params(values: Mapping[str, Any], *, source: str = 'parameters',
+                noted: Collection[str] | None = None) -> SlamParams:
     """
     Validate parameter values and return them as SlamParams.
 
@@ -434,15 +435,18 @@ def make_params(values: Mapping[str, Any], *, source: str = 'parameters') -> Sla
 
     :param values: parameter name to value; names missing keep their defaults.
     :param source: what the values came from, for messages (a file name).
+    :param noted: the names the three notes above may name (all when None): replace() notes
+        only the values it changes, not every default it carries along.
     """
-    unknown = sorted(k for k in values if k not in SPEC_BY_NAME and k not in ROS_STANDARD_KEYS)
+    named = values.keys() if noted is None else [k for k in values if k in noted]
+    unknown = sorted(k for k in named if k not in SPEC_BY_NAME and k not in ROS_STANDARD_KEYS)
     if unknown:
         _LOG.warning('%s: unknown parameters ignored: %s', source, ', '.join(unknown))
-    cpp_only = sorted(k for k in values if k in SPEC_BY_NAME and SPEC_BY_NAME[k].cpp_only)
+    cpp_only = sorted(k for k in named if k in SPEC_BY_NAME and SPEC_BY_NAME[k].cpp_only)
     if cpp_only:
         _LOG.info('%s: slam_toolbox C++ options accepted with no effect in slam_py: %s',
                   source, ', '.join(cpp_only))
-    lifelong = sorted(k for k in values if k in SPEC_BY_NAME and SPEC_BY_NAME[k].group == LIFELONG)
+    lifelong = sorted(k for k in named if k in SPEC_BY_NAME and SPEC_BY_NAME[k].group == LIFELONG)
     if lifelong:
         _LOG.warning('%s: accepted and not used (lifelong mapping is not implemented in '
                      'slam_py): %s', source, ', '.join(lifelong))

@@ -181,6 +181,14 @@ def test_lifelong_parameters_give_one_warning(caplog):
     with caplog.at_level(logging.INFO, logger='slam_py'):
         make_params({'resolution': 0.1})
     assert not caplog.records
+    # replace() carries every default along and notes only the values it changes
+    with caplog.at_level(logging.INFO, logger='slam_py'):
+        changed = params.replace(resolution=0.05)
+    assert changed.lifelong_iou_match == 0.5 and not caplog.records
+    with caplog.at_level(logging.INFO, logger='slam_py'):
+        params.replace(lifelong_candidates_scale=0.05)
+    warnings = [r.getMessage() for r in caplog.records if r.levelno == logging.WARNING]
+    assert len(warnings) == 1 and warnings[0].endswith(': lifelong_candidates_scale')
 
 
 def test_wildcard_and_node_sections_merge():
