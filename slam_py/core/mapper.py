@@ -680,7 +680,10 @@ class Mapper:
         """
         p = self.params
         node = self.nodes[node_id]
-        past = self._own_past(node_id, p.loop_match_wide_view_distance)
+        # The query's past stays newer than the chain: a short loop's own past would reach
+        # back into the chain, and the chain's scans would then match themselves.
+        past = [i for i in self._own_past(node_id, p.loop_match_wide_view_distance)
+                if i > chain[-1]]
         parts = [node.scan.hits]
         for other in past:
             parts.append(transform_points(relative(node.pose, self.nodes[other].pose),
