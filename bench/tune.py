@@ -31,7 +31,7 @@ import time
 
 import numpy as np
 from slam_py.batch import ray_init
-from slam_py.sim.scenarios import offset_revisit, write_sim_recording, write_truth
+from slam_py.sim.scenarios import write_offset_revisits
 from slam_py.tune import tune
 
 VARY = {'loop_search_maximum_distance': [1.0, 3.0],
@@ -56,13 +56,7 @@ def main() -> None:
     args = parser.parse_args()
     with tempfile.TemporaryDirectory(prefix='bench-tune-') as tmp:
         folder = Path(tmp)
-        bags, truths = [], []
-        for seed in (0, 1):
-            seq = offset_revisit(seed=seed)
-            write_sim_recording(seq, folder / f'room{seed}')
-            write_truth(seq, folder / f'room{seed}.tum')
-            bags.append(folder / f'room{seed}')
-            truths.append(str(folder / f'room{seed}.tum'))
+        bags, truths = write_offset_revisits(folder)
         sweep(bags, truths, folder / 'warm', 1, None)  # numba's cache filled once
         configs = [('local', 1, None), ('local', 2, None), ('ray local', 2, 'local')]
         results = {(name, workers): ([], []) for name, workers, _ in configs}

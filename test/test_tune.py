@@ -9,7 +9,7 @@ import pytest
 from slam_py.batch import Job, RowRecords, run_batch, STATUS_TIMEOUT
 from slam_py.cli import main
 from slam_py.sim.scenarios import (
-    corridor_revisit, offset_revisit, write_sim_recording, write_truth)
+    corridor_revisit, write_offset_revisits, write_sim_recording)
 from slam_py.tune import parse_vary, summarize, tune
 
 # Only the loop search radius decides the loop count here: the revisit runs 1.4 m beside
@@ -22,15 +22,7 @@ TIMING = ('scan_ms_median', 'scan_ms_p95', 'wall_s')
 @pytest.fixture(scope='module')
 def recordings(tmp_path_factory):
     """Write two small runs of the offset revisit (two seeds) with their ground truth."""
-    folder = tmp_path_factory.mktemp('recordings')
-    bags, truths = [], []
-    for seed in (0, 1):
-        seq = offset_revisit(seed=seed)
-        write_sim_recording(seq, folder / f'room{seed}')
-        write_truth(seq, folder / f'room{seed}.tum')
-        bags.append(folder / f'room{seed}')
-        truths.append(str(folder / f'room{seed}.tum'))
-    return bags, truths
+    return write_offset_revisits(tmp_path_factory.mktemp('recordings'))
 
 
 @pytest.fixture(scope='module')

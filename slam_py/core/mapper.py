@@ -225,11 +225,15 @@ class Mapper:
         key = ('wide', range_threshold)
         if key not in self._matchers:
             p = self.params
-            config = MatcherConfig.loop(p, range_threshold + p.loop_match_wide_view_distance
-                                        + 0.5 * p.loop_search_space_dimension)
+            config = MatcherConfig.loop(p, range_threshold + self._wide_reach())
             self._matchers[key] = CorrelativeScanMatcher(
                 replace(config, resolution=2.0 * config.resolution))
         return self._matchers[key]
+
+    def _wide_reach(self) -> float:
+        """Return how far (m) a wide view's query reaches from its scan, plus the window."""
+        p = self.params
+        return p.loop_match_wide_view_distance + 0.5 * p.loop_search_space_dimension
 
     def _reference(self, node_ids, viewpoint: np.ndarray) -> np.ndarray:
         """Return the map-frame hits of nodes that face the viewpoint."""
@@ -688,7 +692,7 @@ class Mapper:
         for other in past:
             parts.append(transform_points(relative(node.pose, self.nodes[other].pose),
                                           self.nodes[other].scan.hits))
-        reach = p.loop_match_wide_view_distance + 0.5 * p.loop_search_space_dimension
+        reach = self._wide_reach()
         stop = min(past) if past else node_id  # never the query's own scans
         pass_ids = (self._path_run(chain[0], -1, reach, stop)[::-1] + list(chain)
                     + self._path_run(chain[-1], 1, reach, stop))
@@ -750,9 +754,8 @@ class Mapper:
             pair = self._wide_matcher(threshold).match(
                 wide_query, pose, reference, penalize=False, refine=False,
                 branch_and_bound=self.branch_and_bound)
-        moved, turned = pose_difference(pose, pair.pose)
-        return bool(moved <= p.loop_match_ambiguity_distance
-                    and turned <= p.loop_match_ambiguity_angle)
+        return _within(pose, pair.pose,
+                       (p.loop_match_ambiguity_distance, p.loop_match_ambiguity_angle))
 
     def _consistency(self, node_id: int, chain: list[int], pose: np.ndarray) -> dict:
         """

@@ -213,3 +213,17 @@ def write_truth(seq: SimSequence, path) -> None:
     """Write a simulated run's true trajectory as a TUM file (every scan's pose)."""
     from slam_py.fileio.outputs import write_tum
     write_tum(path, seq.stamps, seq.true_poses)
+
+
+def write_offset_revisits(folder, seeds=(0, 1)) -> tuple[list, list[str]]:
+    """Write offset_revisit runs (one per seed) and their truth: (recordings, TUM files)."""
+    from pathlib import Path
+    folder = Path(folder)
+    bags, truths = [], []
+    for seed in seeds:
+        seq = offset_revisit(seed=seed)
+        write_sim_recording(seq, folder / f'room{seed}')
+        write_truth(seq, folder / f'room{seed}.tum')
+        bags.append(folder / f'room{seed}')
+        truths.append(str(folder / f'room{seed}.tum'))
+    return bags, truths
