@@ -132,6 +132,9 @@ class MatchResult:
     # poses of Karto's covariance and tie average) has the first or last angle of the
     # search, so that a wider angle range could change the match; else None.
     on_angle_border: bool | None = None
+    # With the scan refinement: the fit pinned the heading no finer than the lattice, which
+    # kept its heading (refine.py, heading_limit); only x and y were refined.
+    heading_held: bool = False
 
 
 def smear_kernel(smear_deviation: float, resolution: float) -> np.ndarray:
@@ -243,30 +246,36 @@ class CorrelativeScanMatcher:
             mean, angular_variance, response = self._fine(lookup, hits, mean, penalize)
             covariance[2, 2] = angular_variance
             if cfg.scan_refinement:
-                pose, refined_covariance = self._refined(hits, reference, coarse_pose, mean,
-                                                         covariance)
+                pose, refined_covariance, held = self._refined(hits, reference, coarse_pose,
+                                                               mean, covariance)
                 return MatchResult(pose, refined_covariance, min(response, 1.0),
                                    min(coarse_response, 1.0), min(second, 1.0),
                                    runner_up_pose=second_pose, lattice_pose=mean,
                                    lattice_covariance=covariance,
-                                   on_angle_border=on_angle_border)
+                                   on_angle_border=on_angle_border, heading_held=held)
         return MatchResult(mean, covariance, min(response, 1.0), min(coarse_response, 1.0),
                            min(second, 1.0), runner_up_pose=second_pose,
                            on_angle_border=on_angle_border)
 
     def _refined(self, hits, reference, coarse_pose, fine_pose, covariance):
-        """Refine the fine optimum around the coarse one (refine.py): pose, covariance."""
+        """
+        Refine the fine optimum around the coarse one (refine.py).
+
+        :returns: pose, covariance, and whether the lattice's heading was kept because the
+            fit's heading deviation exceeds the lattice step's quantisation (step / sqrt(12)).
+        """
         cfg = self.config
         low, high = bounds_around_coarse(coarse_pose, fine_pose, cfg.resolution,
                                          cfg.coarse_angle_resolution)
         refined = refine_pose(hits, reference, fine_pose, low, high,
-                              max_gate=cfg.smear_deviation, min_gate=cfg.resolution)
+                              max_gate=cfg.smear_deviation, min_gate=cfg.resolution,
+                              heading_limit=cfg.fine_search_angle_resolution / math.sqrt(12.0))
         if refined is None or refined.excess > DECLINE_EXCESS:
             # the fit's optimum lies well outside the box: the two disagree, keep Karto's
-            return fine_pose, covariance
+            return fine_pose, covariance, False
         if cfg.refinement_covariance == 'hessian' and not refined.degenerate:
-            return refined.pose, refined.covariance
-        return refined.pose, covariance
+            return refined.pose, refined.covariance, refined.heading_held
+        return refined.pose, covariance, refined.heading_held
 
     def _lookup(self, reference, centre, rows, cols) -> LookupGrid:
         """Build the grid over every cell the rotated scan can reach from the window."""

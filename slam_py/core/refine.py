@@ -16,6 +16,16 @@ settles what the lattice could not resolve and never moves to another basin of t
 the lattice's value: their steps are dropped (the degeneracy-aware solution of Zhang et al.
 2016).
 
+The heading is taken from the fit only when the fit pins it finer than the lattice does: its
+standard deviation below the lattice step's own quantisation error (step / sqrt(12), the
+caller's heading_limit). Otherwise the heading stays the lattice's and x, y are solved again
+with it held. On synthetic scans (1 cm noise, 360 to 1081 beams) the fit's heading deviation
+is 0.01 to 0.02 degrees against 0.058 for the 0.2-degree lattice, and refining it halves the
+rotation error per metre; on the 180-beam real logs of bench/loops.py it is 0.05 to 0.11
+degrees, the fit's heading is the noisier one (line normals fitted to sparse reference
+points), and taking it folded the MIT infinite corridor (ATE 2.6 -> 6 to 9 m over four
+odometry seeds, with fewer loops found).
+
 The covariance is the Gauss-Newton one: the residual variance times the inverse Hessian
 (as Censi 2007 and Cartographer's Ceres matcher read it), plus the squared distance to the
 unbounded optimum wherever the bound held the pose back, plus a floor (1 mm, 0.1 mrad). A fit
@@ -64,6 +74,7 @@ class Refinement:
     degenerate: bool
     bounded: bool  # the bound held the pose back in some dimension
     excess: float = 0.0  # how far beyond the box the free optimum lay, in box half-widths
+    heading_held: bool = False  # the fit's heading was too loose: start's heading was kept
 
 
 class LineReference:
@@ -86,7 +97,7 @@ class LineReference:
 
 def refine_pose(hits: np.ndarray, reference: np.ndarray, start: np.ndarray,
                 low: np.ndarray, high: np.ndarray, *, max_gate: float,
-                min_gate: float) -> Refinement | None:
+                min_gate: float, heading_limit: float | None = None) -> Refinement | None:
     """
     Refine a matched pose by point-to-line Gauss-Newton within a box; None if it cannot.
 
@@ -97,6 +108,8 @@ def refine_pose(hits: np.ndarray, reference: np.ndarray, start: np.ndarray,
     :param high: its upper corner as offsets from start, >= 0.
     :param max_gate: m, the widest residual gate (the first pairing's).
     :param min_gate: m, the narrowest gate the robust deviation may set.
+    :param heading_limit: rad; when the fit's heading deviation exceeds it, the heading
+        stays start's and only x, y are refined (None: always refine the heading).
     """
     hits = np.ascontiguousarray(hits, dtype=float)
     if len(hits) < MIN_POINTS or len(reference) < MIN_NEIGHBOURS:
@@ -106,6 +119,24 @@ def refine_pose(hits: np.ndarray, reference: np.ndarray, start: np.ndarray,
     reach = float(max(np.abs(low[:2]).max(), high[:2].max())
                   + max(-low[2], high[2]) * np.sqrt((hits ** 2).sum(axis=1).max()))
     lines = LineReference(reference, transform_points(start, hits), reach)
+    refined = _passes(hits, lines, start, low, high, scale, max_gate, min_gate, True)
+    if (refined is not None and heading_limit is not None
+            and refined.covariance[2, 2] > heading_limit ** 2):
+        # The fit does not pin the heading finer than the lattice: keep the lattice's
+        # heading, refine x and y with it held; the heading's variance stays the fit's.
+        held = _passes(hits, lines, start, low, high, scale, max_gate, min_gate, False)
+        if held is None:
+            return None
+        covariance = held.covariance.copy()
+        covariance[2, 2] = refined.covariance[2, 2]
+        return Refinement(held.pose, covariance, held.used, held.degenerate, held.bounded,
+                          held.excess, heading_held=True)
+    return refined
+
+
+def _passes(hits, lines, start, low, high, scale, max_gate, min_gate,
+            heading: bool) -> Refinement | None:
+    """Run the pairing and Gauss-Newton passes; heading False holds start's heading."""
     offset = np.zeros(3)
     gate = max_gate
     for _ in range(ASSOCIATIONS):
@@ -120,7 +151,11 @@ def refine_pose(hits: np.ndarray, reference: np.ndarray, start: np.ndarray,
                                                                  use)
         if used < MIN_POINTS:
             return None
-        step, degenerate = _solve(hessian, gradient, scale)
+        if heading:
+            step, degenerate = _solve(hessian, gradient, scale)
+        else:  # x and y alone: the heading's row and column left out
+            step, degenerate = _solve(hessian[:2, :2], gradient[:2], scale[:2])
+            step = np.append(step, 0.0)
         free = offset + step
         moved = np.clip(free, SLACK * low, SLACK * high)
         done = np.abs((moved - offset) * scale).max() < CONVERGED
@@ -131,8 +166,12 @@ def refine_pose(hits: np.ndarray, reference: np.ndarray, start: np.ndarray,
     # way to the free optimum.
     offset = np.clip(free, low, high)
     held = free - offset
-    covariance = (_covariance(hessian, total / (used - 3), scale) + np.outer(held, held)
-                  + np.diag(MIN_VARIANCE))
+    if heading:
+        fitted = _covariance(hessian, total / (used - 3), scale)
+    else:
+        fitted = np.zeros((3, 3))
+        fitted[:2, :2] = _covariance(hessian[:2, :2], total / (used - 2), scale[:2])
+    covariance = fitted + np.outer(held, held) + np.diag(MIN_VARIANCE)
     pose = start + offset
     pose[2] = wrap_angle(pose[2])
     excess = float(np.max(np.abs(held) / np.maximum(0.5 * (high - low), 1e-12)))
