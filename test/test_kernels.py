@@ -78,18 +78,6 @@ def correlate_twin(grid, offset_rows, offset_cols, row0, col0, step, ny, nx):
     return out
 
 
-def test_correlate_matches_twin_inside_and_at_edges():
-    """Window sums agree, including points that fall off the grid."""
-    rng = np.random.default_rng(5)
-    grid = rng.integers(0, 101, (60, 70)).astype(np.uint8)
-    offset_rows = rng.integers(-40, 40, (4, 50))
-    offset_cols = rng.integers(-40, 40, (4, 50))
-    for row0, col0, step, ny, nx in ((30, 35, 2, 5, 6), (5, 60, 1, 3, 3), (30, 30, 1, 1, 1)):
-        got = kernels.correlate(grid, offset_rows, offset_cols, row0, col0, step, ny, nx)
-        np.testing.assert_array_equal(
-            got, correlate_twin(grid, offset_rows, offset_cols, row0, col0, step, ny, nx))
-
-
 def test_correlate_sliced_matches_twin_for_every_step():
     """The sliced sums agree with the twin for the inlined steps 1 and 2 and any other."""
     rng = np.random.default_rng(15)

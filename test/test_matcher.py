@@ -205,23 +205,6 @@ def test_refinement_off_is_the_lattice_result_exactly(penalize):
     assert np.hypot(*(on.pose[:2] - truth[:2])) < 0.003 and abs(on.pose[2] - truth[2]) < 0.001
 
 
-@pytest.mark.parametrize('penalize', [True, False])
-def test_sliced_correlation_gives_the_same_match_bit_for_bit(penalize):
-    """sliced_correlation (the Localizer's) changes how the sums are made, not the match."""
-    truth = np.array([6.0, 1.0, 0.15])
-    rng = np.random.default_rng(13)
-    hits = scan_at(truth) + rng.normal(0, 0.01, (360, 2))
-    reference = reference_at(truth + [-0.4, 0.03, -0.05], truth + [0.3, -0.02, 0.04])
-    predicted = truth + np.array([-0.09, 0.12, -0.1])
-    sliced = replace(CONFIG, sliced_correlation=True)
-    want = CorrelativeScanMatcher(CONFIG).match(hits, predicted, reference, penalize=penalize)
-    got = CorrelativeScanMatcher(sliced).match(hits, predicted, reference, penalize=penalize)
-    for name in ('pose', 'covariance', 'lattice_pose', 'lattice_covariance'):
-        np.testing.assert_array_equal(getattr(got, name), getattr(want, name))
-    assert (got.response, got.coarse_response) == (want.response, want.coarse_response)
-    assert want.response > 0.8
-
-
 def test_on_angle_border_tells_when_the_near_best_poses_reach_the_angle_range_ends():
     """A heading error near the range's end reaches it; a good prediction does not."""
     truth = np.array([6.0, 1.0, 0.15])

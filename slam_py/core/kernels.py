@@ -96,54 +96,9 @@ def smear_points(grid, rows, cols, kernel):
             np.maximum(row, kernel[kr + half, k_lo:k_hi], row)
 
 
-@numba.njit(cache=True, nogil=True, parallel=True)
-def correlate(grid, offset_rows, offset_cols, row0, col0, step, ny, nx):
-    """
-    Sum the grid under each angle's point set for every position of a window.
-
-    Olson 2009 / Karto's ScanMatcher::GetResponse, for all poses at once: for angle a and
-    position (row0 + step * y, col0 + step * x) the sum over points i of
-    grid[row + offset_rows[a, i], col + offset_cols[a, i]]; points that fall off the grid add
-    nothing. Parallel over angles.
-
-    :returns: (angles, ny, nx) int32 sums.
-    """
-    height, width = grid.shape
-    n_angles, n_points = offset_rows.shape
-    out = np.zeros((n_angles, ny, nx), dtype=np.int32)
-    span = step * (nx - 1) + 1
-    flat = grid.ravel()
-    row_step = np.uintp(step * width)
-    col_step = np.uintp(step)
-    for a in numba.prange(n_angles):
-        acc = np.zeros((ny, nx), dtype=np.int32)
-        for i in range(n_points):
-            r_first = row0 + offset_rows[a, i]
-            c_first = col0 + offset_cols[a, i]
-            r_last = r_first + step * (ny - 1)
-            if r_first >= 0 and r_last < height and c_first >= 0 and c_first + span <= width:
-                # unsigned flat indices: no negative-index handling, a tight loop
-                base = np.uintp(r_first * width + c_first)
-                for y in range(ny):
-                    index = base + np.uintp(y) * row_step
-                    for x in range(nx):
-                        acc[y, x] += flat[index + np.uintp(x) * col_step]
-            else:
-                for y in range(ny):
-                    r = r_first + step * y
-                    if r < 0 or r >= height:
-                        continue
-                    for x in range(nx):
-                        c = c_first + step * x
-                        if 0 <= c < width:
-                            acc[y, x] += grid[r, c]
-        out[a] = acc
-    return out
-
-
 @numba.njit(cache=True, nogil=True, inline='always')
 def _window_sums(grid, offset_rows, offset_cols, a, row0, col0, step, ny, nx, acc):
-    """Add angle a's window sums into acc (ny, nx): correlate's loop for one angle."""
+    """Add angle a's window sums into acc (ny, nx): correlate_sliced's loop for one angle."""
     height, width = grid.shape
     for i in range(offset_rows.shape[1]):
         r = row0 + offset_rows[a, i]
@@ -167,12 +122,17 @@ def _window_sums(grid, offset_rows, offset_cols, a, row0, col0, step, ny, nx, ac
 @numba.njit(cache=True, nogil=True, parallel=True)
 def correlate_sliced(grid, offset_rows, offset_cols, row0, col0, step, ny, nx):
     """
-    Return correlate's sums (the same int32 values), computed with vectorised row reads.
+    Sum the grid under each angle's point set for every position of a window.
 
-    The window's positions along a grid row are step cells apart; with the step a
+    Olson 2009 / Karto's ScanMatcher::GetResponse, for all poses at once: for angle a and
+    position (row0 + step * y, col0 + step * x) the sum over points i of
+    grid[row + offset_rows[a, i], col + offset_cols[a, i]]; points that fall off the grid add
+    nothing. The window's positions along a grid row are step cells apart; with the step a
     compile-time constant (1 for the fine pass, 2 for the coarse one, inlined copies of one
     loop) LLVM turns the inner loop into strided vector loads, about 2.5 times less work
-    than correlate's run-time stride on 1081-beam scans. Parallel over angles.
+    than a run-time stride on 1081-beam scans. Parallel over angles.
+
+    :returns: (angles, ny, nx) int32 sums.
     """
     n_angles = offset_rows.shape[0]
     out = np.zeros((n_angles, ny, nx), dtype=np.int32)

@@ -444,9 +444,7 @@ class Localizer:
                                  smear_deviation=smear,
                                  coarse_search_angle_offset=math.pi,
                                  use_response_expansion=False)
-            # the same sums as the Mapper's matcher, for less work (kernels.correlate_sliced)
-            self._matchers[key] = CorrelativeScanMatcher(replace(config,
-                                                                 sliced_correlation=True))
+            self._matchers[key] = CorrelativeScanMatcher(config)
         return self._matchers[key]
 
     # -- queries -----------------------------------------------------------------------------

@@ -38,7 +38,7 @@ import numpy as np
 
 from slam_py.core.grid import karto_round
 from slam_py.core.kernels import (
-    branch_and_bound, correlate, correlate_sliced, OCCUPIED, smear_points)
+    branch_and_bound, correlate_sliced, OCCUPIED, smear_points)
 from slam_py.core.refine import bounds_around_coarse, DECLINE_EXCESS, refine_pose
 from slam_py.core.se2 import wrap_angle
 
@@ -76,9 +76,6 @@ class MatcherConfig:
     # off here so that a bare config is Karto's matcher; SlamParams turns it on by default.
     scan_refinement: bool = False
     refinement_covariance: str = 'response'  # Karto's response covariance, or 'hessian'
-    # The window sums by kernels.correlate_sliced: the same sums (so the same matches) for
-    # less work; off by default, the Localizer turns it on.
-    sliced_correlation: bool = False
     # Fill MatchResult.on_angle_border (exhaustive coarse pass only); off by default.
     report_angle_border: bool = False
 
@@ -195,7 +192,6 @@ class CorrelativeScanMatcher:
         self._kernel = smear_kernel(config.smear_deviation, config.resolution)
         side = int(karto_round(config.search_size / config.resolution)) + 1
         self._window_offset = 0.5 * (side - 1) * config.resolution
-        self._correlate = correlate_sliced if config.sliced_correlation else correlate
 
     def match(self, hits: np.ndarray, predicted_pose: np.ndarray, reference: np.ndarray, *,
               penalize: bool = True, refine: bool = True,
@@ -291,8 +287,8 @@ class CorrelativeScanMatcher:
         dxy = symmetric_steps(self._window_offset, step)
         row0, col0 = lookup.centre_cell
         first = int(karto_round(dxy[0] / cfg.resolution))
-        sums = self._correlate(lookup.grid, rows, cols, row0 + first, col0 + first, 2,
-                               len(dxy), len(dxy))
+        sums = correlate_sliced(lookup.grid, rows, cols, row0 + first, col0 + first, 2,
+                                len(dxy), len(dxy))
         response = sums / (rows.shape[1] * float(OCCUPIED))
         if penalize:
             response = response * penalties(dxy[None, None, :], dxy[None, :, None],
@@ -372,8 +368,8 @@ class CorrelativeScanMatcher:
         angles = centre[2] + dth
         rows, cols = self._offsets(hits, angles, res)
         row0, col0 = lookup.cell_of(centre[:2] + dxy[0])
-        raw = self._correlate(lookup.grid, rows, cols, row0, col0, 1, len(dxy), len(dxy)) / (
-            len(hits) * float(OCCUPIED))
+        raw = correlate_sliced(lookup.grid, rows, cols, row0, col0, 1, len(dxy),
+                               len(dxy)) / (len(hits) * float(OCCUPIED))
         response = raw
         if penalize:
             response = raw * penalties(dxy[None, None, :], dxy[None, :, None],
@@ -381,7 +377,7 @@ class CorrelativeScanMatcher:
         mean, best = _mean_of_best(response, centre[0] + dxy, centre[1] + dxy, angles)
         # Karto's ComputeAngularCovariance: unpenalised responses at the best cell.
         row, col = lookup.cell_of(mean[:2])
-        at_best = self._correlate(lookup.grid, rows, cols, row, col, 1, 1, 1)[:, 0, 0]
+        at_best = correlate_sliced(lookup.grid, rows, cols, row, col, 1, 1, 1)[:, 0, 0]
         at_best = at_best / (len(hits) * float(OCCUPIED))
         good = at_best >= best - 0.1
         norm = at_best[good].sum()
