@@ -30,6 +30,11 @@ _PRIOR_SIGMAS = np.array([1e-4, 1e-4, 1e-5])
 _ROBUST = {'huber': lambda: gtsam.noiseModel.mEstimator.Huber.Create(1.345),
            'cauchy': lambda: gtsam.noiseModel.mEstimator.Cauchy.Create(0.1)}
 SOLVERS = ('isam2', 'batch')
+# iSAM2 looks for variables to relinearise on every RELINEARIZE_SKIP-th update only (each
+# look relinearises, and re-eliminates, what moved past the threshold: on a graph of 10,000
+# nodes that cost more than the update itself); a loop solve relinearises on every update
+# (force_relinearize), as it did when every update looked.
+RELINEARIZE_SKIP = 10
 
 
 @dataclass(frozen=True, eq=False)
@@ -92,12 +97,14 @@ class PoseGraph:
         self._factors: dict[int, gtsam.NonlinearFactor] = {}  # id(edge) -> its factor
         self._isam_slot: dict[int, int] = {}  # id(edge) -> its factor index in iSAM2
         self._pending_edges: list[tuple[int, Edge]] = []  # (slot in pending graph, edge)
+        self._loops: list[Edge] = []  # the active loop edges, in the order they were added
+        self._loop_arrays: tuple | None = None  # their (a, b, measurement), made on demand
 
     @staticmethod
     def _new_isam() -> gtsam.ISAM2:
         params = gtsam.ISAM2Params()
         params.setRelinearizeThreshold(0.01)
-        params.relinearizeSkip = 1
+        params.relinearizeSkip = RELINEARIZE_SKIP
         return gtsam.ISAM2(params)
 
     def __len__(self) -> int:
@@ -139,16 +146,37 @@ class PoseGraph:
         self._pending_graph.add(factor)
         self._factors[id(edge)] = factor
         self.edges.append(edge)
+        if kind == EDGE_LOOP:
+            self._loops.append(edge)
+            self._loop_arrays = None
         return edge
 
     def remove_edge(self, edge: Edge) -> None:
         """Switch an edge off: its factor leaves iSAM2 and the graph (optimize() re-solves)."""
         self.update()
         self.edges.remove(edge)
+        if edge.kind == EDGE_LOOP:
+            self._loops.remove(edge)
+            self._loop_arrays = None
         self.removed.append(edge)
         del self._factors[id(edge)]
         self._isam.update(gtsam.NonlinearFactorGraph(), gtsam.Values(),
-                          [self._isam_slot.pop(id(edge))])
+                          [self._isam_slot.pop(id(edge))], force_relinearize=True)
+
+    def loop_edges(self) -> list[Edge]:
+        """Return the active loop edges in the order they were added (kept, not searched)."""
+        return list(self._loops)
+
+    def loop_residuals(self, poses: np.ndarray) -> np.ndarray:
+        """Return residuals() of loop_edges() at poses, from arrays kept between calls."""
+        if self._loop_arrays is None:
+            self._loop_arrays = (np.array([e.a for e in self._loops], dtype=np.int64),
+                                 np.array([e.b for e in self._loops], dtype=np.int64),
+                                 np.array([e.measurement for e in self._loops]).reshape(-1, 3))
+        a, b, measured = self._loop_arrays
+        if not len(a):
+            return np.zeros((0, 2))
+        return pose_difference(measured, relative(poses[a], poses[b]))
 
     @staticmethod
     def residuals(edges: list[Edge], poses: np.ndarray) -> np.ndarray:
@@ -160,9 +188,14 @@ class PoseGraph:
         measured = np.array([e.measurement for e in edges])
         return pose_difference(measured, relative(poses[a], poses[b]))
 
-    def update(self) -> None:
-        """Fold the pending nodes and edges into iSAM2 (cheap; no estimate is read)."""
-        self.fold(self.take_pending())
+    def update(self, *, relinearize: bool = False) -> None:
+        """
+        Fold the pending nodes and edges into iSAM2 (cheap; no estimate is read).
+
+        :param relinearize: relinearise what moved past the threshold now, whatever the
+            update's turn (RELINEARIZE_SKIP); the loop solves do.
+        """
+        self.fold(self.take_pending(), relinearize=relinearize)
 
     def take_pending(self) -> tuple:
         """
@@ -179,11 +212,12 @@ class PoseGraph:
         self._pending_values = gtsam.Values()
         return taken
 
-    def fold(self, taken: tuple) -> None:
+    def fold(self, taken: tuple, *, relinearize: bool = False) -> None:
         """Fold what take_pending handed over into iSAM2 (a node with its edges)."""
         graph, values, edges, _ = taken
         if graph.size() or values.size():
-            slots = self._isam.update(graph, values).getNewFactorsIndices()
+            slots = self._isam.update(graph, values,
+                                      force_relinearize=relinearize).getNewFactorsIndices()
             for position, edge in edges:
                 self._isam_slot[id(edge)] = int(slots[position])
 
@@ -194,9 +228,9 @@ class PoseGraph:
         iSAM2 only (the loop closer's solve outside the Mapper's lock): nodes added since
         take_pending are not in this solve; they stay pending.
         """
-        self.fold(taken)
+        self.fold(taken, relinearize=True)
         for _ in range(iterations):
-            self._isam.update()
+            self._isam.update(force_relinearize=True)
         return self._poses_of(self._isam.calculateEstimate(), taken[3])
 
     def move_pending(self, poses: dict[int, np.ndarray]) -> None:
@@ -211,9 +245,9 @@ class PoseGraph:
         if self.solver == 'batch':
             estimate = self._batch()
         else:
-            self.update()
+            self.update(relinearize=True)
             for _ in range(iterations):
-                self._isam.update()
+                self._isam.update(force_relinearize=True)
             estimate = self._isam.calculateEstimate()
         return self._poses_of(estimate, self._n_nodes)
 

@@ -85,3 +85,25 @@ def test_nodes_must_come_in_order():
     graph.add_node(0, np.zeros(3))
     with pytest.raises(ValueError, match='expected 1'):
         graph.add_node(2, np.zeros(3))
+
+
+def test_loop_residuals_follow_the_loop_edges_as_they_are_added_and_removed():
+    """The kept loop list and its arrays agree with the edges searched and residuals()."""
+    graph = PoseGraph()
+    poses = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.1], [2.0, 0.5, 0.2], [2.5, 1.0, -0.3]])
+    for i, pose in enumerate(poses):
+        graph.add_node(i, pose)
+    cov = np.eye(3) * 1e-3
+    graph.add_edge(0, 1, poses[0], poses[1], cov, EDGE_SEQUENTIAL)
+    first = graph.add_edge(0, 2, poses[0], poses[2] + [0.1, 0.0, 0.0], cov, EDGE_LOOP)
+    graph.add_edge(1, 2, poses[1], poses[2], cov, EDGE_SEQUENTIAL)
+    graph.add_edge(1, 3, poses[1], poses[3] + [0.0, -0.2, 0.05], cov, EDGE_LOOP)
+    graph.add_edge(2, 3, poses[2], poses[3], cov, EDGE_SEQUENTIAL)
+    for removed in (None, first):
+        if removed is not None:
+            graph.remove_edge(removed)
+        searched = [e for e in graph.edges if e.kind == EDGE_LOOP]
+        assert graph.loop_edges() == searched and len(searched) == (1 if removed else 2)
+        np.testing.assert_array_equal(graph.loop_residuals(poses),
+                                      PoseGraph.residuals(searched, poses))
+        assert graph.loop_residuals(poses)[:, 0].min() > 0.09

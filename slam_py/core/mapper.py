@@ -784,8 +784,8 @@ class Mapper:
         limits = np.array([self.params.loop_prune_residual_distance,
                            self.params.loop_prune_residual_angle])
         while True:
-            loops = [e for e in self.graph.edges if e.kind == EDGE_LOOP]
-            residuals = self.graph.residuals(loops, self.poses())
+            loops = self.graph.loop_edges()
+            residuals = self.graph.loop_residuals(self._poses[:len(self.nodes)])
             scores = (residuals / limits).max(axis=1) if len(loops) else np.zeros(0)
             if not len(loops) or scores.max() <= 1.0:
                 return
@@ -940,7 +940,7 @@ class Mapper:
 
     def loop_edges(self) -> list[tuple[int, int]]:
         """Return the (from, to) node ids of every accepted loop edge."""
-        return [(e.a, e.b) for e in self.graph.edges if e.kind == EDGE_LOOP]
+        return [(e.a, e.b) for e in self.graph.loop_edges()]
 
     def map_snapshot(self) -> tuple[int, np.ndarray, list[ScanPoints]]:
         """Return (generation, poses, scans): what a map builder on another thread needs."""
