@@ -9,7 +9,11 @@ loop search and the solves of its loops in the background (core/loop_closer.py, 
 Cartographer does), so a scan never waits for a loop match or a solve; a timer publishes
 map -> odom; a map thread, woken every map_update_interval, builds the map from a snapshot
 taken under a short lock and publishes it, so a large map never stalls scan processing. The
-numba kernels and GTSAM release the GIL.
+numba kernels release the GIL; GTSAM's calls hold it (an iSAM2 update of a large graph
+stalls every other thread for its length), and each thread's Python holds it for the
+interpreter's switch interval before another may take it. The scan thread takes it again
+after every kernel, so the node shortens that interval (GIL_SWITCH_INTERVAL_S): a scan
+waits less for the loop closer's Python.
 """
 
 from __future__ import annotations
@@ -59,6 +63,7 @@ PROCESSING_MODES = ('async', 'sync')
 SYNC_QUEUE_LIMIT = 10000  # a bound on memory if processing falls far behind
 QUEUE_REPORTS = (100, 1000, 5000)  # sync queue lengths that are reported
 WARN_PERIOD_S = 5.0
+GIL_SWITCH_INTERVAL_S = 0.0005  # Python's default, 0.005 s, on each of a scan's GIL waits
 # Lifecycle transitions by label (lifecycle_msgs/Transition), for requests that name one.
 TRANSITION_IDS = {
     'configure': Transition.TRANSITION_CONFIGURE, 'cleanup': Transition.TRANSITION_CLEANUP,
@@ -193,6 +198,7 @@ class SlamToolboxNode(LocalizationSupport, LifecycleNode):
         self._loops_due = threading.Event()
         self._make_interfaces()
         self._load_start_map()
+        sys.setswitchinterval(min(sys.getswitchinterval(), GIL_SWITCH_INTERVAL_S))
         self._worker = threading.Thread(target=self._work, name='slam_py_scans', daemon=True)
         self._worker.start()
         self._mapper_thread = threading.Thread(target=self._map_work, name='slam_py_map',
@@ -563,9 +569,10 @@ class SlamToolboxNode(LocalizationSupport, LifecycleNode):
         """
         if self.mapper is None:
             return None
-        with self._mapper_lock:
+        with self._mapper_lock:  # only copies under the lock (the edges are frozen)
             snapshot = self.mapper.map_snapshot()
-            edges = [(e.a, e.b, e.kind) for e in self.mapper.graph.edges]
+            edges = list(self.mapper.graph.edges)
+        edges = [(e.a, e.b, e.kind) for e in edges]
         if not snapshot[2]:
             return self._map_msg
         key = (snapshot[0], len(snapshot[2]))
