@@ -7,6 +7,9 @@ every scan becomes a node, revisits everywhere) is generated in memory and mappe
 slam_toolbox's default parameters. Per quarter of the run the table gives the median, p95
 and max milliseconds per accepted scan and per stage:
 
+- scan path: the scan without its loop search and the loop's solves, which the node runs
+  on its background loop closer (its scan thread does less still: the loop closer also
+  takes over the iSAM2 update);
 - matching: the sequential match against the running chain;
 - near chains: matching and linking near chains of older passes (Karto's LinkNearChains);
 - loop search: candidate chains and their loop matches, without the solves;
@@ -47,7 +50,7 @@ from slam_py.params import SlamParams
 from slam_py.sim.metrics import ate_rmse
 from slam_py.sim.scenarios import geometry_of, street_walk
 
-STAGES = ('scan', 'matching', 'near chains', 'loop search', 'optimisation', 'map')
+STAGES = ('scan', 'scan path', 'matching', 'near chains', 'loop search', 'optimisation', 'map')
 
 
 def peak_rss_mb() -> float:
@@ -73,8 +76,10 @@ def map_the_run(seq, params: SlamParams):
             next_map = stamp + params.map_update_interval
     t = mapper.timing
     n = len(taken)
+    loops = np.concatenate([[0.0], t['loop_search']])[:n]  # with its solves
     stages = {
         'scan': np.array(t['process'][:n]),
+        'scan path': np.array(t['process'][:n]) - loops,
         'matching': np.array(t['matching'][:n]),
         'near chains': np.concatenate([[0.0], t['near_chains']])[:n],
         'loop search': (np.array(t['loop_search'][:n - 1]) -
