@@ -120,9 +120,34 @@ def main() -> None:
         live(seq, args.live_nodes, args.live_seconds)
 
 
+def warm_up(seq, params: SlamParams, scans: int = 40) -> float:
+    """
+    Run every kernel once before the timed run; return the seconds it took.
+
+    numba loads each compiled kernel from its cache on the first call (0.1 to 0.5 s), a
+    start-up cost, not one of the map's size: a throwaway Mapper maps the run's first scans,
+    its loop matcher searches one of them by branch and bound, and it builds its map.
+    """
+    began = time.perf_counter()
+    mapper = Mapper(params)
+    geometry = geometry_of(seq.model)
+    for stamp, odom, ranges in list(zip(seq.stamps, seq.odom_poses, seq.ranges))[:scans]:
+        mapper.process_ranges(ranges, geometry, odom, stamp)
+    node = mapper.nodes[-1]
+    reference = mapper._reference([n.node_id for n in mapper.nodes[:-1]], node.pose[:2])
+    threshold = min(params.max_laser_range, seq.model.range_max)
+    for matcher in (mapper._matcher('loop', threshold), mapper._wide_matcher(threshold)):
+        matcher.match(node.scan.hits, node.pose, reference, penalize=False, refine=False,
+                      branch_and_bound=True, distinct=(0.5, 0.2))
+    mapper.occupancy_map()
+    return time.perf_counter() - began
+
+
 def offline(seq) -> None:
     """Map the run with the Mapper (loops closed inline) and print its table."""
     params = SlamParams()
+    print(f'# kernels warmed up first ({warm_up(seq, params):.1f} s: numba loads each kernel '
+          'on its first call), then the run is timed')
     began = time.perf_counter()
     mapper, taken, loops_at, stages, map_s, map_at = map_the_run(seq, params)
     wall = time.perf_counter() - began
