@@ -7,6 +7,9 @@ every scan becomes a node, revisits everywhere) is generated in memory and mappe
 slam_toolbox's default parameters. Per quarter of the run the table gives the median, p95
 and max milliseconds per accepted scan and per stage:
 
+- scan path: the scan without its loop search and the loop's solves, which the node runs
+  on its background loop closer (its scan thread does less still: the loop closer also
+  takes over the iSAM2 update);
 - matching: the sequential match against the running chain;
 - near chains: matching and linking near chains of older passes (Karto's LinkNearChains);
 - loop search: candidate chains and their loop matches, without the solves;
@@ -47,7 +50,7 @@ from slam_py.params import SlamParams
 from slam_py.sim.metrics import ate_rmse
 from slam_py.sim.scenarios import geometry_of, street_walk
 
-STAGES = ('scan', 'matching', 'near chains', 'loop search', 'optimisation', 'map')
+STAGES = ('scan', 'scan path', 'matching', 'near chains', 'loop search', 'optimisation', 'map')
 
 
 def peak_rss_mb() -> float:
@@ -73,8 +76,10 @@ def map_the_run(seq, params: SlamParams):
             next_map = stamp + params.map_update_interval
     t = mapper.timing
     n = len(taken)
+    loops = np.concatenate([[0.0], t['loop_search']])[:n]  # with its solves
     stages = {
         'scan': np.array(t['process'][:n]),
+        'scan path': np.array(t['process'][:n]) - loops,
         'matching': np.array(t['matching'][:n]),
         'near chains': np.concatenate([[0.0], t['near_chains']])[:n],
         'loop search': (np.array(t['loop_search'][:n - 1]) -
@@ -115,9 +120,34 @@ def main() -> None:
         live(seq, args.live_nodes, args.live_seconds)
 
 
+def warm_up(seq, params: SlamParams, scans: int = 40) -> float:
+    """
+    Run every kernel once before the timed run; return the seconds it took.
+
+    numba loads each compiled kernel from its cache on the first call (0.1 to 0.5 s), a
+    start-up cost, not one of the map's size: a throwaway Mapper maps the run's first scans,
+    its loop matcher searches one of them by branch and bound, and it builds its map.
+    """
+    began = time.perf_counter()
+    mapper = Mapper(params)
+    geometry = geometry_of(seq.model)
+    for stamp, odom, ranges in list(zip(seq.stamps, seq.odom_poses, seq.ranges))[:scans]:
+        mapper.process_ranges(ranges, geometry, odom, stamp)
+    node = mapper.nodes[-1]
+    reference = mapper._reference([n.node_id for n in mapper.nodes[:-1]], node.pose[:2])
+    threshold = min(params.max_laser_range, seq.model.range_max)
+    for matcher in (mapper._matcher('loop', threshold), mapper._wide_matcher(threshold)):
+        matcher.match(node.scan.hits, node.pose, reference, penalize=False, refine=False,
+                      branch_and_bound=True, distinct=(0.5, 0.2))
+    mapper.occupancy_map()
+    return time.perf_counter() - began
+
+
 def offline(seq) -> None:
     """Map the run with the Mapper (loops closed inline) and print its table."""
     params = SlamParams()
+    print(f'# kernels warmed up first ({warm_up(seq, params):.1f} s: numba loads each kernel '
+          'on its first call), then the run is timed')
     began = time.perf_counter()
     mapper, taken, loops_at, stages, map_s, map_at = map_the_run(seq, params)
     wall = time.perf_counter() - began
