@@ -8,8 +8,8 @@ Every run has ground truth:
   metre, translation noise proportional to the step, rotation noise growing with the step's
   length and turn); rows for logs that are absent are listed as skipped;
 - the synthetic aliasing worlds of slam_py.sim.scenarios (identical rooms off a corridor, a
-  corridor with periodic doors, a warehouse of identical shelf rows) and the ring-corridor
-  loop, all with strong odometry drift.
+  corridor with periodic doors, a featureless corridor three laser ranges long, a warehouse
+  of identical shelf rows) and the ring-corridor loop, all with strong odometry drift.
 
 Systems, side by side on the same scans (the scan filter's choice) at slam_toolbox's default
 parameters: slam_py (loop verification on, the default), slam_py with Karto's gates only

@@ -19,7 +19,8 @@ from slam_py.sim.metrics import (ate_rmse, edge_disputed, edge_errors, false_edg
                                  reference_disagrees, revisits, unclosed)
 from slam_py.sim.scenarios import aliasing_runs, building_loop, geometry_of, STRONG_DRIFT
 from slam_py.sim.trajectory import simulate
-from slam_py.sim.world import _furnish, periodic_corridor, polyline, room, World
+from slam_py.sim.world import (_furnish, featureless_corridor, periodic_corridor, polyline,
+                               room, World)
 from test_mapper import run
 from test_matcher import reference_at, scan_at
 
@@ -82,9 +83,9 @@ def _match_in(world, pose, predicted):
                          refine=False, branch_and_bound=True, distinct=DISTINCT)
 
 
-def test_periodic_corridor_match_is_ambiguous_and_a_room_is_not():
-    """Doors every 3 m give a second peak as high as the first; a furnished room does not."""
-    corridor = _match_in(periodic_corridor(), np.array([18.0, 1.0, 0.0]),
+def test_corridor_match_is_ambiguous_and_a_room_is_not():
+    """A bare corridor's ridge holds distinct poses as high as the best; a room does not."""
+    corridor = _match_in(featureless_corridor(), np.array([18.0, 1.0, 0.0]),
                          np.array([18.6, 1.1, 0.02]))
     assert corridor.runner_up >= 0.9 * corridor.response
     office = _match_in(room(8.0, 6.0), np.array([4.0, 3.0, 0.0]), np.array([4.5, 3.2, 0.05]))
@@ -283,7 +284,7 @@ ALIASED = aliasing_runs(error=STRONG_DRIFT)
 
 
 @pytest.mark.parametrize('name', ['identical rooms off a corridor',
-                                  'corridor with periodic doors'])
+                                  'featureless 36 m corridor'])
 def test_aliased_worlds_close_no_false_loop(name):
     """Karto's gates alone fold these maps; with verification no loop edge is false."""
     seq = ALIASED[name]
@@ -304,6 +305,24 @@ def test_aliased_worlds_close_no_false_loop(name):
     no_loops = Mapper(SlamParams().replace(do_loop_closing=False))
     run(no_loops, seq)
     assert ate_rmse(mapper.poses(), truth) <= ate_rmse(no_loops.poses(), truth) + 0.02
+
+
+def test_periodic_doors_are_seen_and_their_loops_closed_true():
+    """The doors are gaps in the walls (scans see the recesses); their revisits close true."""
+    world = periodic_corridor()
+    ranges = cast(world, np.array([18.0, 1.0, 0.0]), SCAN_360, np.random.default_rng(0))
+    angles = SCAN_360.angle_min + SCAN_360.angle_increment * np.arange(len(ranges))
+    seen = np.isfinite(ranges) & (ranges < SCAN_360.range_max)
+    y = 1.0 + ranges[seen] * np.sin(angles[seen])
+    assert np.sum(y < -0.1) > 5 and np.sum(y > 2.1) > 5  # points inside the recesses
+    seq = ALIASED['corridor with periodic doors']
+    mapper = Mapper(SlamParams())
+    taken = run(mapper, seq)
+    truth = seq.true_poses[taken]
+    # the doors alias every 3 m, within the loop window: refused candidates, true closures
+    assert any(r.rejected_by == REJECT_AMBIGUOUS for r in mapper.loop_records)
+    assert mapper.loop_edges() and false_loop_count(mapper, truth) == 0
+    assert unclosed(revisits(truth), [b for _, b in mapper.loop_edges()]) == 0
 
 
 def test_true_loops_among_aliased_candidates_are_closed():

@@ -9,8 +9,8 @@ from slam_py.core.se2 import compose, relative
 from slam_py.sim.lidar import LidarModel, SCAN_270, SCAN_360
 from slam_py.sim.trajectory import OdometryError, SimSequence, simulate
 from slam_py.sim.world import (
-    loop_building, office_floor, periodic_corridor, room, rooms_off_corridor, shelf_warehouse,
-    street_grid)
+    featureless_corridor, loop_building, office_floor, periodic_corridor, room,
+    rooms_off_corridor, shelf_warehouse, street_grid)
 
 LOOP_WAYPOINTS = [(1.0, 1.0), (15.0, 1.0), (15.0, 15.0), (1.0, 15.0), (1.0, 1.0), (6.0, 1.0)]
 DRIFT = OdometryError(scale=0.02, heading_bias=0.01, translation_noise=0.02,
@@ -92,6 +92,9 @@ def aliasing_runs(model: LidarModel = SCAN_360, *, error: OdometryError = STRONG
             rooms_off_corridor(), rooms_waypoints(), model, error=error, seed=seed),
         'corridor with periodic doors': simulate(
             periodic_corridor(), [(1.0, 1.0), (35.0, 1.0), (1.0, 1.0), (18.0, 1.0)], model,
+            error=error, seed=seed),
+        'featureless 36 m corridor': simulate(
+            featureless_corridor(), [(1.0, 1.0), (35.0, 1.0), (1.0, 1.0), (18.0, 1.0)], model,
             error=error, seed=seed),
         'warehouse of identical shelf rows': simulate(
             shelf_warehouse(), warehouse_waypoints(), model, error=error, seed=seed),
@@ -193,8 +196,8 @@ def offset_revisit(*, seed: int = 0, model: LidarModel = SCAN_180) -> SimSequenc
 
 
 def corridor_revisit(*, seed: int = 0, model: LidarModel = SCAN_180) -> SimSequence:
-    """Drive an 18 m corridor of identical doors to its end and back to 5 m (aliasing)."""
-    return simulate(periodic_corridor(length=18.0), [(1.0, 1.0), (17.0, 1.0), (5.0, 1.0)],
+    """Drive an 18 m bare corridor to its end and back to 5 m (aliasing along its axis)."""
+    return simulate(featureless_corridor(length=18.0), [(1.0, 1.0), (17.0, 1.0), (5.0, 1.0)],
                     model, error=STRONG_DRIFT, seed=seed)
 
 

@@ -123,15 +123,33 @@ def periodic_corridor(length: float = 36.0, width: float = 2.0, spacing: float =
     Return a long corridor with identical door recesses every spacing metres on both sides.
 
     Away from its two ends the corridor looks the same every spacing metres: a loop match
-    along it has one peak per door, and only the ends tell them apart.
+    along it has one peak per door, and only the ends tell them apart. Each door is a 1 m gap
+    in the wall onto a recess 0.5 m deep (the walls are broken at the doors, so a scan sees
+    the recesses; before 2026-12-17 they were not, and this corridor was featureless_corridor
+    with recesses hidden behind its walls).
     """
-    segments = [polyline([(0, 0), (length, 0)]), polyline([(0, width), (length, width)]),
+    doors = np.arange(spacing, length - spacing / 2, spacing) + 0.5  # door centres
+    segments = [*_wall_with_doors(0.0, length, 0.0, doors),
+                *_wall_with_doors(0.0, length, width, doors),
                 polyline([(0, 0), (0, width)]), polyline([(length, 0), (length, width)])]
-    for x in np.arange(spacing, length - spacing / 2, spacing):
+    for x in doors - 0.5:
         segments.append(polyline([(x, 0.0), (x, -0.5), (x + 1.0, -0.5), (x + 1.0, 0.0)]))
         segments.append(polyline([(x, width), (x, width + 0.5), (x + 1.0, width + 0.5),
                                   (x + 1.0, width)]))
     return World(np.vstack(segments), 'periodic_corridor')
+
+
+def featureless_corridor(length: float = 36.0, width: float = 2.0) -> World:
+    """
+    Return a straight corridor with bare walls: only its two end walls fix a pose along it.
+
+    Longer than a laser's range, its middle constrains a scan across the corridor and in
+    heading but not along it; a loop match there fits anywhere along the axis.
+    """
+    return World(np.vstack([polyline([(0, 0), (length, 0)]),
+                            polyline([(0, width), (length, width)]),
+                            polyline([(0, 0), (0, width)]),
+                            polyline([(length, 0), (length, width)])]), 'featureless_corridor')
 
 
 def shelf_warehouse(rows: int = 4, length: float = 16.0, aisle: float = 2.4,
