@@ -9,7 +9,10 @@ scans each side of it, placed at their reference poses), with b placed by the ed
 reference, and where b's scan alone matches that neighbourhood from the reference pose
 (slam_toolbox's loop then sequential matcher, as sim.metrics.edge_disputed does). It also
 checks each reference pose against its own sequential neighbours (sim.metrics
-reference_disagrees). With --figure, it draws each edge's overlay (a's neighbourhood grey,
+reference_disagrees; when a's disagrees, a is placed where its scan fits them), matches b's
+scan against its own neighbours, moves b's seven scans by the edge, gives the reference's
+fastest turn per node near a and b (fast turns are where a corrected log's poses go wrong),
+and the same fit of b with every scan where slam_py's final graph holds it. With --figure, it draws each edge's overlay (a's neighbourhood grey,
 b's scan by the edge in red and by the reference in blue) into one PNG.
 
 The corrected logs' references are a particle filter's output, not a measured truth: when
@@ -59,6 +62,7 @@ def describe(mapper, truth: np.ndarray) -> list[dict]:
         return []
     errors = edge_errors([(e.a, e.b) for e in loops], [e.measurement for e in loops], truth)
     hits = [n.scan.hits for n in mapper.nodes]
+    graph = mapper.poses()
     out = []
     for edge, error, false in zip(loops, errors, false_edges(errors)):
         if not false:
@@ -94,6 +98,9 @@ def describe(mapper, truth: np.ndarray) -> list[dict]:
         own = [i for i in range(b - NEIGHBOURS, b + NEIGHBOURS + 1)
                if 0 <= i < len(truth) and i != b]
         own_found, own_at_truth, own_at_found = _scans_prefer(b, own, truth, hits, WITHIN)
+        # the same fit with every scan where slam_py's final graph holds it
+        in_graph = np.vstack([transform_points(graph[i], hits[i]) for i in ids])
+        graph_fit = _near_fraction(transform_points(graph[b], hits[b]), in_graph, WITHIN)
         out.append({
             'a': a, 'b': b, 'error_m': float(error[0]), 'error_deg': float(np.degrees(error[1])),
             'fit_at_edge': at_edge, 'fit_at_reference': at_truth, 'fit_at_match': at_found,
@@ -103,7 +110,7 @@ def describe(mapper, truth: np.ndarray) -> list[dict]:
             'group_at_reference': group_at_reference, 'group_at_edge': group_at_edge,
             'own_offset': [float(v) for v in pose_difference(truth[b], own_found)],
             'own_fit': (own_at_truth, own_at_found),
-            'turn_a': _turn(truth, a), 'turn_b': _turn(truth, b),
+            'turn_a': _turn(truth, a), 'turn_b': _turn(truth, b), 'graph_fit': graph_fit,
             'reference_b_disagrees': reference_disagrees(b, truth, hits),
             'by_edge': by_edge, 'reference': reference, 'hits_b': hits[b], 'truth_b': truth[b],
             'measured_rel': np.asarray(edge.measurement),
@@ -166,8 +173,8 @@ def main() -> None:
     print('| edge | error m | error deg | fit at edge | fit at reference | b alone matches '
           '(m, deg from edge) | (from reference) | reference a / b off its neighbours | '
           "b's 7 scans: fit at reference / at edge | b alone vs b +-3: offset m, deg (fit) | "
-          'reference turn per node near a / b, deg |')
-    print('|---|---|---|---|---|---|---|---|---|---|---|')
+          'reference turn per node near a / b, deg | fit in the graph |')
+    print('|---|---|---|---|---|---|---|---|---|---|---|---|')
     for e in edges:
         fe, fr = e['match_from_edge'], e['match_from_reference']
         print(f"| {e['a']} -> {e['b']} | {e['error_m']:.3f} | {e['error_deg']:.1f} | "
@@ -177,7 +184,7 @@ def main() -> None:
               f"{e['group_at_reference']:.2f} / {e['group_at_edge']:.2f} | "
               f"{e['own_offset'][0]:.3f}, {np.degrees(e['own_offset'][1]):.1f} "
               f"({e['own_fit'][0]:.2f} -> {e['own_fit'][1]:.2f}) | "
-              f"{e['turn_a']:.0f} / {e['turn_b']:.0f} |")
+              f"{e['turn_a']:.0f} / {e['turn_b']:.0f} | {e['graph_fit']:.2f} |")
     print('| edge | coarse response | coarse variance x, y | runner-up | fine response | '
           'correction m, rad | allowed | wide response / runner-up |')
     print('|---|---|---|---|---|---|---|---|')
