@@ -12,11 +12,14 @@ checks each reference pose against its own sequential neighbours (sim.metrics
 reference_disagrees; when a's disagrees, a is placed where its scan fits them), matches b's
 scan against its own neighbours, moves b's seven scans by the edge, gives the reference's
 fastest turn per node near a and b (fast turns are where a corrected log's poses go wrong),
-and the same fit of b with every scan where slam_py's final graph holds it. With --figure, it draws each edge's overlay (a's neighbourhood grey,
-b's scan by the edge in red and by the reference in blue) into one PNG.
+and the same fit of b with every scan where slam_py's final graph holds it. With --figure,
+it draws each edge's overlay (a's neighbourhood grey, b's scan by the edge in red and by
+the reference in blue) into one PNG.
 
 The corrected logs' references are a particle filter's output, not a measured truth: when
-the scans fit better at the edge than at the reference, the reference is what is wrong.
+b's scan fits better at the edge than at the reference, against a's neighbourhood and its
+own alike, the reference's pose of b is what is wrong; when b's whole stretch fits better
+at the reference, the edge is.
 
 Run: .venv/bin/python bench/loop_edges.py csail [--figure docs/csail-false-edges.png]
 """
