@@ -116,35 +116,38 @@ def test_unobserved_direction_keeps_the_lattice_value():
     assert not with_pillar.degenerate and np.abs(with_pillar.pose).max() < 1e-3
 
 
-def test_a_loose_heading_keeps_the_lattice_heading_and_refines_x_and_y():
-    """Above heading_limit the heading stays the start's; x and y still reach the truth."""
+def test_the_heading_is_weighed_against_the_lattice_step():
+    """A fit far finer than heading_limit keeps its heading; a loose one gives way to start's."""
     rng = np.random.default_rng(5)
     hits = corridor_points()[::2] + rng.normal(0.0, 0.002, corridor_points()[::2].shape)
     start = np.array([0.012, -0.009, 0.004])
     low, high = -np.full(3, 0.02), np.full(3, 0.02)
     free = refine_pose(hits, corridor_points(), start, low, high, max_gate=0.1, min_gate=0.01)
-    assert not free.heading_held and abs(free.pose[2]) < 5e-4
-    # the fit's own heading deviation is far below 1 degree and above 1e-6 rad
-    assert np.sqrt(free.covariance[2, 2]) < np.radians(1.0)
-    loose = refine_pose(hits, corridor_points(), start, low, high, max_gate=0.1,
-                        min_gate=0.01, heading_limit=np.radians(1.0))
-    assert not loose.heading_held and loose.pose == pytest.approx(free.pose)
+    assert free.heading_weight == 1.0 and abs(free.pose[2]) < 5e-4
+    deviation = np.sqrt(free.covariance[2, 2])
+    assert 1e-6 < deviation < np.radians(1.0)
+    fine = refine_pose(hits, corridor_points(), start, low, high, max_gate=0.1,
+                       min_gate=0.01, heading_limit=10.0 * deviation)
+    assert fine.heading_weight > 0.98 and fine.pose == pytest.approx(free.pose)
+    equal = refine_pose(hits, corridor_points(), start, low, high, max_gate=0.1,
+                        min_gate=0.01, heading_limit=deviation)
+    assert equal.heading_weight == pytest.approx(0.5, abs=0.01)
+    assert equal.pose[2] == pytest.approx(0.5 * (start[2] + free.pose[2]), abs=1e-6)
     held = refine_pose(hits, corridor_points(), start, low, high, max_gate=0.1,
-                       min_gate=0.01, heading_limit=1e-6)
-    assert held.heading_held
-    assert held.pose[2] == pytest.approx(start[2], abs=1e-15)
-    # held at 4 mrad, the best x, y shift a little from the truth (the pillar is 1.5 m out)
-    assert np.hypot(*held.pose[:2]) < 0.01
+                       min_gate=0.01, heading_limit=1e-3 * deviation)
+    assert held.heading_weight < 1e-5
+    assert held.pose[2] == pytest.approx(start[2], abs=1e-7)
+    # held at 4 mrad, the best x, y move a little off the truth (the pillar is 1.5 m out),
+    # and still most of the way from start to it
     assert np.hypot(*held.pose[:2]) < 0.5 * np.hypot(*start[:2])
     assert held.covariance[2, 2] == pytest.approx(free.covariance[2, 2])
 
 
-def test_sparse_noisy_scans_keep_the_lattice_heading(matches):
-    """The matcher's limit: dense 1 cm-noise scans refine it; 90-beam 3 cm-noise ones do not."""
-    assert not any(r.heading_held for _, r in matches)
+def test_sparse_noisy_scans_keep_mostly_the_lattice_heading(matches):
+    """The matcher's limit: dense 1 cm-noise scans keep the fit; 90-beam 3 cm-noise ones not."""
+    assert np.mean([r.heading_weight for _, r in matches]) > 0.9
     rng = np.random.default_rng(8)
-    params = SlamParams()
-    config = MatcherConfig.sequential(params, 12.0)
+    config = MatcherConfig.sequential(SlamParams(), 12.0)
     limit = config.fine_search_angle_resolution / np.sqrt(12.0)
     truth = np.array([10.0, 3.0, 0.1])
     reference = np.vstack([transform_points(p, scan(p, SCAN_360, rng))
@@ -152,10 +155,14 @@ def test_sparse_noisy_scans_keep_the_lattice_heading(matches):
     hits = scan(truth, SCAN_360, rng)[::4]
     hits = hits + rng.normal(0.0, 0.03, hits.shape)
     low, high = -np.full(3, 0.02), np.full(3, 0.03)
-    result = refine_pose(hits, reference, truth + [0.005, 0.005, 0.002], low, high,
-                         max_gate=0.1, min_gate=0.01, heading_limit=limit)
-    assert result.heading_held
-    assert result.pose[2] == pytest.approx(truth[2] + 0.002, abs=1e-12)
+    start = truth + [0.005, 0.005, 0.002]
+    result = refine_pose(hits, reference, start, low, high, max_gate=0.1, min_gate=0.01)
+    weighed = refine_pose(hits, reference, start, low, high, max_gate=0.1, min_gate=0.01,
+                          heading_limit=limit)
+    assert weighed.heading_weight < 0.5
+    moved = wrap_angle(result.pose[2] - start[2])
+    assert wrap_angle(weighed.pose[2] - start[2]) == pytest.approx(
+        weighed.heading_weight * moved, abs=1e-9)
 
 
 def test_too_few_points_decline():

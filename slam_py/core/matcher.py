@@ -129,9 +129,9 @@ class MatchResult:
     # poses of Karto's covariance and tie average) has the first or last angle of the
     # search, so that a wider angle range could change the match; else None.
     on_angle_border: bool | None = None
-    # With the scan refinement: the fit pinned the heading no finer than the lattice, which
-    # kept its heading (refine.py, heading_limit); only x and y were refined.
-    heading_held: bool = False
+    # With the scan refinement: the fit's share of the heading, against the lattice's
+    # (refine.py, heading_limit); 1 when the fit pins it far finer than the lattice step.
+    heading_weight: float = 1.0
 
 
 def smear_kernel(smear_deviation: float, resolution: float) -> np.ndarray:
@@ -242,13 +242,13 @@ class CorrelativeScanMatcher:
             mean, angular_variance, response = self._fine(lookup, hits, mean, penalize)
             covariance[2, 2] = angular_variance
             if cfg.scan_refinement:
-                pose, refined_covariance, held = self._refined(hits, reference, coarse_pose,
-                                                               mean, covariance)
+                pose, refined_covariance, weight = self._refined(hits, reference, coarse_pose,
+                                                                 mean, covariance)
                 return MatchResult(pose, refined_covariance, min(response, 1.0),
                                    min(coarse_response, 1.0), min(second, 1.0),
                                    runner_up_pose=second_pose, lattice_pose=mean,
                                    lattice_covariance=covariance,
-                                   on_angle_border=on_angle_border, heading_held=held)
+                                   on_angle_border=on_angle_border, heading_weight=weight)
         return MatchResult(mean, covariance, min(response, 1.0), min(coarse_response, 1.0),
                            min(second, 1.0), runner_up_pose=second_pose,
                            on_angle_border=on_angle_border)
@@ -257,8 +257,8 @@ class CorrelativeScanMatcher:
         """
         Refine the fine optimum around the coarse one (refine.py).
 
-        :returns: pose, covariance, and whether the lattice's heading was kept because the
-            fit's heading deviation exceeds the lattice step's quantisation (step / sqrt(12)).
+        :returns: pose, covariance, and the fit's share of the heading against the lattice's
+            (whose deviation is the step's quantisation error, step / sqrt(12)).
         """
         cfg = self.config
         low, high = bounds_around_coarse(coarse_pose, fine_pose, cfg.resolution,
@@ -268,10 +268,10 @@ class CorrelativeScanMatcher:
                               heading_limit=cfg.fine_search_angle_resolution / math.sqrt(12.0))
         if refined is None or refined.excess > DECLINE_EXCESS:
             # the fit's optimum lies well outside the box: the two disagree, keep Karto's
-            return fine_pose, covariance, False
+            return fine_pose, covariance, 0.0
         if cfg.refinement_covariance == 'hessian' and not refined.degenerate:
-            return refined.pose, refined.covariance, refined.heading_held
-        return refined.pose, covariance, refined.heading_held
+            return refined.pose, refined.covariance, refined.heading_weight
+        return refined.pose, covariance, refined.heading_weight
 
     def _lookup(self, reference, centre, rows, cols) -> LookupGrid:
         """Build the grid over every cell the rotated scan can reach from the window."""

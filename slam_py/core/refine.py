@@ -16,15 +16,15 @@ settles what the lattice could not resolve and never moves to another basin of t
 the lattice's value: their steps are dropped (the degeneracy-aware solution of Zhang et al.
 2016).
 
-The heading is taken from the fit only when the fit pins it finer than the lattice does: its
-standard deviation below the lattice step's own quantisation error (step / sqrt(12), the
-caller's heading_limit). Otherwise the heading stays the lattice's and x, y are solved again
-with it held. On synthetic scans (1 cm noise, 360 to 1081 beams) the fit's heading deviation
-is 0.01 to 0.02 degrees against 0.058 for the 0.2-degree lattice, and refining it halves the
-rotation error per metre; on the 180-beam real logs of bench/loops.py it is 0.05 to 0.11
-degrees, the fit's heading is the noisier one (line normals fitted to sparse reference
-points), and taking it folded the MIT infinite corridor (ATE 2.6 -> 6 to 9 m over four
-odometry seeds, with fewer loops found).
+The heading is the variance-weighted mean of the lattice's and the fit's: the lattice's
+deviation is its step's quantisation error (step / sqrt(12), the caller's heading_limit), the
+fit's its Gauss-Newton one; x and y are then solved again with that heading held. On
+synthetic scans (1 cm noise, 360 to 1081 beams) the fit's heading deviation is 0.01 to 0.02
+degrees against 0.058 for the 0.2-degree lattice, so the fit's heading wins and the rotation
+error per metre halves; on the 180-beam real logs of bench/loops.py it is 0.05 to 0.11 degrees
+and the fit's heading is the noisier one (line normals fitted to sparse reference points):
+taken whole, it bent the MIT infinite corridor (ATE 2.6 -> 6 to 9 m over four odometry seeds,
+with fewer loops found).
 
 The covariance is the Gauss-Newton one: the residual variance times the inverse Hessian
 (as Censi 2007 and Cartographer's Ceres matcher read it), plus the squared distance to the
@@ -48,6 +48,9 @@ LINE_RATIO = 0.1  # spread across / along the line above which the fit is a corn
 ASSOCIATIONS = 3  # times the points are paired with lines, each followed by one step
 GATE_DEVIATIONS = 3.0  # residuals beyond this many robust deviations are left out
 MIN_POINTS = 20  # fewer paired points than this: no refinement
+# The fit's heading is taken whole when its weight against the lattice's is at least this
+# (its deviation a third of the lattice step's quantisation error or less).
+FIT_HEADING_WEIGHT = 0.9
 DEGENERATE = 1e-3  # Hessian eigenvalues below this fraction of the largest: no information
 SLACK = 2.0  # the passes may roam this many boxes wide; the result is put back in the box
 BOX_STEPS = 1.0  # the box: this many coarse steps around the coarse optimum
@@ -74,7 +77,7 @@ class Refinement:
     degenerate: bool
     bounded: bool  # the bound held the pose back in some dimension
     excess: float = 0.0  # how far beyond the box the free optimum lay, in box half-widths
-    heading_held: bool = False  # the fit's heading was too loose: start's heading was kept
+    heading_weight: float = 1.0  # the fit's share of the heading (the rest is start's)
 
 
 class LineReference:
@@ -108,8 +111,9 @@ def refine_pose(hits: np.ndarray, reference: np.ndarray, start: np.ndarray,
     :param high: its upper corner as offsets from start, >= 0.
     :param max_gate: m, the widest residual gate (the first pairing's).
     :param min_gate: m, the narrowest gate the robust deviation may set.
-    :param heading_limit: rad; when the fit's heading deviation exceeds it, the heading
-        stays start's and only x, y are refined (None: always refine the heading).
+    :param heading_limit: rad, the deviation of start's heading (the lattice step's
+        quantisation error): the heading is the variance-weighted mean of start's and the
+        fit's (None: the fit's).
     """
     hits = np.ascontiguousarray(hits, dtype=float)
     if len(hits) < MIN_POINTS or len(reference) < MIN_NEIGHBOURS:
@@ -120,18 +124,24 @@ def refine_pose(hits: np.ndarray, reference: np.ndarray, start: np.ndarray,
                   + max(-low[2], high[2]) * np.sqrt((hits ** 2).sum(axis=1).max()))
     lines = LineReference(reference, transform_points(start, hits), reach)
     refined = _passes(hits, lines, start, low, high, scale, max_gate, min_gate, True)
-    if (refined is not None and heading_limit is not None
-            and refined.covariance[2, 2] > heading_limit ** 2):
-        # The fit does not pin the heading finer than the lattice: keep the lattice's
-        # heading, refine x and y with it held; the heading's variance stays the fit's.
-        held = _passes(hits, lines, start, low, high, scale, max_gate, min_gate, False)
-        if held is None:
-            return None
-        covariance = held.covariance.copy()
-        covariance[2, 2] = refined.covariance[2, 2]
-        return Refinement(held.pose, covariance, held.used, held.degenerate, held.bounded,
-                          held.excess, heading_held=True)
-    return refined
+    if refined is None or heading_limit is None:
+        return refined
+    # The two headings weighed by their variances: the lattice's is its step's quantisation
+    # (heading_limit squared), the fit's its Gauss-Newton variance.
+    weight = float(heading_limit ** 2 / (heading_limit ** 2 + refined.covariance[2, 2]))
+    if weight >= FIT_HEADING_WEIGHT:
+        return refined
+    # x and y solved again with the heading held at the weighted one; the heading's
+    # variance stays the fit's.
+    weighted = start.copy()
+    weighted[2] = start[2] + weight * wrap_angle(refined.pose[2] - start[2])
+    held = _passes(hits, lines, weighted, low, high, scale, max_gate, min_gate, False)
+    if held is None:
+        return None
+    covariance = held.covariance.copy()
+    covariance[2, 2] = refined.covariance[2, 2]
+    return Refinement(held.pose, covariance, held.used, held.degenerate, held.bounded,
+                      held.excess, heading_weight=weight)
 
 
 def _passes(hits, lines, start, low, high, scale, max_gate, min_gate,
