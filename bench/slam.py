@@ -182,9 +182,14 @@ def main() -> None:
         batch = run_slam_py(records, params, solver='batch')[2]
         search_rows.append((name, mapper, brute, batch, truth, taken))
     print()
-    print(f"| {'run':34s} | loop searches | B&B median ms | exhaustive median ms "
+    # scored poses: coarse poses a loop search scores, all searches of the run summed; the
+    # exhaustive pass scores every lattice pose, branch and bound every node sum at any
+    # level of its tree (MatchResult.scored_poses); x = exhaustive / B&B
+    print(f"| {'run':34s} | loop searches | B&B median ms | exhaustive median ms | time x "
+          '| B&B scored poses | exhaustive scored poses | poses x '
           '| same verdicts | ATE iSAM2 | ATE batch | loop solve iSAM2 ms | batch ms |')
-    print('|' + '-' * 36 + '|---------------|---------------|----------------------'
+    print('|' + '-' * 36 + '|---------------|---------------|----------------------|--------'
+          '|------------------|-------------------------|---------'
           '|---------------|-----------|-----------|---------------------|----------|')
     for name, mapper, brute, batch, truth, taken in search_rows:
         bnb_ms = [r.search_ms for r in mapper.loop_records]
@@ -195,8 +200,12 @@ def main() -> None:
         ate_b = ate_rmse(batch.poses(), truth[taken]) if truth is not None else None
         solve_i = _median_ms(mapper.timing['loop_search'], mapper)
         solve_b = _median_ms(batch.timing['loop_search'], batch)
+        bnb_poses = sum(r.scored_poses for r in mapper.loop_records)
+        ex_poses = sum(r.scored_poses for r in brute.loop_records)
+        time_x = _ratio(np.median(ex_ms) if ex_ms else 0.0, np.median(bnb_ms) if bnb_ms else 0.0)
         print(f'| {name:34s} | {len(bnb_ms):13d} | {_med(bnb_ms):13s} | {_med(ex_ms):20s} | '
-              f'{str(same):13s} | {_fmt(ate_i):9s} | {_fmt(ate_b):9s} | {solve_i:19s} | '
+              f'{time_x:6s} | {bnb_poses:16d} | {ex_poses:23d} | '
+              f'{_ratio(ex_poses, bnb_poses):7s} | {str(same):13s} | {_fmt(ate_i):9s} | {_fmt(ate_b):9s} | {solve_i:19s} | '
               f'{solve_b:8s} |')
     print()
     print(f"| {'run':34s} | slam_py median ms per quarter of the run | nodes |")
@@ -214,6 +223,10 @@ def _quarters(mapper) -> str:
 
 def _med(values) -> str:
     return f'{np.median(values):.2f}' if values else '-'
+
+
+def _ratio(num, den) -> str:
+    return f'{num / den:.1f}x' if den else '-'
 
 
 def _fmt(value) -> str:

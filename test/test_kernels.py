@@ -249,3 +249,52 @@ def test_point_to_line_system_matches_twin():
     np.testing.assert_allclose(hessian, jac[use].T @ jac[use], atol=1e-9)
     np.testing.assert_allclose(gradient, jac[use].T @ want_r[use], atol=1e-9)
     assert total == pytest.approx((want_r[use] ** 2).sum()) and used == use.sum()
+
+
+def _brute_window(grid, rows, cols, row0, col0, step, n_pos):
+    """Numpy twin of the exhaustive window: every angle and position's grid sum."""
+    height, width = grid.shape
+    sums = np.zeros((rows.shape[0], n_pos, n_pos), dtype=np.int64)
+    for y in range(n_pos):
+        for x in range(n_pos):
+            r = row0 + step * y + rows
+            c = col0 + step * x + cols
+            inside = (r >= 0) & (r < height) & (c >= 0) & (c < width)
+            sums[:, y, x] = np.where(inside, grid[np.clip(r, 0, height - 1),
+                                                  np.clip(c, 0, width - 1)], 0).sum(axis=1)
+    return sums
+
+
+@pytest.mark.parametrize('seed', [0, 1, 2])
+def test_branch_and_bound_returns_the_band_in_nonzero_order(seed):
+    from slam_py.core.matcher import pooled_levels
+
+    rng = np.random.default_rng(seed)
+    grid = (rng.random((60, 70)) ** 6 * 100).astype(np.uint8)
+    rows = rng.integers(-20, 21, (5, 30))
+    cols = rng.integers(-20, 21, (5, 30))
+    n_pos, step, band = 13, 2, 150
+    pooled = pooled_levels(grid, step, int(np.ceil(np.log2(n_pos))) + 1)
+    a, y, x, s, scored = kernels.branch_and_bound(pooled, rows, cols, 22, 24, step, n_pos,
+                                                  band)
+    brute = _brute_window(grid, rows, cols, 22, 24, step, n_pos)
+    ea, ey, ex = np.nonzero(brute >= brute.max() - band)
+    np.testing.assert_array_equal(a, ea)
+    np.testing.assert_array_equal(y, ey)
+    np.testing.assert_array_equal(x, ex)
+    np.testing.assert_array_equal(s, brute[ea, ey, ex])
+    # every kept position was scored, and no node of the tree is scored twice
+    levels = pooled.shape[0]
+    nodes = sum((-(-n_pos // 2 ** h)) ** 2 for h in range(levels)) * rows.shape[0]
+    assert len(a) <= scored <= nodes
+
+
+def test_branch_and_bound_one_position_window():
+    grid = np.arange(100, dtype=np.uint8).reshape(10, 10)
+    rows = np.array([[0, 1], [2, 3]])
+    cols = np.array([[0, 0], [1, 1]])
+    pooled = grid[None].copy()
+    a, y, x, s, scored = kernels.branch_and_bound(pooled, rows, cols, 4, 4, 2, 1, 0)
+    assert scored == 2
+    np.testing.assert_array_equal(a, [1])
+    assert s[0] == int(grid[6, 5]) + int(grid[7, 5])

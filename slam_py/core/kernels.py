@@ -273,57 +273,118 @@ def _block_sum(level, a, y0, x0, offset_rows, offset_cols, row0, col0, step):
 
 
 @numba.njit(cache=True, nogil=True)
+def _four_sums(level, a, y0, x0, half, offset_rows, offset_cols, row0, col0, step):
+    """
+    Sum one level under angle a's points at (y0, x0) and the three positions half further.
+
+    One pass over the points for the four children of a node: (y0, x0), (y0, x0 + half),
+    (y0 + half, x0), (y0 + half, x0 + half), each as _block_sum would give it.
+    """
+    height, width = level.shape
+    r_base = row0 + step * y0
+    c_base = col0 + step * x0
+    d = step * half
+    s00 = 0
+    s01 = 0
+    s10 = 0
+    s11 = 0
+    for i in range(offset_rows.shape[1]):
+        r = r_base + offset_rows[a, i]
+        c = c_base + offset_cols[a, i]
+        if 0 <= r < height:
+            if 0 <= c < width:
+                s00 += level[r, c]
+            if 0 <= c + d < width:
+                s01 += level[r, c + d]
+        if 0 <= r + d < height:
+            if 0 <= c < width:
+                s10 += level[r + d, c]
+            if 0 <= c + d < width:
+                s11 += level[r + d, c + d]
+    return s00, s01, s10, s11
+
+
+@numba.njit(cache=True, nogil=True)
 def branch_and_bound(pooled, offset_rows, offset_cols, row0, col0, step, n_pos, band):
     """
     Exact search of a window of n_pos x n_pos positions and every angle (Hess et al. 2016).
 
     pooled[h][r, c] is the maximum of the lookup grid over the 2^h x 2^h window positions
     starting at cell (r, c) (positions step cells apart), so a node's sum on level h bounds
-    every position below it. Best first: nodes are expanded in order of their bound, so the
-    first position reached is the optimum; the search goes on while bounds reach the best
-    minus band, and returns every position scoring at least best - band, which is all that
-    Karto's tie averaging and covariance use.
+    every position below it. Best first: nodes are expanded in order of their bound, and
+    the search goes on while bounds reach the best found minus band. The leaves (single
+    positions) are scored when their parent is expanded, never queued; every position
+    scoring at least best - band is returned, which is all that Karto's tie averaging,
+    covariance and runner-up use. Each kept position's ancestors bound it from above and so
+    are never pruned, which makes the result exact.
 
-    :returns: angle, y, x indices and sums of those positions.
+    :returns: angle, y, x indices and sums of those positions, in (angle, y, x) order
+        as numpy.nonzero gives them, and the number of window positions scored at any
+        level (a node's sum counts once; the exhaustive search scores
+        n_angles * n_pos * n_pos).
     """
     top = pooled.shape[0] - 1
     n_angles = offset_rows.shape[0]
     # heap entries: (-bound, level, angle, y, x)
     heap = [(np.int64(0), np.int64(0), np.int64(0), np.int64(0), np.int64(0))]
     heap.pop()
+    scored = np.int64(0)
+    out_a = [np.int64(0)]
+    out_y = [np.int64(0)]
+    out_x = [np.int64(0)]
+    out_s = [np.int64(0)]
+    out_a.pop()
+    out_y.pop()
+    out_x.pop()
+    out_s.pop()
+    best = np.int64(-1)
     for a in range(n_angles):
         bound = _block_sum(pooled[top], a, 0, 0, offset_rows, offset_cols, row0, col0, step)
-        heapq.heappush(heap, (-bound, np.int64(top), np.int64(a), np.int64(0), np.int64(0)))
-    out_a = []
-    out_y = []
-    out_x = []
-    out_s = []
-    best = np.int64(-1)
+        scored += 1
+        if top == 0:  # a one-position window: the roots are the leaves
+            out_a.append(np.int64(a))
+            out_y.append(np.int64(0))
+            out_x.append(np.int64(0))
+            out_s.append(np.int64(bound))
+            best = max(best, np.int64(bound))
+        else:
+            heapq.heappush(heap, (np.int64(-bound), np.int64(top), np.int64(a), np.int64(0),
+                                  np.int64(0)))
     while len(heap) > 0:
         neg, h, a, y0, x0 = heapq.heappop(heap)
-        bound = -neg
-        if best >= 0 and bound < best - band:
+        if best >= 0 and -neg < best - band:
             break  # every remaining node is bounded lower still
-        if h == 0:
-            out_a.append(a)
-            out_y.append(y0)
-            out_x.append(x0)
-            out_s.append(bound)
-            if bound > best:
-                best = bound
-            continue
         half = np.int64(1) << (h - 1)
-        for dy in range(2):
-            for dx in range(2):
-                cy = y0 + dy * half
-                cx = x0 + dx * half
-                if cy < n_pos and cx < n_pos:
-                    child = _block_sum(pooled[h - 1], a, cy, cx, offset_rows, offset_cols,
-                                       row0, col0, step)
-                    if best < 0 or child >= best - band:
-                        heapq.heappush(heap, (-child, h - 1, a, cy, cx))
-    return (np.array(out_a, dtype=np.int64), np.array(out_y, dtype=np.int64),
-            np.array(out_x, dtype=np.int64), np.array(out_s, dtype=np.int64))
+        sums = _four_sums(pooled[h - 1], a, y0, x0, half, offset_rows, offset_cols, row0,
+                          col0, step)
+        for k in range(4):
+            cy = y0 + (k >> 1) * half
+            cx = x0 + (k & 1) * half
+            if cy >= n_pos or cx >= n_pos:
+                continue
+            scored += 1
+            child = np.int64(sums[k])
+            if best >= 0 and child < best - band:
+                continue
+            if h == 1:  # a leaf: scored, never queued
+                out_a.append(np.int64(a))
+                out_y.append(np.int64(cy))
+                out_x.append(np.int64(cx))
+                out_s.append(child)
+                if child > best:
+                    best = child
+            else:
+                heapq.heappush(heap, (-child, np.int64(h - 1), np.int64(a), np.int64(cy),
+                                      np.int64(cx)))
+    keep_a = np.array(out_a, dtype=np.int64)
+    keep_y = np.array(out_y, dtype=np.int64)
+    keep_x = np.array(out_x, dtype=np.int64)
+    keep_s = np.array(out_s, dtype=np.int64)
+    # leaves kept before the best was found may fall below it minus band
+    kept = keep_s >= best - band
+    keep_a, keep_y, keep_x, keep_s = keep_a[kept], keep_y[kept], keep_x[kept], keep_s[kept]
+    order = np.argsort((keep_a * n_pos + keep_y) * n_pos + keep_x)
+    return keep_a[order], keep_y[order], keep_x[order], keep_s[order], scored
 
 
 @numba.njit(cache=True, nogil=True)

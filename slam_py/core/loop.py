@@ -83,6 +83,8 @@ class LoopRecord:
     # the wide view (an ambiguous scan matched with its recent past), None when not tried
     wide_response: float | None = None
     wide_runner_up: float | None = None
+    # coarse poses the loop search scored (MatchResult.scored_poses), as search_ms times it
+    scored_poses: int = 0
 
     def as_dict(self) -> dict:
         """Return the record as plain JSON-ready values."""

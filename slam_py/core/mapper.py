@@ -638,7 +638,7 @@ class Mapper:
             min_fine_response=p.loop_match_minimum_response_fine,
             accepted=rejected is None, rejected_by=rejected,
             pose=None if fine is None else tuple(float(v) for v in fine.pose),
-            search_ms=search_ms,
+            search_ms=search_ms, scored_poses=int(coarse.scored_poses),
             runner_up=float(coarse.runner_up) if verify else None,
             max_ambiguity_ratio=p.loop_match_ambiguity_ratio if verify else None,
             correction=consistency.get('correction'),

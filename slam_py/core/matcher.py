@@ -132,6 +132,9 @@ class MatchResult:
     # With the scan refinement: the fit pinned the heading no finer than the lattice, which
     # kept its heading (refine.py, heading_limit); only x and y were refined.
     heading_held: bool = False
+    # Coarse poses scored, summed over the response expansion's tries: the exhaustive pass
+    # scores every lattice pose; branch and bound counts each node sum at any level.
+    scored_poses: int = 0
 
 
 def smear_kernel(smear_deviation: float, resolution: float) -> np.ndarray:
@@ -224,6 +227,7 @@ class CorrelativeScanMatcher:
         hits = np.asarray(hits, dtype=float)
         angle_offset = cfg.coarse_search_angle_offset
         tries = EXPANSION_TRIES if cfg.use_response_expansion else 0
+        scored = 0
         for attempt in range(tries + 1):
             dth = symmetric_steps(angle_offset, cfg.coarse_angle_resolution)
             rows, cols = self._offsets(hits, centre[2] + dth, cfg.resolution)
@@ -232,10 +236,11 @@ class CorrelativeScanMatcher:
                 coarse = self._coarse_bnb(lookup, rows, cols, centre, dth, distinct)
             else:
                 coarse = self._coarse(lookup, rows, cols, centre, dth, penalize, distinct)
+            scored += coarse[5]
             if coarse[2] > TOLERANCE or attempt == tries:
                 break
             angle_offset += EXPANSION_STEP
-        mean, covariance, response, (second, second_pose), on_angle_border = coarse
+        mean, covariance, response, (second, second_pose), on_angle_border, _ = coarse
         coarse_response = response
         if refine:
             coarse_pose = mean
@@ -248,10 +253,11 @@ class CorrelativeScanMatcher:
                                    min(coarse_response, 1.0), min(second, 1.0),
                                    runner_up_pose=second_pose, lattice_pose=mean,
                                    lattice_covariance=covariance,
-                                   on_angle_border=on_angle_border, heading_held=held)
+                                   on_angle_border=on_angle_border, heading_held=held,
+                                   scored_poses=scored)
         return MatchResult(mean, covariance, min(response, 1.0), min(coarse_response, 1.0),
                            min(second, 1.0), runner_up_pose=second_pose,
-                           on_angle_border=on_angle_border)
+                           on_angle_border=on_angle_border, scored_poses=scored)
 
     def _refined(self, hits, reference, coarse_pose, fine_pose, covariance):
         """
@@ -314,7 +320,7 @@ class CorrelativeScanMatcher:
         if cfg.report_angle_border:
             ends = response[[0, -1]]
             on_angle_border = bool(np.any(ends >= best - NEAR_BEST))
-        return mean, covariance, best, second, on_angle_border
+        return mean, covariance, best, second, on_angle_border, response.size
 
     def _coarse_bnb(self, lookup, rows, cols, centre, dth, distinct=None):
         """Run the coarse pass by branch and bound: the same result as _coarse unpenalised."""
@@ -328,8 +334,8 @@ class CorrelativeScanMatcher:
         first = int(karto_round(dxy[0] / cfg.resolution))
         n_points = rows.shape[1]
         # Karto keeps responses within 0.1 of the best: 10 * N in summed grid values.
-        a_idx, y_idx, x_idx, sums = branch_and_bound(pooled, rows, cols, row0 + first,
-                                                     col0 + first, 2, n_pos, 10 * n_points)
+        a_idx, y_idx, x_idx, sums, scored = branch_and_bound(
+            pooled, rows, cols, row0 + first, col0 + first, 2, n_pos, 10 * n_points)
         response = sums / (n_points * float(OCCUPIED))
         tied = sums == sums.max()
         angles = centre[2] + dth[a_idx[tied]]
@@ -341,7 +347,7 @@ class CorrelativeScanMatcher:
         covariance = self._positional_covariance(surface, best, mean, centre, dxy, step)
         second = (0.0, None) if distinct is None else _second_peak(
             centre, dxy, dth, a_idx, y_idx, x_idx, response, mean, distinct)
-        return mean, covariance, best, second, None
+        return mean, covariance, best, second, None, int(scored)
 
     def _positional_covariance(self, surface, best, mean, centre, dxy, step):
         """Karto's ComputePositionalCovariance over the coarse response surface."""
