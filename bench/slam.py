@@ -202,11 +202,12 @@ def main() -> None:
         solve_b = _median_ms(batch.timing['loop_search'], batch)
         bnb_poses = sum(r.scored_poses for r in mapper.loop_records)
         ex_poses = sum(r.scored_poses for r in brute.loop_records)
-        time_x = _ratio(np.median(ex_ms) if ex_ms else 0.0, np.median(bnb_ms) if bnb_ms else 0.0)
+        time_x = _ratio(np.median(ex_ms) if ex_ms else 0.0,
+                        np.median(bnb_ms) if bnb_ms else 0.0)
         print(f'| {name:34s} | {len(bnb_ms):13d} | {_med(bnb_ms):13s} | {_med(ex_ms):20s} | '
               f'{time_x:6s} | {bnb_poses:16d} | {ex_poses:23d} | '
-              f'{_ratio(ex_poses, bnb_poses):7s} | {str(same):13s} | {_fmt(ate_i):9s} | {_fmt(ate_b):9s} | {solve_i:19s} | '
-              f'{solve_b:8s} |')
+              f'{_ratio(ex_poses, bnb_poses):7s} | {str(same):13s} | {_fmt(ate_i):9s} | '
+              f'{_fmt(ate_b):9s} | {solve_i:19s} | {solve_b:8s} |')
     print()
     print(f"| {'run':34s} | slam_py median ms per quarter of the run | nodes |")
     print('|' + '-' * 36 + '|------------------------------------------|-------|')
