@@ -19,7 +19,7 @@ from collections import Counter
 import datetime
 
 import numpy as np
-from slam import synthetic_records
+from slam import karto_matcher_config, synthetic_records, yag_scan
 from slam_py.core.filter import ScanFilter
 from slam_py.core.mapper import facing_reference
 from slam_py.core.matcher import CorrelativeScanMatcher, MatcherConfig
@@ -52,29 +52,9 @@ def _taken(records, params):
 
 def _karto(records, taken, truth, params):
     """Return Karto's C++ matches (as yag-slam calls it) of every scan from CHAIN on."""
-    from yag_slam.models import LocalizedRangeScan
     from yag_slam.scan_matching import Scan2DMatcherCpp
-    config = {'distance_variance_penalty': params.distance_variance,
-              'angle_variance_penalty': params.angle_variance,
-              'minimum_distance_penalty': params.minimum_distance_penalty,
-              'minimum_angle_penalty': params.minimum_angle_penalty,
-              'coarse_search_angle_offset': params.coarse_search_angle_offset,
-              'coarse_angle_resolution': params.coarse_angle_resolution,
-              'fine_search_angle_resolution': params.fine_search_angle_offset,
-              'use_response_expansion': params.use_response_expansion,
-              'range_threshold': params.max_laser_range,
-              'search_size': params.correlation_search_space_dimension,
-              'resolution': params.correlation_search_space_resolution,
-              'smear_deviation': params.correlation_search_space_smear_deviation}
-    matcher = Scan2DMatcherCpp(config)
-    scans = []
-    for k, i in enumerate(taken):
-        rec, g = records[i], records[i].geometry
-        ranges = np.where(np.isfinite(rec.ranges), rec.ranges, g.range_max + 1.0)
-        angle_max = g.angle_min + g.angle_increment * (len(ranges) - 1)
-        scans.append(LocalizedRangeScan(ranges.tolist(), g.angle_min, angle_max,
-                                        g.angle_increment, g.range_min, g.range_max,
-                                        min(params.max_laser_range, g.range_max), *truth[k]))
+    matcher = Scan2DMatcherCpp(karto_matcher_config(params))
+    scans = [yag_scan(records[i], params, truth[k]) for k, i in enumerate(taken)]
     poses = []
     for n in range(CHAIN, len(scans)):
         best = matcher.match_scan(scans[n], scans[n - CHAIN:n], False, True).best_pose

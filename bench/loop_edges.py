@@ -35,7 +35,6 @@ from loops import runs
 import numpy as np
 from slam import run_slam_py
 from slam_py.core.se2 import compose, inverse, pose_difference, relative, transform_points
-from slam_py.graph import EDGE_LOOP
 from slam_py.params import SlamParams
 from slam_py.sim.metrics import (_near_fraction, _scans_prefer, edge_errors, false_edges,
                                  reference_disagrees)
@@ -60,7 +59,7 @@ def _turn(truth: np.ndarray, node: int) -> float:
 
 def describe(mapper, truth: np.ndarray) -> list[dict]:
     """Return one dict per false loop edge of the final graph: errors and scan agreement."""
-    loops = [e for e in mapper.graph.edges if e.kind == EDGE_LOOP]
+    loops = mapper.graph.loop_edges()
     if not loops:
         return []
     errors = edge_errors([(e.a, e.b) for e in loops], [e.measurement for e in loops], truth)

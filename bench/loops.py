@@ -41,7 +41,6 @@ import time
 import numpy as np
 from slam import DATASETS, run_slam_py, run_yag_slam, synthetic_records
 from slam_py.fileio.logs import LaserRecord, read_log
-from slam_py.graph import EDGE_LOOP
 from slam_py.params import SlamParams
 from slam_py.sim.metrics import (ate_rmse, edge_disputed, edge_errors, false_edges, revisits,
                                  unclosed)
@@ -131,7 +130,7 @@ def main() -> None:
         for label, params in systems:
             seconds, taken, mapper, wall = run_slam_py(records, params)
             truth = truth_all[taken]
-            loops = [e for e in mapper.graph.edges if e.kind == EDGE_LOOP]
+            loops = mapper.graph.loop_edges()
             hits = [n.scan.hits for n in mapper.nodes]
             row = score([(e.a, e.b) for e in loops], [e.measurement for e in loops],
                         mapper.poses(), truth, hits)

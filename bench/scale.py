@@ -45,7 +45,6 @@ import time
 
 import numpy as np
 from slam_py.core.mapper import Mapper
-from slam_py.graph import EDGE_LOOP
 from slam_py.params import SlamParams
 from slam_py.sim.metrics import ate_rmse
 from slam_py.sim.scenarios import geometry_of, street_walk
@@ -165,7 +164,7 @@ def offline(seq) -> None:
         in_quarter = (map_at > lo) & (map_at <= hi)
         cells.append(_stats(map_s[in_quarter] * 1e3))
         print(f'| {k + 1} | {hi:5d} | ' + ' | '.join(cells) + f' | {loops_at[hi - 1]} |')
-    loop_edges = sum(e.kind == EDGE_LOOP for e in mapper.graph.edges)
+    loop_edges = len(mapper.graph.loop_edges())
     whole = stages['scan'] * 1e3
     print(f'| all | {n:5d} | {_stats(whole)} | ' + ' | '.join(
         _stats(stages[s] * 1e3) for s in STAGES[1:-1]) + f' | {_stats(map_s * 1e3)} | '

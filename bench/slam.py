@@ -65,18 +65,9 @@ def run_slam_py(records, params, **options):
     return np.array(seconds), taken, mapper, time.perf_counter() - start
 
 
-def run_yag_slam(records, params, taken):
-    """
-    Run yag-slam on the scans slam_py took.
-
-    :returns: per-scan seconds, loops closed, poses (N, 3), wall seconds, and the loop
-        edges as (from node, to node, measurement) with nodes numbered as taken.
-    """
-    from yag_slam.graph_slam import GraphSlam
-    from yag_slam.models import LocalizedRangeScan
-    from yag_slam.scan_matching import Scan2DMatcherCpp
-
-    common = {'distance_variance_penalty': params.distance_variance,
+def karto_matcher_config(params, *, loop: bool = False) -> dict:
+    """Return the Scan2DMatcherCpp settings (Karto's C++ matcher, as yag-slam runs it)."""
+    config = {'distance_variance_penalty': params.distance_variance,
               'angle_variance_penalty': params.angle_variance,
               'minimum_distance_penalty': params.minimum_distance_penalty,
               'minimum_angle_penalty': params.minimum_angle_penalty,
@@ -85,13 +76,38 @@ def run_yag_slam(records, params, taken):
               'fine_search_angle_resolution': params.fine_search_angle_offset,
               'use_response_expansion': params.use_response_expansion,
               'range_threshold': params.max_laser_range}
-    seq = dict(common, search_size=params.correlation_search_space_dimension,
-               resolution=params.correlation_search_space_resolution,
-               smear_deviation=params.correlation_search_space_smear_deviation)
-    loop = dict(common, search_size=params.loop_search_space_dimension,
-                resolution=params.loop_search_space_resolution,
-                smear_deviation=params.loop_search_space_smear_deviation)
-    slam = GraphSlam(Scan2DMatcherCpp(seq), Scan2DMatcherCpp(loop, loop=True),
+    if loop:
+        return dict(config, search_size=params.loop_search_space_dimension,
+                    resolution=params.loop_search_space_resolution,
+                    smear_deviation=params.loop_search_space_smear_deviation)
+    return dict(config, search_size=params.correlation_search_space_dimension,
+                resolution=params.correlation_search_space_resolution,
+                smear_deviation=params.correlation_search_space_smear_deviation)
+
+
+def yag_scan(rec, params, sensor_pose):
+    """Return a record's scan as yag-slam's LocalizedRangeScan at sensor_pose (x, y, yaw)."""
+    from yag_slam.models import LocalizedRangeScan
+    g = rec.geometry
+    ranges = np.where(np.isfinite(rec.ranges), rec.ranges, g.range_max + 1.0)
+    angle_max = g.angle_min + g.angle_increment * (len(ranges) - 1)
+    return LocalizedRangeScan(ranges.tolist(), g.angle_min, angle_max, g.angle_increment,
+                              g.range_min, g.range_max,
+                              min(params.max_laser_range, g.range_max), *sensor_pose)
+
+
+def run_yag_slam(records, params, taken):
+    """
+    Run yag-slam on the scans slam_py took.
+
+    :returns: per-scan seconds, loops closed, poses (N, 3), wall seconds, and the loop
+        edges as (from node, to node, measurement) with nodes numbered as taken.
+    """
+    from yag_slam.graph_slam import GraphSlam
+    from yag_slam.scan_matching import Scan2DMatcherCpp
+
+    slam = GraphSlam(Scan2DMatcherCpp(karto_matcher_config(params)),
+                     Scan2DMatcherCpp(karto_matcher_config(params, loop=True), loop=True),
                      scan_buffer_len=params.scan_buffer_size,
                      loop_search_dist=params.loop_search_maximum_distance,
                      loop_search_min_chain_size=params.loop_match_minimum_chain_size,
@@ -101,13 +117,8 @@ def run_yag_slam(records, params, taken):
     start = time.perf_counter()
     for i in taken:
         rec = records[i]
-        g = rec.geometry
         sensor = compose(rec.odom_pose, np.array([rec.mount.x, rec.mount.y, rec.mount.yaw]))
-        ranges = np.where(np.isfinite(rec.ranges), rec.ranges, g.range_max + 1.0)
-        angle_max = g.angle_min + g.angle_increment * (len(ranges) - 1)
-        scan = LocalizedRangeScan(ranges.tolist(), g.angle_min, angle_max, g.angle_increment,
-                                  g.range_min, g.range_max,
-                                  min(params.max_laser_range, g.range_max), *sensor)
+        scan = yag_scan(rec, params, sensor)
         began = time.perf_counter()
         _, closed = slam.process_scan(scan)
         seconds.append(time.perf_counter() - began)

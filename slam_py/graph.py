@@ -37,6 +37,21 @@ SOLVERS = ('isam2', 'batch')
 RELINEARIZE_SKIP = 10
 
 
+def _edge_arrays(edges: list[Edge]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Return the edges' (a, b, measurement) as arrays, for _disagreement."""
+    return (np.array([e.a for e in edges], dtype=np.int64),
+            np.array([e.b for e in edges], dtype=np.int64),
+            np.array([e.measurement for e in edges], dtype=float).reshape(-1, 3))
+
+
+def _disagreement(arrays: tuple, poses: np.ndarray) -> np.ndarray:
+    """Return how far poses disagree with edges given as _edge_arrays: (K, 2)."""
+    a, b, measured = arrays
+    if not len(a):
+        return np.zeros((0, 2))
+    return pose_difference(measured, relative(poses[a], poses[b]))
+
+
 @dataclass(frozen=True, eq=False)
 class Edge:
     """A constraint: pose of node b seen from node a, its covariance (in a's frame), kind."""
@@ -170,23 +185,13 @@ class PoseGraph:
     def loop_residuals(self, poses: np.ndarray) -> np.ndarray:
         """Return residuals() of loop_edges() at poses, from arrays kept between calls."""
         if self._loop_arrays is None:
-            self._loop_arrays = (np.array([e.a for e in self._loops], dtype=np.int64),
-                                 np.array([e.b for e in self._loops], dtype=np.int64),
-                                 np.array([e.measurement for e in self._loops]).reshape(-1, 3))
-        a, b, measured = self._loop_arrays
-        if not len(a):
-            return np.zeros((0, 2))
-        return pose_difference(measured, relative(poses[a], poses[b]))
+            self._loop_arrays = _edge_arrays(self._loops)
+        return _disagreement(self._loop_arrays, poses)
 
     @staticmethod
     def residuals(edges: list[Edge], poses: np.ndarray) -> np.ndarray:
         """Return how far poses disagree with each edge: (K, 2) of [translation m, rad]."""
-        if not edges:
-            return np.zeros((0, 2))
-        a = np.array([e.a for e in edges])
-        b = np.array([e.b for e in edges])
-        measured = np.array([e.measurement for e in edges])
-        return pose_difference(measured, relative(poses[a], poses[b]))
+        return _disagreement(_edge_arrays(edges), poses)
 
     def update(self, *, relinearize: bool = False) -> None:
         """

@@ -251,9 +251,8 @@ def measure_task(job: Job) -> dict:
     found: dict[str, Any] = {}
 
     def inspect(mapper, report) -> None:
-        from slam_py.core.mapper import EDGE_LOOP
-        loops = [e for e in mapper.graph.edges if e.kind == EDGE_LOOP]
-        residuals = mapper.graph.residuals(loops, mapper.poses())
+        loops = mapper.graph.loop_edges()
+        residuals = mapper.graph.loop_residuals(mapper.poses())
         grid_ = mapper.map_builder.grid
         sharp, known = map_sharpness(grid_.pass_count, grid_.hit_count,
                                      params.min_pass_through, params.occupancy_threshold)
