@@ -64,16 +64,6 @@ def loop_building(size: float = 16.0, corridor: float = 2.0) -> World:
     return World(np.vstack([outer, inner, *features]), 'loop_building')
 
 
-def corridor(length: float = 30.0, width: float = 2.0) -> World:
-    """Return a straight corridor with door recesses every few metres."""
-    segments = [polyline([(0, 0), (length, 0)]), polyline([(0, width), (length, width)]),
-                polyline([(0, 0), (0, width)]), polyline([(length, 0), (length, width)])]
-    for i, x in enumerate(np.arange(3.0, length - 2.0, 4.3)):
-        y0, y1 = (width, width + 0.4) if i % 2 else (0.0, -0.4)
-        segments.append(polyline([(x, y0), (x, y1), (x + 0.9, y1), (x + 0.9, y0)]))
-    return World(np.vstack(segments), 'corridor')
-
-
 def identical_rooms(width: float = 6.0, height: float = 5.0, gap: float = 6.0) -> World:
     """Return two identical furnished rooms side by side, joined by a corridor (aliasing)."""
     left = room(width, height).segments
