@@ -13,10 +13,9 @@ Every run has ground truth:
 
 Systems, side by side on the same scans (the scan filter's choice) at slam_toolbox's default
 parameters: slam_py (loop verification on, the default), slam_py with Karto's gates only
-(loop_verification: false), slam_py without loop closing, slam_py with Karto's response
-covariance on its refined matches (scan_refinement_covariance: response), slam_py without
-the scan refinement (use_scan_refinement: false), and yag-slam (Karto-style, on
-slam_toolbox's own matcher). A loop edge is false when its measurement differs from the true
+(loop_verification: false), slam_py without loop closing, slam_py without the scan
+refinement (use_scan_refinement: false), and yag-slam (Karto-style, on slam_toolbox's own
+matcher). A loop edge is false when its measurement differs from the true
 relative pose of its two nodes by more than 0.3 m or 5 degrees; a revisit is a stretch of
 nodes within 1 m of a place passed more than 10 m of path before, open when no loop edge
 touches it. Counted in the final graph, after the back-end has switched edges off. A false
@@ -26,7 +25,16 @@ of their poses are off by the width of a false edge.
 
 Run: make bench   (or .venv/bin/python bench/loops.py after pip install -r
 bench/requirements.txt); --no-yag skips yag-slam, --only NAME runs the rows whose name
-contains NAME, --seed-offset K draws other odometry noise for the corrected logs.
+contains NAME (NAME,NAME2: either), --seed-offset K draws other odometry noise for the
+corrected logs, --systems slam_py,noloops,lattice,yag runs only those systems (karto: Karto's gates).
+
+--seeds N runs every row N times: the corrected logs with N odometry-noise draws (seed
+offsets K to K+N-1), the synthetic worlds simulated with seeds K to K+N-1 (odometry and
+range noise; seed 0 is the one-seed table's run). It prints each run's row as it goes, then
+per row and system the mean and the worst over seeds of loop edges, false edges and ATE, the
+number of seeds on which one system was worse than another (refined against lattice in ATE
+and loop edges; slam_py against yag-slam and against no loops in ATE), and slam_py's false
+edges by seed as record indices (comparable across seeds, unlike node numbers).
 """
 
 from __future__ import annotations
@@ -43,7 +51,7 @@ from slam import DATASETS, run_slam_py, run_yag_slam, synthetic_records
 from slam_py.fileio.logs import LaserRecord, read_log
 from slam_py.params import SlamParams
 from slam_py.sim.metrics import (ate_rmse, edge_disputed, edge_errors, false_edges, revisits,
-                                 unclosed)
+                                 seed_summary, seeds_worse, unclosed)
 from slam_py.sim.scenarios import aliasing_runs, building_loop, STRONG_DRIFT
 from slam_py.sim.trajectory import drift_odometry, OdometryError
 
@@ -51,6 +59,11 @@ PLE = 'ple_carmen_corrected'
 ODOMETRY_NOISE = OdometryError(scale=0.02, heading_bias=0.005, translation_noise=0.05,
                                rotation_noise=0.002, rotation_noise_per_m=0.01,
                                turn_noise=0.05)
+ATE_TIE = 0.001  # m: ATEs closer than the table's last digit count as a tie over seeds
+# the synthetic rows (simulated only when --only names one of them)
+SYNTHETIC = ('ring corridor loop', 'identical rooms off a corridor',
+             'corridor with periodic doors', 'featureless 36 m corridor',
+             'warehouse of identical shelf rows')
 
 
 def noisy_log(path: Path, seed: int) -> tuple[list[LaserRecord], np.ndarray]:
@@ -68,23 +81,30 @@ def noisy_log(path: Path, seed: int) -> tuple[list[LaserRecord], np.ndarray]:
     return noisy, truth
 
 
-def runs(only: str | None, seed_offset: int = 0):
+def _wanted(only: str | None, name: str) -> bool:
+    """Return whether a row is run: --only is a comma-separated list of name parts."""
+    return only is None or any(part and part in name for part in only.split(','))
+
+
+def runs(only: str | None, seed_offset: int = 0, synthetic_seed: int = 0):
     """Yield (name, records, truth) for every run; print the rows skipped."""
-    synthetic = {'ring corridor loop': building_loop(error=STRONG_DRIFT)}
-    synthetic.update(aliasing_runs())
-    for name, seq in synthetic.items():
-        if only is None or only in name:
-            records, truth = synthetic_records(seq)
-            yield f'synthetic {name}', records, truth
+    if any(_wanted(only, f'synthetic {name}') for name in SYNTHETIC):
+        synthetic = {'ring corridor loop': building_loop(error=STRONG_DRIFT,
+                                                         seed=synthetic_seed)}
+        synthetic.update(aliasing_runs(seed=synthetic_seed))
+        for name, seq in synthetic.items():
+            if _wanted(only, f'synthetic {name}'):
+                records, truth = synthetic_records(seq)
+                yield f'synthetic {name}', records, truth
     folder = DATASETS / PLE
     logs = sorted(folder.glob('*-corrected.log')) if folder.is_dir() else []
     if not logs:
         print(f'# skipped: every {PLE} row ({folder} is absent)')
     for seed, path in enumerate(logs):
-        name = path.name.replace('-corrected.log', '')
-        if only is None or only in name:
+        name = f"{path.name.replace('-corrected.log', '')} (corrected, noisy odom)"
+        if _wanted(only, name):
             records, truth = noisy_log(path, seed + seed_offset)
-            yield f'{name} (corrected, noisy odom)', records, truth
+            yield name, records, truth
 
 
 def score(edges, measurements, poses, truth, hits) -> tuple[int, int, int, int, float]:
@@ -103,14 +123,79 @@ def score(edges, measurements, poses, truth, hits) -> tuple[int, int, int, int, 
     return (len(edges), int(false.sum()), disputed, open_revisits, ate_rmse(poses, truth))
 
 
+def false_list(edges, measurements, truth, taken) -> list[tuple[int, int, float, float]]:
+    """Return the false edges as (record a, record b, error m, error deg)."""
+    errors = edge_errors(edges, measurements, truth)
+    return [(taken[a], taken[b], float(e[0]), float(np.degrees(e[1])))
+            for (a, b), e, f in zip(edges, errors, false_edges(errors)) if f]
+
+
+def system_table(base: SlamParams, chosen: list[str]) -> list[tuple[str, SlamParams | None]]:
+    """Return the (label, parameters) of the chosen systems; yag-slam's parameters are None."""
+    table = {'slam_py': ('slam_py', base),
+             'karto': ('slam_py Karto gates', base.replace(loop_verification=False)),
+             'noloops': ('slam_py no loops', base.replace(do_loop_closing=False)),
+             # without the scan refinement: Karto's lattice result
+             'lattice': ('slam_py lattice', base.replace(use_scan_refinement=False)),
+             'yag': ('yag-slam', None)}
+    unknown = [c for c in chosen if c not in table]
+    if unknown:
+        raise SystemExit(f'--systems: unknown {unknown}; choose from {", ".join(table)}')
+    return [table[c] for c in chosen]
+
+
+def run_row(name, records, truth_all, systems, base):
+    """
+    Run every system on one run, print its rows, and return their results.
+
+    :returns: label -> (nodes, loop edges, false, disputed, pruned, open revisits, ATE,
+        false edges as false_list gives them).
+    """
+    taken, hits, out = None, None, {}
+    for label, params in systems:
+        if params is None:
+            if taken is None:
+                # yag-slam runs on the scans slam_py takes
+                _, taken, mapper, _ = run_slam_py(records, base)
+                hits = [n.scan.hits for n in mapper.nodes]
+            began = time.perf_counter()
+            *_, poses, _, yag = run_yag_slam(records, base, taken)
+            edges, measurements = [(a, b) for a, b, _ in yag], [m for *_, m in yag]
+            pruned, wall = None, time.perf_counter() - began
+        else:
+            _, taken, mapper, wall = run_slam_py(records, params)
+            loops = mapper.graph.loop_edges()
+            hits = [n.scan.hits for n in mapper.nodes]
+            edges, measurements = [(e.a, e.b) for e in loops], [e.measurement for e in loops]
+            poses, pruned = mapper.poses(), mapper.stats['loop_pruned']
+        truth = truth_all[taken]
+        row = score(edges, measurements, poses, truth, hits)
+        _print(name, label, len(taken), row, pruned, truth, wall)
+        out[label] = (len(taken), *row[:2], row[2], pruned, row[3], row[4],
+                      false_list(edges, measurements, truth, taken))
+    return out
+
+
 def main() -> None:
     """Run every system on every run and print the table."""
     parser = argparse.ArgumentParser(description=__doc__.split('\n')[1])
     parser.add_argument('--no-yag', action='store_true', help='skip the yag-slam runs')
-    parser.add_argument('--only', help='run only the rows whose name contains this')
+    parser.add_argument('--only', help='run only the rows whose name contains this (or any '
+                        'of these, comma-separated)')
     parser.add_argument('--seed-offset', type=int, default=0,
                         help="added to each corrected log's odometry-noise seed (its index)")
+    parser.add_argument('--seeds', type=int, default=None,
+                        help='run every row with this many seeds and print the summary')
+    parser.add_argument('--systems', default='slam_py,karto,noloops,lattice,yag',
+                        help='comma-separated: slam_py, karto, noloops, lattice, yag')
     args = parser.parse_args()
+    if args.seeds is not None and args.seeds < 1:
+        raise SystemExit('--seeds must be at least 1')
+    chosen = [c.strip() for c in args.systems.split(',') if c.strip()]
+    if args.no_yag:
+        chosen = [c for c in chosen if c != 'yag']
+    base = SlamParams()
+    systems = system_table(base, chosen)
     print(f'# bench/loops.py  {datetime.date.today()}  {platform.node()}  '
           f'{platform.processor() or platform.machine()}  {os.cpu_count()} cores')
     print('# slam_toolbox default parameters; false edge: > 0.3 m or > 5 deg from the truth; '
@@ -120,28 +205,58 @@ def main() -> None:
               'pruned | open revisits | revisits |   ATE m | wall s |')
     print(header)
     print('|' + '|'.join('-' * len(c) for c in header.split('|')[1:-1]) + '|')
-    base = SlamParams()
-    systems = [('slam_py', base), ('slam_py Karto gates', base.replace(loop_verification=False)),
-               ('slam_py no loops', base.replace(do_loop_closing=False)),
-               # without the scan refinement: Karto's lattice result
-               ('slam_py lattice', base.replace(use_scan_refinement=False))]
-    for name, records, truth_all in runs(args.only, args.seed_offset):
-        taken = None
-        for label, params in systems:
-            seconds, taken, mapper, wall = run_slam_py(records, params)
-            truth = truth_all[taken]
-            loops = mapper.graph.loop_edges()
-            hits = [n.scan.hits for n in mapper.nodes]
-            row = score([(e.a, e.b) for e in loops], [e.measurement for e in loops],
-                        mapper.poses(), truth, hits)
-            _print(name, label, len(taken), row, mapper.stats['loop_pruned'], truth, wall)
-        if not args.no_yag:
-            began = time.perf_counter()
-            *_, poses, _, edges = run_yag_slam(records, base, taken)
-            row = score([(a, b) for a, b, _ in edges], [m for *_, m in edges], poses,
-                        truth_all[taken], hits)
-            _print(name, 'yag-slam', len(taken), row, None, truth_all[taken],
-                   time.perf_counter() - began)
+    if args.seeds is None:
+        for name, records, truth_all in runs(args.only, args.seed_offset):
+            run_row(name, records, truth_all, systems, base)
+        return
+    results = {}  # run -> label -> seed -> run_row's tuple
+    for k in range(args.seeds):
+        seed = args.seed_offset + k
+        for name, records, truth_all in runs(args.only, seed, synthetic_seed=seed):
+            row = run_row(f'{name} #{seed}', records, truth_all, systems, base)
+            for label, value in row.items():
+                results.setdefault(name, {}).setdefault(label, {})[seed] = value
+    print_seed_tables(results)
+
+
+def print_seed_tables(results) -> None:
+    """Print the mean and worst over seeds, the seeds one system lost on, the false edges."""
+    print('\n# over seeds: mean and worst (fewest loop edges, most false, highest ATE)')
+    print('| run | system | seeds | loop edges mean (min) | false mean (max) | ATE mean m | '
+          'ATE worst m |')
+    print('|---|---|---|---|---|---|---|')
+    for name, by_label in results.items():
+        for label, by_seed in by_label.items():
+            s = seed_summary({k: (v[1], v[2], v[6]) for k, v in by_seed.items()})
+            print(f"| {name} | {label} | {s['seeds']} | {s['loops_mean']:.1f} "
+                  f"({s['loops_min']}) | {s['false_mean']:.2f} ({s['false_max']}) | "
+                  f"{s['ate_mean']:.3f} | {s['ate_worst']:.3f} |")
+    pairs = [('refined ATE > lattice', 'slam_py', 'slam_py lattice', 6, True, ATE_TIE),
+             ('refined loops < lattice', 'slam_py', 'slam_py lattice', 1, False, 0),
+             ('ATE > yag-slam', 'slam_py', 'yag-slam', 6, True, ATE_TIE),
+             ('ATE > no loops', 'slam_py', 'slam_py no loops', 6, True, ATE_TIE)]
+    print('\n# seeds on which slam_py (refined) was worse than the other system, of the seeds '
+          f'both ran (an ATE worse by more than {ATE_TIE * 1000:.0f} mm)')
+    print('| run | ' + ' | '.join(p[0] for p in pairs) + ' |')
+    print('|---|' + '---|' * len(pairs))
+    for name, by_label in results.items():
+        cells = []
+        for _, a, b, index, higher, tie in pairs:
+            if a not in by_label or b not in by_label:
+                cells.append('-')
+                continue
+            worse, both = seeds_worse({k: v[index] for k, v in by_label[a].items()},
+                                      {k: v[index] for k, v in by_label[b].items()},
+                                      higher_is_worse=higher, tolerance=tie)
+            cells.append(f'{worse} of {both}')
+        print(f'| {name} | ' + ' | '.join(cells) + ' |')
+    print("\n# slam_py's false loop edges by seed (record a -> record b, error m / deg)")
+    for name, by_label in results.items():
+        for seed, value in sorted(by_label.get('slam_py', {}).items()):
+            if value[7]:
+                text = ', '.join(f'{a} -> {b} ({m:.2f} m / {d:.1f} deg)'
+                                 for a, b, m, d in value[7])
+                print(f'# {name} seed {seed}: {text}')
 
 
 def _print(name, label, nodes, row, pruned, truth, wall) -> None:

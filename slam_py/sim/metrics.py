@@ -193,3 +193,37 @@ def relative_error(estimate: np.ndarray, truth: np.ndarray,
     errors = pose_difference(relative(truth[starts], truth[ends[starts]]),
                              relative(estimate[starts], estimate[ends[starts]]))
     return tuple(float(v) for v in np.sqrt((errors ** 2).mean(axis=0)))
+
+
+def seed_summary(by_seed: dict) -> dict:
+    """
+    Return the mean and the worst over seeds of one system's results on one run.
+
+    :param by_seed: seed -> (loop edges, false loop edges, ATE m).
+    :returns: seeds, loops_mean, loops_min, false_mean, false_max, ate_mean, ate_worst
+        (the worst: fewest loop edges, most false ones, highest ATE).
+    """
+    if not by_seed:
+        raise ValueError('seed_summary needs the results of at least one seed')
+    loops, false, ate = (np.array(v, dtype=float) for v in zip(*by_seed.values()))
+    return {'seeds': len(by_seed), 'loops_mean': float(loops.mean()),
+            'loops_min': int(loops.min()), 'false_mean': float(false.mean()),
+            'false_max': int(false.max()), 'ate_mean': float(ate.mean()),
+            'ate_worst': float(ate.max())}
+
+
+def seeds_worse(a: dict, b: dict, *, higher_is_worse: bool = True,
+                tolerance: float = 0.0) -> tuple[int, int]:
+    """
+    Return on how many seeds a is worse than b by more than tolerance, and how many both have.
+
+    :param a: seed -> value (an ATE, a count of loop edges) of one system.
+    :param b: seed -> the same value of the other system.
+    :param higher_is_worse: True for an ATE or false edges, False for loop edges.
+    :param tolerance: a difference up to this is a tie (not worse).
+    """
+    if tolerance < 0:
+        raise ValueError(f'seeds_worse: tolerance must be >= 0, got {tolerance}')
+    common = sorted(set(a) & set(b))
+    sign = 1.0 if higher_is_worse else -1.0
+    return sum(sign * (a[s] - b[s]) > tolerance for s in common), len(common)
