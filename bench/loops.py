@@ -26,7 +26,8 @@ of their poses are off by the width of a false edge.
 Run: make bench   (or .venv/bin/python bench/loops.py after pip install -r
 bench/requirements.txt); --no-yag skips yag-slam, --only NAME runs the rows whose name
 contains NAME (NAME,NAME2: either), --seed-offset K draws other odometry noise for the
-corrected logs, --systems slam_py,noloops,lattice,yag runs only those systems (karto: Karto's gates).
+corrected logs, --systems slam_py,noloops,lattice,yag runs only those systems (karto:
+Karto's gates).
 
 --seeds N runs every row N times: the corrected logs with N odometry-noise draws (seed
 offsets K to K+N-1), the synthetic worlds simulated with seeds K to K+N-1 (odometry and
