@@ -124,11 +124,12 @@ def score(edges, measurements, poses, truth, hits) -> tuple[int, int, int, int, 
     return (len(edges), int(false.sum()), disputed, open_revisits, ate_rmse(poses, truth))
 
 
-def false_list(edges, measurements, truth, taken) -> list[tuple[int, int, float, float]]:
-    """Return the false edges as (record a, record b, error m, error deg)."""
+def false_list(edges, measurements, truth, taken, hits) -> list[tuple]:
+    """Return the false edges as (record a, record b, error m, error deg, disputed)."""
     errors = edge_errors(edges, measurements, truth)
-    return [(taken[a], taken[b], float(e[0]), float(np.degrees(e[1])))
-            for (a, b), e, f in zip(edges, errors, false_edges(errors)) if f]
+    return [(taken[a], taken[b], float(e[0]), float(np.degrees(e[1])),
+             edge_disputed(a, b, m, truth, hits))
+            for (a, b), m, e, f in zip(edges, measurements, errors, false_edges(errors)) if f]
 
 
 def system_table(base: SlamParams, chosen: list[str]) -> list[tuple[str, SlamParams | None]]:
@@ -173,7 +174,7 @@ def run_row(name, records, truth_all, systems, base):
         row = score(edges, measurements, poses, truth, hits)
         _print(name, label, len(taken), row, pruned, truth, wall)
         out[label] = (len(taken), *row[:2], row[2], pruned, row[3], row[4],
-                      false_list(edges, measurements, truth, taken))
+                      false_list(edges, measurements, truth, taken, hits))
     return out
 
 
@@ -251,12 +252,14 @@ def print_seed_tables(results) -> None:
                                       higher_is_worse=higher, tolerance=tie)
             cells.append(f'{worse} of {both}')
         print(f'| {name} | ' + ' | '.join(cells) + ' |')
-    print("\n# slam_py's false loop edges by seed (record a -> record b, error m / deg)")
+    print("\n# slam_py's false loop edges by seed (record a -> record b, error m / deg; "
+          'disputed: the scans side with the edge against the reference)')
     for name, by_label in results.items():
         for seed, value in sorted(by_label.get('slam_py', {}).items()):
             if value[7]:
-                text = ', '.join(f'{a} -> {b} ({m:.2f} m / {d:.1f} deg)'
-                                 for a, b, m, d in value[7])
+                text = ', '.join(f'{a} -> {b} ({m:.2f} m / {d:.1f} deg'
+                                 f"{', disputed' if disputed else ''})"
+                                 for a, b, m, d, disputed in value[7])
                 print(f'# {name} seed {seed}: {text}')
 
 
