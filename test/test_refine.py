@@ -165,51 +165,6 @@ def test_sparse_noisy_scans_keep_mostly_the_lattice_heading(matches):
         weighed.heading_weight * moved, abs=1e-9)
 
 
-def test_the_translation_is_weighed_against_the_lattice_cell():
-    """A fit far finer than translation_limit keeps its x, y; a loose one gives way to start's."""
-    rng = np.random.default_rng(6)
-    hits = corridor_points()[::2] + rng.normal(0.0, 0.002, corridor_points()[::2].shape)
-    start = np.array([0.012, -0.009, 0.0])
-    low, high = -np.full(3, 0.02), np.full(3, 0.02)
-    free = refine_pose(hits, corridor_points(), start, low, high, max_gate=0.1, min_gate=0.01)
-    assert free.translation_weight == 1.0 and np.hypot(*free.pose[:2]) < 1e-3
-    fine = refine_pose(hits, corridor_points(), start, low, high, max_gate=0.1,
-                       min_gate=0.01, translation_limit=0.01 / np.sqrt(12.0))
-    assert fine.translation_weight == 1.0 and fine.pose == pytest.approx(free.pose)
-    # a lattice cell far finer than the fit: x, y stay near start, the heading is the fit's
-    held = refine_pose(hits, corridor_points(), start, low, high, max_gate=0.1,
-                       min_gate=0.01, translation_limit=1e-6)
-    assert held.translation_weight < 1e-3
-    assert held.pose[:2] == pytest.approx(start[:2], abs=1e-5)
-    assert held.pose[2] == pytest.approx(free.pose[2])
-    # in between: each axis moves by its own share from start toward the fit
-    limit = float(np.sqrt(np.trace(free.covariance[:2, :2]) / 2))
-    between = refine_pose(hits, corridor_points(), start, low, high, max_gate=0.1,
-                          min_gate=0.01, translation_limit=limit)
-    assert 0.0 < between.translation_weight < 0.9
-    moved, kept = free.pose[:2] - start[:2], between.pose[:2] - start[:2]
-    assert 0.0 < np.hypot(*kept) < np.hypot(*moved)
-    assert kept @ moved > 0.0
-
-
-def test_sparse_noisy_scans_keep_mostly_the_lattice_translation():
-    """90-beam 3 cm-noise scans: the fit's x, y weigh less than the lattice cell's."""
-    rng = np.random.default_rng(8)
-    config = MatcherConfig.sequential(SlamParams(), 12.0)
-    truth = np.array([10.0, 3.0, 0.1])
-    reference = np.vstack([transform_points(p, scan(p, SCAN_360, rng))
-                           for p in (truth - [0.5, 0.0, 0.0], truth - [1.0, 0.0, 0.0])])
-    hits = scan(truth, SCAN_360, rng)[::4]
-    hits = hits + rng.normal(0.0, 0.03, hits.shape)
-    low, high = -np.full(3, 0.02), np.full(3, 0.03)
-    start = truth + [0.005, 0.005, 0.002]
-    result = refine_pose(hits, reference, start, low, high, max_gate=0.1, min_gate=0.01)
-    weighed = refine_pose(hits, reference, start, low, high, max_gate=0.1, min_gate=0.01,
-                          translation_limit=config.resolution / np.sqrt(12.0))
-    assert weighed.translation_weight < 0.5
-    assert np.hypot(*(weighed.pose[:2] - start[:2])) < np.hypot(*(result.pose[:2] - start[:2]))
-
-
 def test_too_few_points_decline():
     """With almost nothing to pair, there is no refinement."""
     hits = np.array([[1.0, 0.0], [0.0, 1.0]])

@@ -271,8 +271,7 @@ class CorrelativeScanMatcher:
                                          cfg.coarse_angle_resolution)
         refined = refine_pose(hits, reference, fine_pose, low, high,
                               max_gate=cfg.smear_deviation, min_gate=cfg.resolution,
-                              heading_limit=cfg.fine_search_angle_resolution / math.sqrt(12.0),
-                              translation_limit=cfg.resolution / math.sqrt(12.0))
+                              heading_limit=cfg.fine_search_angle_resolution / math.sqrt(12.0))
         if refined is None or refined.excess > DECLINE_EXCESS:
             # the fit's optimum lies well outside the box: the two disagree, keep Karto's
             return fine_pose, covariance, 0.0

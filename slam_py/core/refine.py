@@ -24,13 +24,7 @@ degrees against 0.058 for the 0.2-degree lattice, so the fit's heading wins and 
 error per metre halves; on the 180-beam real logs of bench/loops.py it is 0.05 to 0.11 degrees
 and the fit's heading is the noisier one (line normals fitted to sparse reference points):
 taken whole, it bent the MIT infinite corridor (ATE 2.6 -> 6 to 9 m over four odometry seeds,
-with fewer loops found). x and y are weighed the same way (translation_limit: the lattice
-cell's quantisation error, resolution / sqrt(12), 2.9 mm at the defaults, against the fit's x, y
-covariance per axis): dense synthetic scans keep the fit's (its deviation below 1 mm), the
-180-beam real logs mostly the lattice's (their fit's deviation about 1.5 cm on edmonton), where
-the fit's x, y taken whole had made the sequential edges 1 to 2 mm worse along the motion than
-the lattice's and the map worse over four odometry seeds (bench/loops.py --seeds 4: edmonton
-0.70 m against the lattice's 0.52; with the weighing 0.54).
+with fewer loops found).
 
 The covariance is the Gauss-Newton one: the residual variance times the inverse Hessian
 (as Censi 2007 and Cartographer's Ceres matcher read it), plus the squared distance to the
@@ -41,7 +35,7 @@ keeps the lattice result (DECLINE_EXCESS).
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -57,9 +51,6 @@ MIN_POINTS = 20  # fewer paired points than this: no refinement
 # The fit's heading is taken whole when its weight against the lattice's is at least this
 # (its deviation a third of the lattice step's quantisation error or less).
 FIT_HEADING_WEIGHT = 0.9
-# The same for x and y: the fit's translation is taken whole when its weight against the
-# lattice's (per principal axis of its covariance) is at least this.
-FIT_TRANSLATION_WEIGHT = 0.9
 DEGENERATE = 1e-3  # Hessian eigenvalues below this fraction of the largest: no information
 SLACK = 2.0  # the passes may roam this many boxes wide; the result is put back in the box
 BOX_STEPS = 1.0  # the box: this many coarse steps around the coarse optimum
@@ -87,7 +78,6 @@ class Refinement:
     bounded: bool  # the bound held the pose back in some dimension
     excess: float = 0.0  # how far beyond the box the free optimum lay, in box half-widths
     heading_weight: float = 1.0  # the fit's share of the heading (the rest is start's)
-    translation_weight: float = 1.0  # the fit's smallest share of x, y (over its axes)
 
 
 class LineReference:
@@ -110,8 +100,7 @@ class LineReference:
 
 def refine_pose(hits: np.ndarray, reference: np.ndarray, start: np.ndarray,
                 low: np.ndarray, high: np.ndarray, *, max_gate: float,
-                min_gate: float, heading_limit: float | None = None,
-                translation_limit: float | None = None) -> Refinement | None:
+                min_gate: float, heading_limit: float | None = None) -> Refinement | None:
     """
     Refine a matched pose by point-to-line Gauss-Newton within a box; None if it cannot.
 
@@ -125,9 +114,6 @@ def refine_pose(hits: np.ndarray, reference: np.ndarray, start: np.ndarray,
     :param heading_limit: rad, the deviation of start's heading (the lattice step's
         quantisation error): the heading is the variance-weighted mean of start's and the
         fit's (None: the fit's).
-    :param translation_limit: m, the deviation of start's x and y (the lattice cell's
-        quantisation error): x and y are the variance-weighted mean of start's and the
-        fit's (None: the fit's).
     """
     hits = np.ascontiguousarray(hits, dtype=float)
     if len(hits) < MIN_POINTS or len(reference) < MIN_NEIGHBOURS:
@@ -139,12 +125,12 @@ def refine_pose(hits: np.ndarray, reference: np.ndarray, start: np.ndarray,
     lines = LineReference(reference, transform_points(start, hits), reach)
     refined = _passes(hits, lines, start, low, high, scale, max_gate, min_gate, True)
     if refined is None or heading_limit is None:
-        return _weigh_translation(refined, start, translation_limit)
+        return refined
     # The two headings weighed by their variances: the lattice's is its step's quantisation
     # (heading_limit squared), the fit's its Gauss-Newton variance.
     weight = float(heading_limit ** 2 / (heading_limit ** 2 + refined.covariance[2, 2]))
     if weight >= FIT_HEADING_WEIGHT:
-        return _weigh_translation(refined, start, translation_limit)
+        return refined
     # x and y solved again with the heading held at the weighted one; the heading's
     # variance stays the fit's.
     weighted = start.copy()
@@ -154,31 +140,8 @@ def refine_pose(hits: np.ndarray, reference: np.ndarray, start: np.ndarray,
         return None
     covariance = held.covariance.copy()
     covariance[2, 2] = refined.covariance[2, 2]
-    return _weigh_translation(
-        Refinement(held.pose, covariance, held.used, held.degenerate, held.bounded,
-                   held.excess, heading_weight=weight), start, translation_limit)
-
-
-def _weigh_translation(refined: Refinement | None, start: np.ndarray,
-                       translation_limit: float | None) -> Refinement | None:
-    """
-    Return refined with x, y the variance-weighted mean of start's and the fit's.
-
-    start's covariance is translation_limit squared on both axes (the lattice cell's
-    quantisation), the fit's its own x, y covariance without the floor (MIN_VARIANCE); the
-    fit is kept whole when it weighs at least FIT_TRANSLATION_WEIGHT on both of its axes.
-    """
-    if refined is None or translation_limit is None:
-        return refined
-    fit = refined.covariance[:2, :2] - np.diag(MIN_VARIANCE[:2])
-    lattice = translation_limit ** 2 * np.eye(2)
-    gain = lattice @ np.linalg.inv(lattice + fit)  # the fit's weight, per axis of its own
-    smallest = float(np.linalg.eigvalsh(0.5 * (gain + gain.T)).min())
-    if smallest >= FIT_TRANSLATION_WEIGHT:
-        return refined
-    pose = refined.pose.copy()
-    pose[:2] = start[:2] + gain @ (refined.pose[:2] - start[:2])
-    return replace(refined, pose=pose, translation_weight=smallest)
+    return Refinement(held.pose, covariance, held.used, held.degenerate, held.bounded,
+                      held.excess, heading_weight=weight)
 
 
 def _passes(hits, lines, start, low, high, scale, max_gate, min_gate,
