@@ -45,6 +45,7 @@ import time
 
 import numpy as np
 from slam_py.core.mapper import Mapper
+from slam_py.gcpolicy import LongLivedFreezer
 from slam_py.params import SlamParams
 from slam_py.sim.metrics import ate_rmse
 from slam_py.sim.scenarios import geometry_of, street_walk
@@ -63,10 +64,12 @@ def map_the_run(seq, params: SlamParams):
     geometry = geometry_of(seq.model)
     taken, loops_at, map_seconds, map_at = [], [], [], []
     next_map = seq.stamps[0] + params.map_update_interval
+    freeze = LongLivedFreezer()  # as the node and the replay do
     for i, (stamp, odom, ranges) in enumerate(zip(seq.stamps, seq.odom_poses, seq.ranges)):
         if mapper.process_ranges(ranges, geometry, odom, stamp).accepted:
             taken.append(i)
             loops_at.append(mapper.stats['loop_closures'])
+            freeze(len(mapper.nodes))
         if stamp >= next_map and mapper.nodes:
             began = time.perf_counter()
             mapper.occupancy_map()

@@ -30,11 +30,19 @@ _PRIOR_SIGMAS = np.array([1e-4, 1e-4, 1e-5])
 _ROBUST = {'huber': lambda: gtsam.noiseModel.mEstimator.Huber.Create(1.345),
            'cauchy': lambda: gtsam.noiseModel.mEstimator.Cauchy.Create(0.1)}
 SOLVERS = ('isam2', 'batch')
-# iSAM2 looks for variables to relinearise on every RELINEARIZE_SKIP-th update only (each
+# iSAM2 looks for variables to relinearise once per RELINEARIZE_SKIP nodes folded in (each
 # look relinearises, and re-eliminates, what moved past the threshold: on a graph of 10,000
-# nodes that cost more than the update itself); a loop solve relinearises on every update
-# (force_relinearize), as it did when every update looked.
+# nodes that cost more than the update itself), on the fold that brings the node count past
+# a multiple of it: a schedule of the graph's content, not of how the nodes were batched
+# into updates, so the inline Mapper and the background loop closer solve alike.
 RELINEARIZE_SKIP = 10
+# A loop solve whose new loop edges disagree with the current estimate by less than this
+# (m, rad) is one plain iSAM2 update: a revisit confirming what the graph holds moves no
+# node past the relinearisation threshold by much, so forced relinearisation (the bulk of a
+# solve on a large graph) would buy nothing that the regular RELINEARIZE_SKIP turn does not.
+# A larger one relinearises until an update relinearises nothing (converged), at most the
+# solve's iterations.
+SMALL_LOOP_RESIDUAL = (0.02, 0.01)
 
 
 def _edge_arrays(edges: list[Edge]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -108,18 +116,20 @@ class PoseGraph:
         self._pending_graph = gtsam.NonlinearFactorGraph()
         self._pending_values = gtsam.Values()
         self._n_nodes = 0
+        self._folded = 0  # nodes folded into iSAM2
         self._prior = None
         self._factors: dict[int, gtsam.NonlinearFactor] = {}  # id(edge) -> its factor
         self._isam_slot: dict[int, int] = {}  # id(edge) -> its factor index in iSAM2
         self._pending_edges: list[tuple[int, Edge]] = []  # (slot in pending graph, edge)
         self._loops: list[Edge] = []  # the active loop edges, in the order they were added
         self._loop_arrays: tuple | None = None  # their (a, b, measurement), made on demand
+        self.solve_stats = {'small': 0, 'iterated': 0, 'iterations': 0}  # iSAM2 loop solves
 
     @staticmethod
     def _new_isam() -> gtsam.ISAM2:
         params = gtsam.ISAM2Params()
         params.setRelinearizeThreshold(0.01)
-        params.relinearizeSkip = RELINEARIZE_SKIP
+        params.relinearizeSkip = 1 << 30  # never on iSAM2's own count: fold() decides
         return gtsam.ISAM2(params)
 
     def __len__(self) -> int:
@@ -198,7 +208,7 @@ class PoseGraph:
         Fold the pending nodes and edges into iSAM2 (cheap; no estimate is read).
 
         :param relinearize: relinearise what moved past the threshold now, whatever the
-            update's turn (RELINEARIZE_SKIP); the loop solves do.
+            fold's turn (RELINEARIZE_SKIP); the large loop solves do.
         """
         self.fold(self.take_pending(), relinearize=relinearize)
 
@@ -219,10 +229,12 @@ class PoseGraph:
 
     def fold(self, taken: tuple, *, relinearize: bool = False) -> None:
         """Fold what take_pending handed over into iSAM2 (a node with its edges)."""
-        graph, values, edges, _ = taken
+        graph, values, edges, n_nodes = taken
+        turn = n_nodes // RELINEARIZE_SKIP > self._folded // RELINEARIZE_SKIP
+        self._folded = max(self._folded, n_nodes)
         if graph.size() or values.size():
-            slots = self._isam.update(graph, values,
-                                      force_relinearize=relinearize).getNewFactorsIndices()
+            slots = self._isam.update(
+                graph, values, force_relinearize=relinearize or turn).getNewFactorsIndices()
             for position, edge in edges:
                 self._isam_slot[id(edge)] = int(slots[position])
 
@@ -233,10 +245,46 @@ class PoseGraph:
         iSAM2 only (the loop closer's solve outside the Mapper's lock): nodes added since
         take_pending are not in this solve; they stay pending.
         """
-        self.fold(taken, relinearize=True)
-        for _ in range(iterations):
-            self._isam.update(force_relinearize=True)
-        return self._poses_of(self._isam.calculateEstimate(), taken[3])
+        return self._poses_of(self._solve(taken, iterations), taken[3])
+
+    def _solve(self, taken: tuple, iterations: int) -> gtsam.Values:
+        """
+        Fold taken into iSAM2 and solve as far as its new loop edges need (iSAM2 only).
+
+        A small correction (every new loop edge within SMALL_LOOP_RESIDUAL of the current
+        estimate) is one plain update; otherwise (a large loop, or a solve without a new
+        loop edge: an edge switched off) relinearise on every update until one relinearises
+        no variable, at most `iterations` updates past the fold.
+        """
+        if self._small_correction(taken):
+            self.fold(taken)
+            self.solve_stats['small'] += 1
+        else:
+            self.fold(taken, relinearize=True)
+            self.solve_stats['iterated'] += 1
+            for _ in range(iterations):
+                self.solve_stats['iterations'] += 1
+                if not self._isam.update(force_relinearize=True).getVariablesRelinearized():
+                    break
+        return self._isam.calculateEstimate()
+
+    def _small_correction(self, taken: tuple) -> bool:
+        """Return whether taken has loop edges and all agree with the current estimate."""
+        values, edges = taken[1], taken[2]
+        loops = [edge for _, edge in edges if edge.kind == EDGE_LOOP]
+        if not loops:
+            return False
+
+        def current(key: int) -> np.ndarray:
+            if values.exists(key):
+                return _array(values.atPose2(key))
+            return _array(self._isam.calculateEstimatePose2(key))
+
+        a = np.array([current(e.a) for e in loops])
+        b = np.array([current(e.b) for e in loops])
+        measured = np.array([e.measurement for e in loops])
+        residual = pose_difference(measured, relative(a, b))
+        return bool((residual <= np.array(SMALL_LOOP_RESIDUAL)).all())
 
     def move_pending(self, poses: dict[int, np.ndarray]) -> None:
         """Set new initial guesses for nodes that are still pending (not in iSAM2 yet)."""
@@ -250,10 +298,7 @@ class PoseGraph:
         if self.solver == 'batch':
             estimate = self._batch()
         else:
-            self.update(relinearize=True)
-            for _ in range(iterations):
-                self._isam.update(force_relinearize=True)
-            estimate = self._isam.calculateEstimate()
+            estimate = self._solve(self.take_pending(), iterations)
         return self._poses_of(estimate, self._n_nodes)
 
     def _batch(self) -> gtsam.Values:
@@ -274,6 +319,7 @@ class PoseGraph:
         params.setMaxIterations(50)
         estimate = gtsam.LevenbergMarquardtOptimizer(graph, guess, params).optimize()
         self._isam = self._new_isam()
+        self._folded = self._n_nodes
         slots = self._isam.update(graph, estimate).getNewFactorsIndices()
         self._isam_slot = {id(edge): int(slots[k + 1]) for k, edge in enumerate(self.edges)}
         return estimate

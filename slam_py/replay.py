@@ -27,6 +27,7 @@ from slam_py.fileio.logs import LaserRecord
 from slam_py.fileio.outputs import (
     Interrupted, OutputSet, render_png, write_atomic, write_json, write_map, write_tum)
 from slam_py.fileio.posegraph import write_pose_graph
+from slam_py.gcpolicy import LongLivedFreezer
 from slam_py.localize import start_mapper
 from slam_py.params import SlamParams
 
@@ -78,6 +79,7 @@ def replay(records: Iterable[LaserRecord], out_dir: str | os.PathLike[str], *,
     stopped: InputError | None = None
     iterator, bar = _progress(records, total, progress)
     started = time.perf_counter()
+    freeze = LongLivedFreezer()
     try:
         tick = time.perf_counter()
         for rec in iterator:
@@ -86,6 +88,7 @@ def replay(records: Iterable[LaserRecord], out_dir: str | os.PathLike[str], *,
             last = rec.stamp
             mapper.process_ranges(rec.ranges, rec.geometry, rec.odom_pose, rec.stamp,
                                   mount=rec.mount)
+            freeze(len(mapper.nodes))
             if bar is not None:
                 bar.set_postfix(nodes=len(mapper.nodes), loops=mapper.stats['loop_closures'],
                                 refresh=False)

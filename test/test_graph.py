@@ -107,3 +107,57 @@ def test_loop_residuals_follow_the_loop_edges_as_they_are_added_and_removed():
         np.testing.assert_array_equal(graph.loop_residuals(poses),
                                       PoseGraph.residuals(searched, poses))
         assert graph.loop_residuals(poses)[:, 0].min() > 0.09
+
+
+def ring_graph(n=40, bias=0.01):
+    """Make a ring of n nodes on odometry with a heading bias, closed by a loop edge."""
+    graph = PoseGraph()
+    step = np.array([2 * np.pi * 5.0 / n, 0.0, 2 * np.pi / n])  # a circle of radius 5 m
+    guess, truth = [np.zeros(3)], [np.zeros(3)]
+    for _ in range(n - 1):
+        guess.append(compose(guess[-1], step + np.array([0.0, 0.0, bias])))
+        truth.append(compose(truth[-1], step))
+    for i, pose in enumerate(guess):
+        graph.add_node(i, pose)
+        if i:
+            graph.add_edge(i - 1, i, guess[i - 1], compose(guess[i - 1], step), COV,
+                           EDGE_SEQUENTIAL)
+    graph.add_edge(0, n - 1, np.zeros(3), truth[-1], COV, EDGE_LOOP)
+    return graph
+
+
+def confirm(graph, poses, a, b, offset):
+    """Add a loop edge a -> b that the current poses meet but for an offset (m along x)."""
+    seen = compose(poses[b], np.array([offset, 0.0, 0.0]))
+    graph.add_edge(a, b, poses[a], seen, COV, EDGE_LOOP)
+
+
+@pytest.mark.parametrize('offset', [0.005, 0.3])
+def test_adaptive_loop_solve_reaches_the_full_solve(monkeypatch, offset):
+    """
+    The adaptive loop solve lands where the full one does (every loop relinearised).
+
+    The full solve: SMALL_LOOP_RESIDUAL zero. A large first loop (the ring's drift), then
+    a confirming loop a few millimetres off the estimate (one plain update) or decimetres
+    off it (relinearised until an update relinearises nothing).
+    """
+    import slam_py.graph as module
+    adaptive, full = ring_graph(), ring_graph()
+    first = [adaptive.optimize()]
+    with monkeypatch.context() as patch:
+        patch.setattr(module, 'SMALL_LOOP_RESIDUAL', (0.0, 0.0))
+        first.append(full.optimize())
+    assert adaptive.solve_stats == {'small': 0, 'iterated': 1,
+                                    'iterations': adaptive.solve_stats['iterations']}
+    assert adaptive.solve_stats['iterations'] >= 2  # the drift needs relinearising
+    np.testing.assert_allclose(first[0], first[1], atol=1e-9)
+    confirm(adaptive, first[0], 5, 30, offset)
+    confirm(full, first[1], 5, 30, offset)
+    second = adaptive.optimize()
+    with monkeypatch.context() as patch:
+        patch.setattr(module, 'SMALL_LOOP_RESIDUAL', (0.0, 0.0))
+        want = full.optimize()
+    assert adaptive.solve_stats['small'] == (1 if offset < 0.02 else 0)
+    assert np.abs(second - first[0]).max() > 0.1 * offset  # the loop moved the ring
+    np.testing.assert_allclose(second[:, :2], want[:, :2], atol=1e-4)
+    np.testing.assert_allclose(wrap_angle(second[:, 2] - want[:, 2]), 0.0, atol=1e-4)

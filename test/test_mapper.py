@@ -143,3 +143,19 @@ def test_mapping_without_odometry():
     assert ate_rmse(mapper.poses(), seq.true_poses[taken]) < 0.05
     # The odometry slam_py makes is smooth scan-matched dead reckoning.
     assert ate_rmse(np.array(odometry), seq.true_poses[taken]) < 0.5
+
+
+def test_a_solve_moves_only_the_nodes_it_changed(loop_run):
+    """Poses within MOVE_TOLERANCE, or a full turn apart, leave their node where it is."""
+    from slam_py.core.mapper import MOVE_TOLERANCE
+    _, mapper, _ = loop_run
+    poses = mapper.poses()
+    poses[0, 0] += 0.5 * MOVE_TOLERANCE[0]
+    poses[1, 2] += 2 * np.pi  # the same heading
+    poses[2, 1] += 2 * MOVE_TOLERANCE[0]
+    poses[3, 2] -= 2 * MOVE_TOLERANCE[1]
+    poses[4, 2] += 2 * np.pi + 2 * MOVE_TOLERANCE[1]
+    moved = mapper.prepare_poses(poses)
+    assert moved.ids.tolist() == [2, 3, 4]
+    np.testing.assert_array_equal(moved.poses, poses[[2, 3, 4]])
+    assert moved.end == len(poses)

@@ -42,6 +42,9 @@ _LOG = logging.getLogger(__name__)
 SKIP_NO_HITS = 'no_hits_within_max_laser_range'
 SKIP_NOT_TRACKED = 'too_soon_to_track'
 LINK_TOLERANCE = 1e-6
+# A solve moves a node only if its pose changed by more than this (m, rad): a loop's iSAM2
+# update nudges thousands of nodes by less, and each moved node costs (its Node, the index).
+MOVE_TOLERANCE = (1e-4, 1e-4)
 WIDE_VIEW_POINTS = 3000  # at most this many points in a wide view's query (Mapper._wide_match)
 
 
@@ -818,7 +821,10 @@ class Mapper:
         loop closer runs it outside the lock, as only it moves existing nodes.
         """
         poses = np.asarray(poses, dtype=float).reshape(-1, 3)
-        rows = np.nonzero((poses != self._poses[start:start + len(poses)]).any(axis=1))[0]
+        change = np.abs(poses - self._poses[start:start + len(poses)])
+        turn = np.abs(np.remainder(change[:, 2] + np.pi, 2 * np.pi) - np.pi)  # 2 pi is none
+        rows = np.nonzero((change[:, :2] > MOVE_TOLERANCE[0]).any(axis=1)
+                          | (turn > MOVE_TOLERANCE[1]))[0]
         ids = rows + start
         moved = poses[rows]
         positions = self._reference_positions(ids, moved)

@@ -47,6 +47,7 @@ from slam_py.core.tf_buffer import TfBuffer
 from slam_py.errors import debug_requested, run_guarded
 from slam_py.fileio.outputs import write_map
 from slam_py.fileio.posegraph import GraphFileError, read_pose_graph, write_pose_graph
+from slam_py.gcpolicy import LongLivedFreezer
 from slam_py.params import DEFAULT_NODE_NAME, ParameterError
 from slam_py.ros import conversions as conv
 from slam_py.ros.common import MAP_QOS, spin_until_shutdown, TF_QOS, TF_STATIC_QOS
@@ -199,6 +200,7 @@ class SlamToolboxNode(LocalizationSupport, LifecycleNode):
         self._make_interfaces()
         self._load_start_map()
         sys.setswitchinterval(min(sys.getswitchinterval(), GIL_SWITCH_INTERVAL_S))
+        self._freeze = LongLivedFreezer()  # the map's objects leave the full collections
         self._worker = threading.Thread(target=self._work, name='slam_py_scans', daemon=True)
         self._worker.start()
         self._mapper_thread = threading.Thread(target=self._map_work, name='slam_py_map',
@@ -478,6 +480,7 @@ class SlamToolboxNode(LocalizationSupport, LifecycleNode):
             return
         self.stats['scans_accepted'] += 1
         self._loops_due.set()
+        self._freeze(result.node_id + 1)
         ros_stamp = msg.header.stamp
         self.pose_pub.publish(conv.pose_message(
             result.pose, result.covariance, p.map_frame, ros_stamp,
