@@ -64,18 +64,24 @@ class OccupancyGrid:
         self.hit_count = np.zeros((0, 0), dtype=np.int32)
 
     def _rays(self, poses, scans):
-        """Return per-scan origins and all ray ends in world coordinates, and is_hit."""
-        origins, ends, is_hit, counts = [], [], [], []
-        for pose, scan in zip(poses, scans):
-            origins.append(transform_points(pose, scan.origin[None, :])[0])
-            ends.append(transform_points(pose, scan.hits))
-            ends.append(transform_points(pose, scan.free_ends))
-            is_hit.append(np.ones(len(scan.hits), dtype=np.bool_))
-            is_hit.append(np.zeros(len(scan.free_ends), dtype=np.bool_))
-            counts.append(len(scan.hits) + len(scan.free_ends))
+        """
+        Return per-scan origins and all ray ends in world coordinates, and is_hit.
+
+        Written into arrays made once (a rebuild of 10,000 scans holds 10 million ends:
+        a list of pieces joined afterwards held them twice).
+        """
+        counts = [len(scan.hits) + len(scan.free_ends) for scan in scans]
         starts = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
-        return (np.array(origins).reshape(-1, 2), np.vstack(ends) if ends else np.zeros((0, 2)),
-                np.concatenate(is_hit) if is_hit else np.zeros(0, np.bool_), starts)
+        origins = np.empty((len(scans), 2))
+        ends = np.empty((int(starts[-1]), 2))
+        is_hit = np.zeros(len(ends), dtype=np.bool_)
+        for k, (pose, scan) in enumerate(zip(poses, scans)):
+            first, middle = int(starts[k]), int(starts[k]) + len(scan.hits)
+            origins[k] = transform_points(pose, scan.origin[None, :])[0]
+            ends[first:middle] = transform_points(pose, scan.hits)
+            ends[middle:int(starts[k + 1])] = transform_points(pose, scan.free_ends)
+            is_hit[first:middle] = True
+        return origins, ends, is_hit, starts
 
     def _ensure_covers(self, low_xy: np.ndarray, high_xy: np.ndarray) -> None:
         """Grow the grid (keeping its counts) so it covers a world rectangle."""
@@ -102,15 +108,24 @@ class OccupancyGrid:
             self.origin = self.origin - np.array(pad_lo) * res
 
     def _cells(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        cells = karto_round((xy - self.origin) / self.resolution)
+        """Return the rows and columns of world points: karto_round, in one temporary."""
+        cells = xy - self.origin
+        cells /= self.resolution
+        cells += 0.5
+        np.floor(cells, out=cells)
+        cells = cells.astype(np.int64)
         return cells[:, 1], cells[:, 0]
 
     def _prepared_rays(self, poses, scans):
         """Grow the grid over the scans' rays; return them as cells for trace_rays."""
         origins, ends, is_hit, starts = self._rays(poses, scans)
-        everything = np.vstack([origins, ends])
-        self._ensure_covers(everything.min(axis=0), everything.max(axis=0))
-        return (*self._cells(origins), starts, *self._cells(ends), is_hit)
+        low, high = origins.min(axis=0), origins.max(axis=0)
+        if len(ends):
+            low, high = np.minimum(low, ends.min(axis=0)), np.maximum(high, ends.max(axis=0))
+        self._ensure_covers(low, high)
+        origin_cells = self._cells(origins)
+        end_cells = self._cells(ends)
+        return (*origin_cells, starts, *end_cells, is_hit)
 
     def add_scan(self, pose: np.ndarray, scan: ScanPoints, *, step: int = 1) -> None:
         """Add one scan's rays at its pose (the incremental update); step=-1 takes it out."""

@@ -480,7 +480,7 @@ class SlamToolboxNode(LocalizationSupport, LifecycleNode):
             return
         self.stats['scans_accepted'] += 1
         self._loops_due.set()
-        self._freeze(result.node_id + 1)
+        self._freeze(self.stats['scans_accepted'])  # nodes, or localized scans
         ros_stamp = msg.header.stamp
         self.pose_pub.publish(conv.pose_message(
             result.pose, result.covariance, p.map_frame, ros_stamp,
