@@ -17,7 +17,7 @@ STEP = 500
 
 
 class LongLivedFreezer:
-    """Call with the map's node count after each scan; freezes every `step` nodes."""
+    """Call with the map's node count (or scans kept) after each scan; freezes every step."""
 
     def __init__(self, step: int = STEP) -> None:
         if step < 1:
