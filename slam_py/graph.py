@@ -37,12 +37,13 @@ SOLVERS = ('isam2', 'batch')
 # into updates, so the inline Mapper and the background loop closer solve alike.
 RELINEARIZE_SKIP = 10
 # A loop solve whose new loop edges disagree with the current estimate by less than this
-# (m, rad) is one plain iSAM2 update: a revisit confirming what the graph holds moves no
-# node past the relinearisation threshold by much, so forced relinearisation (the bulk of a
-# solve on a large graph) would buy nothing that the regular RELINEARIZE_SKIP turn does not.
-# A larger one relinearises until an update relinearises nothing (converged), at most the
-# solve's iterations.
-SMALL_LOOP_RESIDUAL = (0.02, 0.01)
+# (m, rad: iSAM2's relinearisation threshold, so such a loop alone moves no variable past
+# it) is one plain iSAM2 update: a revisit confirming what the graph holds, where forced
+# relinearisation (the bulk of a solve on a large graph) buys nothing that the regular
+# RELINEARIZE_SKIP turn does not (2 cm had the demo close 36 loops instead of 40). A larger
+# one relinearises until an update relinearises nothing (converged), at most the solve's
+# iterations.
+SMALL_LOOP_RESIDUAL = (0.01, 0.01)
 
 
 def _edge_arrays(edges: list[Edge]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

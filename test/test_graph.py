@@ -157,7 +157,7 @@ def test_adaptive_loop_solve_reaches_the_full_solve(monkeypatch, offset):
     with monkeypatch.context() as patch:
         patch.setattr(module, 'SMALL_LOOP_RESIDUAL', (0.0, 0.0))
         want = full.optimize()
-    assert adaptive.solve_stats['small'] == (1 if offset < 0.02 else 0)
+    assert adaptive.solve_stats['small'] == (1 if offset < module.SMALL_LOOP_RESIDUAL[0] else 0)
     assert np.abs(second - first[0]).max() > 0.1 * offset  # the loop moved the ring
     np.testing.assert_allclose(second[:, :2], want[:, :2], atol=1e-4)
     np.testing.assert_allclose(wrap_angle(second[:, 2] - want[:, 2]), 0.0, atol=1e-4)
