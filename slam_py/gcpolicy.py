@@ -6,7 +6,10 @@ records), all alive until the end; every full (generation-2) collection walks th
 stall of 100 ms and more that grows with the map. Every STEP nodes the driver of a mapping
 process (the node, the replay, the benches) collects the young generations and freezes
 what is alive (gc.freeze): later collections skip it, and frozen objects are still freed
-by reference counting when they go. Process-wide, so the pure core never calls it.
+by reference counting when they go. Process-wide, so the pure core never calls it. When a
+map is dropped (the node's reset, deserialize or cleanup), release() unfreezes everything
+and runs one full collection, so the old map's reference cycles, which frozen objects never
+leave, are freed then (a stall as long as one full collection, once per dropped map).
 """
 
 from __future__ import annotations
@@ -36,3 +39,8 @@ class LongLivedFreezer:
         self._next = n_nodes + self.step
         self.freezes += 1
         return True
+
+    def release(self) -> None:
+        """Unfreeze everything and collect it once (a map was dropped): its cycles go."""
+        gc.unfreeze()
+        gc.collect()

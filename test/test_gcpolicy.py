@@ -1,6 +1,7 @@
 """The mapping process's garbage-collector policy (slam_py.gcpolicy)."""
 
 import gc
+import weakref
 
 import pytest
 from slam_py.gcpolicy import LongLivedFreezer
@@ -24,3 +25,27 @@ def test_a_step_below_one_is_refused():
     """A step of zero nodes would freeze on every scan: a clear error instead."""
     with pytest.raises(ValueError, match='step'):
         LongLivedFreezer(step=0)
+
+
+class _Cycle:
+    """An object in a reference cycle: only the cyclic collector can free it."""
+
+    def __init__(self) -> None:
+        self.me = self
+
+
+def test_release_frees_the_cycles_of_a_dropped_map():
+    """Frozen cyclic garbage is never collected; release() unfreezes and collects it."""
+    freezer = LongLivedFreezer(step=1)
+    try:
+        dropped = _Cycle()
+        probe = weakref.ref(dropped)
+        assert freezer(1)
+        del dropped
+        gc.collect()
+        assert probe() is not None  # frozen: a full collection skips it
+        freezer.release()
+        assert gc.get_freeze_count() == 0
+        assert probe() is None
+    finally:
+        gc.unfreeze()

@@ -198,9 +198,9 @@ class SlamToolboxNode(LocalizationSupport, LifecycleNode):
         self._map_due = threading.Event()
         self._loops_due = threading.Event()
         self._make_interfaces()
+        self._freeze = LongLivedFreezer()  # the map's objects leave the full collections
         self._load_start_map()
         sys.setswitchinterval(min(sys.getswitchinterval(), GIL_SWITCH_INTERVAL_S))
-        self._freeze = LongLivedFreezer()  # the map's objects leave the full collections
         self._worker = threading.Thread(target=self._work, name='slam_py_scans', daemon=True)
         self._worker.start()
         self._mapper_thread = threading.Thread(target=self._map_work, name='slam_py_map',
@@ -259,6 +259,7 @@ class SlamToolboxNode(LocalizationSupport, LifecycleNode):
         self._entities.clear()
         if self._configured:
             self.mapper = None
+            self._freeze.release()
             self._map_builder = self._map_msg = self._grid_map = None
         self._configured = False
 
@@ -655,6 +656,7 @@ class SlamToolboxNode(LocalizationSupport, LifecycleNode):
             self._queue.clear()
         with self._mapper_lock, self._map_lock:
             self.mapper = mapper
+            self._freeze.release()  # the old map's cycles may go at the next collection
             self._map_builder = MapBuilder(CoreGrid.from_params(self.params))
             self._published_snapshot = self._built_snapshot = None
             self._map_msg = self._map_info = self._grid_map = None
