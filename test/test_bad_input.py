@@ -320,6 +320,9 @@ def test_an_interrupt_while_the_set_is_moved_in_waits_for_the_whole_set(tmp_path
     stage = outputs.OutputSet(tmp_path / 'out', ('a', 'b', 'c'))
     real_replace = os.replace
     moved = []
+    # Python's own SIGINT handler, whatever the runner set (a run started in the background
+    # inherits SIGINT ignored, and an ignored signal is rightly never delivered)
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
 
     def replace(src, dst):
         if not moved:
@@ -327,12 +330,15 @@ def test_an_interrupt_while_the_set_is_moved_in_waits_for_the_whole_set(tmp_path
         moved.append(Path(dst).name)
         real_replace(src, dst)
 
-    with pytest.raises(KeyboardInterrupt):
-        with stage:
-            for name in 'abc':
-                outputs.write_atomic(stage.staging / name, name.encode())
-            monkeypatch.setattr(os, 'replace', replace)
-    monkeypatch.undo()
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            with stage:
+                for name in 'abc':
+                    outputs.write_atomic(stage.staging / name, name.encode())
+                monkeypatch.setattr(os, 'replace', replace)
+    finally:
+        monkeypatch.undo()
+        signal.signal(signal.SIGINT, previous)
     assert moved == ['a', 'b', 'c']
     assert sorted(p.name for p in (tmp_path / 'out').iterdir()) == ['a', 'b', 'c']
 
