@@ -32,7 +32,8 @@ from slam_py.core.loop import (
 from slam_py.core.matcher import CorrelativeScanMatcher, MatcherConfig, MatchResult
 from slam_py.core.scan import (
     convert_ranges, LaserMount, ScanGeometry, ScanPoints)
-from slam_py.core.se2 import compose, inverse, pose_difference, relative, transform_points
+from slam_py.core.se2 import (compose, inverse, pose_difference, relative, transform_points,
+                              wrap_angle)
 from slam_py.fileio.posegraph import PoseGraphFile
 from slam_py.graph import EDGE_LINK, EDGE_LOOP, EDGE_SEQUENTIAL, PoseGraph
 from slam_py.params import SlamParams
@@ -821,9 +822,9 @@ class Mapper:
         loop closer runs it outside the lock, as only it moves existing nodes.
         """
         poses = np.asarray(poses, dtype=float).reshape(-1, 3)
-        change = np.abs(poses - self._poses[start:start + len(poses)])
-        turn = np.abs(np.remainder(change[:, 2] + np.pi, 2 * np.pi) - np.pi)  # 2 pi is none
-        rows = np.nonzero((change[:, :2] > MOVE_TOLERANCE[0]).any(axis=1)
+        before = self._poses[start:start + len(poses)]
+        turn = np.abs(wrap_angle(poses[:, 2] - before[:, 2]))  # a full turn is none
+        rows = np.nonzero((np.abs(poses[:, :2] - before[:, :2]) > MOVE_TOLERANCE[0]).any(axis=1)
                           | (turn > MOVE_TOLERANCE[1]))[0]
         ids = rows + start
         moved = poses[rows]
