@@ -25,11 +25,16 @@ once the map -> odom carrying the previous scan's stamp has arrived. Per quarter
 scans fed: the latency from a scan's publication to the map -> odom publication carrying its
 stamp (wall clock; the run's stamps are simulated time), median, p95 and max; nodes and loop
 closures at the quarter's end and the loop searches still queued behind the background loop
-closer. It is bounded by --live-nodes and --live-seconds; it needs ROS (run it through
-tools/isolated.sh, so that nothing leaves this machine).
+closer; peak RSS of the node's process and of its iSAM2 process (the node solves in a
+process of its own: graph.IsamProcess). It is bounded by --live-nodes and --live-seconds;
+it needs ROS (run it through tools/isolated.sh, so that nothing leaves this machine).
 
 Run: tools/isolated.sh .venv/bin/python bench/scale.py [--nodes N] [--seed S]
          [--live-nodes M] [--live-seconds T] [--part offline|live|both]
+         [--solver process|here|both]
+
+--solver both (the default) runs the live part twice, iSAM2 in a process of its own (the
+node's default) and then in the node's process, side by side.
 """
 
 from __future__ import annotations
@@ -56,6 +61,18 @@ STAGES = ('scan', 'scan path', 'matching', 'near chains', 'loop search', 'optimi
 def peak_rss_mb() -> float:
     """Return this process's peak resident set size in MB (Linux reports kB)."""
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def process_peak_mb(pid: int | None) -> float:
+    """Return another process's peak resident set size in MB (0 if it is not there)."""
+    try:
+        with open(f'/proc/{pid}/status') as status:
+            for line in status:
+                if line.startswith('VmHWM:'):
+                    return int(line.split()[1]) / 1024.0
+    except (OSError, TypeError, ValueError):
+        pass
+    return 0.0
 
 
 def map_the_run(seq, params: SlamParams):
@@ -107,6 +124,9 @@ def main() -> None:
     parser.add_argument('--live-seconds', type=float, default=240.0,
                         help='the live node is fed for at most this long')
     parser.add_argument('--part', choices=('offline', 'live', 'both'), default='both')
+    parser.add_argument('--solver', choices=('process', 'here', 'both'), default='both',
+                        help="the live node's solver_process: iSAM2 in a process of its "
+                             "own, in the node's process, or both runs, one after the other")
     args = parser.parse_args()
     print(f'# bench/scale.py  {datetime.date.today()}  {platform.node()}  '
           f'{platform.processor() or platform.machine()}  {os.cpu_count()} cores')
@@ -119,7 +139,9 @@ def main() -> None:
     if args.part != 'live':
         offline(seq)
     if args.part != 'offline':
-        live(seq, args.live_nodes, args.live_seconds)
+        for solver_process in {'process': (True,), 'here': (False,),
+                               'both': (True, False)}[args.solver]:
+            live(seq, args.live_nodes, args.live_seconds, solver_process)
 
 
 def warm_up(seq, params: SlamParams, scans: int = 40) -> float:
@@ -188,9 +210,10 @@ class LiveRun:
     ate: float
     drain_s: float
     timing: dict
+    isam_peak_mb: float  # the node's iSAM2 process
 
 
-def feed_node(seq, max_nodes: int, max_seconds: float) -> LiveRun:
+def feed_node(seq, max_nodes: int, max_seconds: float, solver_process: bool) -> LiveRun:
     """
     Run the SLAM node in this process and feed it the run, each scan once the last is done.
 
@@ -198,6 +221,7 @@ def feed_node(seq, max_nodes: int, max_seconds: float) -> LiveRun:
     every transform_publish_period, stamped transform_timeout ahead), or after 2 s.
     """
     import rclpy  # the live part alone needs ROS
+    from rclpy.parameter import Parameter
     from rclpy.executors import SingleThreadedExecutor
     from sensor_msgs.msg import LaserScan
     from slam_py.ros import conversions as conv
@@ -208,7 +232,8 @@ def feed_node(seq, max_nodes: int, max_seconds: float) -> LiveRun:
 
     context = rclpy.context.Context()
     rclpy.init(context=context)
-    slam = SlamToolboxNode('sync', context=context)
+    slam = SlamToolboxNode('sync', context=context, parameter_overrides=[
+        Parameter('solver_process', value=solver_process)])
     feeder = rclpy.create_node('scale_feeder', context=context)
     lead = slam.params.transform_timeout
     arrived: dict[float, float] = {}
@@ -274,21 +299,26 @@ def feed_node(seq, max_nodes: int, max_seconds: float) -> LiveRun:
         stamps = slam.mapper.stamps()
     taken = np.searchsorted(np.round(start + seq.stamps, 6), np.round(stamps, 6))
     ate = ate_rmse(estimate, seq.true_poses[taken]) if len(taken) else float('nan')
+    isam_peak = process_peak_mb(slam.mapper.graph.isam_pid)
     executor.shutdown(timeout_sec=2.0)
     for node in (feeder, slam):
         node.destroy_node()
     context.try_shutdown()
     timing = {k: list(v) for k, v in slam.mapper.timing.items()}
-    return LiveRun(np.array(latency), nodes, loops, queued, missed, ate, drain, timing)
+    slam.mapper.close()  # its iSAM2 process ends before the next run
+    return LiveRun(np.array(latency), nodes, loops, queued, missed, ate, drain, timing,
+                   isam_peak)
 
 
-def live(seq, max_nodes: int, max_seconds: float) -> None:
+def live(seq, max_nodes: int, max_seconds: float, solver_process: bool) -> None:
     """Feed the run to the SLAM node as fast as it keeps up; print the latency table."""
     began = time.perf_counter()
-    run = feed_node(seq, max_nodes, max_seconds)
+    run = feed_node(seq, max_nodes, max_seconds, solver_process)
     wall = time.perf_counter() - began
     n = len(run.latency)
-    print(f'# live node (sync, background loop closer): {n} scans fed in {wall:.0f} s, '
+    where = 'a process of its own' if solver_process else "the node's process"
+    print(f'# live node (sync, background loop closer, iSAM2 in {where}): {n} scans fed in '
+          f'{wall:.0f} s, '
           f'{run.nodes[-1] if n else 0} nodes; latency: scan published -> map -> odom '
           'carrying its stamp (wall clock)')
     print('| quarter | scans | nodes | latency ms median / p95 / max | loop closures | '
@@ -313,7 +343,8 @@ def live(seq, max_nodes: int, max_seconds: float) -> None:
               f'{_stats(np.array(run.timing.get(key, [])) * 1e3)}')
     print(f'# live: ATE {run.ate:.3f} m after the loop closer caught up ({run.drain_s:.1f} s); '
           f'scans without a map -> odom in 2 s: {run.missed}; peak RSS {peak_rss_mb():.0f} MB '
-          '(this process: the offline part too)')
+          f"(this process, every part run so far) + {run.isam_peak_mb:.0f} MB (the node's "
+          'iSAM2 process)')
 
 
 if __name__ == '__main__':

@@ -11,11 +11,27 @@ graph (bench/slam.py compares them). Loop edges can carry a robust kernel
 (ceres_loss_function: HuberLoss, CauchyLoss), and an accepted edge can be switched off
 again (remove_edge): its factor leaves iSAM2 and the batch graph, which is how the Mapper's
 back-end drops a loop closure that the rest of the graph contradicts.
+
+GTSAM's Python bindings hold the GIL for the whole of an iSAM2 update, so a solve on a
+background thread stalls every other thread of the process for its length (a 10,000-node
+loop solve takes up to a quarter of a second). With `in_process=False` iSAM2 runs in a
+child process of its own (IsamProcess): the calling thread waits on a pipe with the GIL
+released, and the node's scan thread keeps matching. Both ends build the same factors
+from the same numbers in the same order (_between, _prior_factor), so the two solve alike
+to the last bit. Only numbers cross the pipe, in a framing of our own (_send, _receive:
+a JSON header of names, dtypes and shapes, then the raw arrays); nothing is unpickled.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import weakref
 
 import gtsam
 import numpy as np
@@ -96,42 +112,358 @@ def _noise(covariance: np.ndarray, robust: str | None):
     return model
 
 
+def _between(a: int, b: int, measurement: np.ndarray, covariance: np.ndarray,
+             robust: str | None) -> gtsam.BetweenFactorPose2:
+    return gtsam.BetweenFactorPose2(a, b, _pose(measurement), _noise(covariance, robust))
+
+
+def _prior_factor(pose: np.ndarray) -> gtsam.PriorFactorPose2:
+    return gtsam.PriorFactorPose2(0, _pose(pose), gtsam.noiseModel.Diagonal.Sigmas(_PRIOR_SIGMAS))
+
+
+def _new_isam() -> gtsam.ISAM2:
+    params = gtsam.ISAM2Params()
+    params.setRelinearizeThreshold(0.01)
+    params.relinearizeSkip = 1 << 30  # never on iSAM2's own count: fold() decides
+    return gtsam.ISAM2(params)
+
+
+@dataclass(frozen=True)
+class _Fold:
+    """What one iSAM2 update adds: the pending graph and values, and what they hold."""
+
+    graph: gtsam.NonlinearFactorGraph  # the prior (if prior is set), then edges in order
+    values: gtsam.Values
+    poses: dict[int, np.ndarray]  # the numbers values was made of (Pose2 keeps cos, sin)
+    edges: tuple[Edge, ...]
+    prior: np.ndarray | None  # node 0's pose, when this fold holds node 0's prior
+    robust_kernel: str | None
+
+
+class LocalIsam:
+    """iSAM2 in this process (GTSAM holds the GIL while it works)."""
+
+    def __init__(self) -> None:
+        self.isam = _new_isam()
+
+    def update(self, fold: _Fold | None = None, remove: tuple[int, ...] = (),
+               relinearize: bool = False) -> tuple[list[int], int]:
+        """Run one iSAM2 update; return the new factors' slots and variables relinearised."""
+        graph = gtsam.NonlinearFactorGraph() if fold is None else fold.graph
+        values = gtsam.Values() if fold is None else fold.values
+        result = self.isam.update(graph, values, list(remove), force_relinearize=relinearize)
+        return [int(k) for k in result.getNewFactorsIndices()], \
+            int(result.getVariablesRelinearized())
+
+    def estimate(self) -> np.ndarray:
+        """Return every folded node's pose, (N, 3) in key order (keys 0..N-1)."""
+        return _values_array(self.isam.calculateEstimate())
+
+    def estimate_of(self, keys: np.ndarray) -> np.ndarray:
+        """Return the current estimate of the given nodes, (K, 3)."""
+        return np.array([_array(self.isam.calculateEstimatePose2(int(k))) for k in keys],
+                        dtype=float).reshape(-1, 3)
+
+    def size(self) -> int:
+        """Return the number of variables in iSAM2."""
+        return int(self.isam.getLinearizationPoint().size())
+
+    def close(self) -> None:
+        """Nothing to let go of in this process."""
+
+
+def _values_array(values: gtsam.Values) -> np.ndarray:
+    if not values.size():
+        return np.zeros((0, 3))
+    return np.asarray(gtsam.utilities.extractPose2(values), dtype=float).reshape(-1, 3)
+
+
+# -- iSAM2 in a process of its own ------------------------------------------------------------
+
+_DTYPES = {'<f8': np.float64, '<i8': np.int64, '|b1': np.bool_}  # all the pipe carries
+_HEADER_LIMIT = 1 << 20
+
+
+def _send(stream, header: dict, arrays: dict[str, np.ndarray]) -> None:
+    """Write one message: its header length, a JSON header, then each array's raw bytes."""
+    chunks, described = [], []
+    for name, array in arrays.items():
+        array = np.ascontiguousarray(array)
+        if array.dtype.str not in _DTYPES:
+            msg = f'the iSAM2 pipe carries {sorted(_DTYPES)}, not {array.dtype.str} ({name})'
+            raise TypeError(msg)
+        described.append([name, array.dtype.str, list(array.shape)])
+        chunks.append(array.tobytes())
+    text = json.dumps({**header, 'arrays': described}).encode()
+    stream.write(len(text).to_bytes(8, 'little') + text + b''.join(chunks))
+    stream.flush()
+
+
+def _read_exactly(stream, n: int) -> bytes | None:
+    parts, left = [], n
+    while left:
+        part = stream.read(left)
+        if not part:
+            return None
+        parts.append(part)
+        left -= len(part)
+    return b''.join(parts)
+
+
+def _receive(stream) -> tuple[dict, dict[str, np.ndarray]] | None:
+    """Read one message of _send; None at the end of the stream."""
+    size = _read_exactly(stream, 8)
+    if size is None:
+        return None
+    length = int.from_bytes(size, 'little')
+    if length > _HEADER_LIMIT:
+        msg = f'iSAM2 pipe header of {length} bytes (limit {_HEADER_LIMIT}): out of step'
+        raise ValueError(msg)
+    text = _read_exactly(stream, length)
+    if text is None:
+        return None
+    header = json.loads(text)
+    arrays = {}
+    for name, dtype, shape in header.pop('arrays', []):
+        kind = np.dtype(_DTYPES[dtype])
+        raw = _read_exactly(stream, kind.itemsize * int(np.prod(shape, dtype=np.int64)))
+        if raw is None:
+            return None
+        arrays[name] = np.frombuffer(raw, dtype=kind).reshape(shape).copy()  # writable
+    return header, arrays
+
+
+def _fold_arrays(fold: _Fold | None) -> tuple[dict, dict[str, np.ndarray]]:
+    """Return a fold as numbers: node keys and poses, edges, node 0's prior if it holds it."""
+    if fold is None:
+        return {'robust': None}, {}
+    edges = fold.edges
+    keys = sorted(fold.poses)
+    arrays = {
+        'keys': np.array(keys, dtype=np.int64),
+        'poses': np.array([fold.poses[k] for k in keys], dtype=float).reshape(-1, 3),
+        'a': np.array([e.a for e in edges], dtype=np.int64),
+        'b': np.array([e.b for e in edges], dtype=np.int64),
+        'measurement': np.array([e.measurement for e in edges], dtype=float).reshape(-1, 3),
+        'covariance': np.array([e.covariance for e in edges], dtype=float).reshape(-1, 3, 3),
+        'loop': np.array([e.kind == EDGE_LOOP for e in edges], dtype=bool)}
+    if fold.prior is not None:
+        arrays['prior'] = np.asarray(fold.prior, dtype=float)
+    return {'robust': fold.robust_kernel}, arrays
+
+
+def _fold_of(header: dict, arrays: dict[str, np.ndarray]) -> _Fold | None:
+    """Rebuild _fold_arrays' fold: the same factors, in the same order."""
+    if 'keys' not in arrays:
+        return None
+    graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
+    prior = arrays.get('prior')
+    if prior is not None:
+        graph.add(_prior_factor(prior))
+    robust = header['robust']
+    for a, b, measurement, covariance, loop in zip(
+            arrays['a'].tolist(), arrays['b'].tolist(), arrays['measurement'],
+            arrays['covariance'], arrays['loop'].tolist()):
+        graph.add(_between(a, b, measurement, covariance, robust if loop else None))
+    for key, pose in zip(arrays['keys'].tolist(), arrays['poses']):
+        values.insert(key, _pose(pose))
+    return _Fold(graph, values, {}, (), prior, robust)
+
+
+def serve(read_fd: int, write_fd: int) -> None:
+    """Answer IsamProcess's requests until its pipe closes (the child process's loop)."""
+    # Ctrl-C reaches the whole process group: the parent decides when this one ends (it
+    # closes the pipe), so a solve asked for during shutdown still gets its answer.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    isam = LocalIsam()
+    with os.fdopen(read_fd, 'rb', buffering=0) as requests, \
+            os.fdopen(write_fd, 'wb') as replies:
+        while (message := _receive(requests)) is not None:
+            header, arrays = message
+            try:
+                op = header['op']
+                if op == 'update':
+                    slots, relinearized = isam.update(
+                        _fold_of(header, arrays), tuple(arrays['remove'].tolist()),
+                        bool(header['relinearize']))
+                    _send(replies, {'relinearized': relinearized},
+                          {'slots': np.array(slots, dtype=np.int64)})
+                elif op == 'estimate':
+                    _send(replies, {}, {'poses': isam.estimate()})
+                elif op == 'estimate_of':
+                    _send(replies, {}, {'poses': isam.estimate_of(arrays['keys'])})
+                elif op == 'size':
+                    _send(replies, {'size': isam.size()}, {})
+                else:
+                    _send(replies, {'error': f'unknown request {op!r}'}, {})
+            except Exception as err:  # the parent raises it; this process goes on
+                _send(replies, {'error': repr(err)}, {})
+
+
+class IsamProcess:
+    """
+    iSAM2 in a child process, with LocalIsam's methods (see the module docstring).
+
+    The child is `python -c` on serve() over two pipes of its own (its stdout stays free
+    for GTSAM's messages); it exits when this object is closed or collected, or when this
+    process ends (its request pipe closes). One request at a time: a lock serialises them.
+    """
+
+    def __init__(self) -> None:
+        child_read, parent_write = os.pipe()
+        parent_read, child_write = os.pipe()
+        package_root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+        env = dict(os.environ)  # this slam_py, found last: an install's own paths come first
+        env['PYTHONPATH'] = os.pathsep.join(
+            [p for p in env.get('PYTHONPATH', '').split(os.pathsep) if p] + [package_root])
+        code = f'from slam_py.graph import serve; serve({child_read}, {child_write})'
+        try:
+            self._child = subprocess.Popen([sys.executable, '-c', code], env=env,
+                                           pass_fds=(child_read, child_write),
+                                           stdin=subprocess.DEVNULL)
+        except BaseException:
+            os.close(parent_read)
+            os.close(parent_write)
+            raise
+        finally:
+            os.close(child_read)
+            os.close(child_write)
+        self._requests = os.fdopen(parent_write, 'wb')
+        self._replies = os.fdopen(parent_read, 'rb', buffering=0)
+        self._lock = threading.Lock()
+        # Collected without close(): the pipes close at once, the child is reaped on a
+        # thread of its own (a collection never waits for it).
+        self._finalizer = weakref.finalize(self, IsamProcess._stop, self._child,
+                                           self._requests, self._replies, False)
+
+    @property
+    def pid(self) -> int:
+        """Return the child's process id (bench/scale.py reads its peak memory)."""
+        return self._child.pid
+
+    def _call(self, header: dict, arrays: dict) -> tuple[dict, dict]:
+        with self._lock:
+            if not self._finalizer.alive:
+                msg = 'the iSAM2 process was closed'
+                raise RuntimeError(msg)
+            try:
+                _send(self._requests, header, arrays)
+                reply = _receive(self._replies)
+            except (OSError, ValueError, KeyError) as err:
+                reply = None
+                cause = err
+            else:
+                cause = None
+            if reply is None:  # the pipe is out of step or closed: no call may use it again
+                self._finalizer()
+        if reply is None:
+            msg = f'the iSAM2 process (pid {self._child.pid}) is gone: exit code ' \
+                  f'{self._child.poll()}'
+            raise RuntimeError(msg) from cause
+        if 'error' in reply[0]:
+            msg = f'iSAM2 process: {reply[0]["error"]}'
+            raise RuntimeError(msg)
+        return reply
+
+    def update(self, fold: _Fold | None = None, remove: tuple[int, ...] = (),
+               relinearize: bool = False) -> tuple[list[int], int]:
+        """Run one iSAM2 update; return the new factors' slots and variables relinearised."""
+        header, arrays = _fold_arrays(fold)
+        arrays['remove'] = np.array(remove, dtype=np.int64)
+        reply, numbers = self._call({'op': 'update', 'relinearize': bool(relinearize),
+                                     **header}, arrays)
+        return numbers['slots'].tolist(), int(reply['relinearized'])
+
+    def estimate(self) -> np.ndarray:
+        """Return every folded node's pose, (N, 3) in key order (keys 0..N-1)."""
+        return self._call({'op': 'estimate'}, {})[1]['poses']
+
+    def estimate_of(self, keys: np.ndarray) -> np.ndarray:
+        """Return the current estimate of the given nodes, (K, 3)."""
+        keys = np.asarray(keys, dtype=np.int64)
+        return self._call({'op': 'estimate_of'}, {'keys': keys})[1]['poses']
+
+    def size(self) -> int:
+        """Return the number of variables in iSAM2."""
+        return int(self._call({'op': 'size'}, {})[0]['size'])
+
+    def close(self) -> None:
+        """End the child (it exits when its request pipe closes) and wait for it."""
+        with self._lock:  # after the call in flight, if one is
+            registered = self._finalizer.detach()
+        if registered is not None:
+            IsamProcess._stop(*registered[2][:3], True)
+
+    @staticmethod
+    def _stop(child: subprocess.Popen, requests, replies, wait: bool) -> None:
+        for stream in (requests, replies):
+            try:
+                stream.close()
+            except OSError:
+                pass
+        if wait:
+            IsamProcess._reap(child)
+        else:
+            threading.Thread(target=IsamProcess._reap, args=(child,), daemon=True).start()
+
+    @staticmethod
+    def _reap(child: subprocess.Popen) -> None:
+        try:
+            child.wait(timeout=5.0)
+        except subprocess.TimeoutExpired:
+            child.kill()
+            child.wait()
+
+
 class PoseGraph:
     """
     Nodes and edges of the SLAM graph with their optimised poses.
 
     :param robust_kernel: 'huber', 'cauchy' or None, applied to loop edges.
     :param solver: 'isam2' or 'batch': how loop closures are solved.
+    :param in_process: run iSAM2 in this process; False runs it in a child process of its
+        own (IsamProcess; iSAM2 solver only), so that its updates do not hold this
+        process's GIL. close() ends the child.
     """
 
-    def __init__(self, robust_kernel: str | None = None, solver: str = 'isam2') -> None:
+    def __init__(self, robust_kernel: str | None = None, solver: str = 'isam2', *,
+                 in_process: bool = True) -> None:
         if solver not in SOLVERS:
             msg = f'solver must be one of {SOLVERS}, not {solver!r}'
+            raise ValueError(msg)
+        if solver == 'batch' and not in_process:
+            msg = "the batch solver runs in this process: in_process=False needs 'isam2'"
             raise ValueError(msg)
         self.robust_kernel = robust_kernel
         self.solver = solver
         self.edges: list[Edge] = []  # the active edges, in the order they were added
         self.removed: list[Edge] = []  # edges switched off by remove_edge
         self._initial = gtsam.Values()
-        self._isam = self._new_isam()
+        # The child needs POSIX pipes handed down (pass_fds); elsewhere iSAM2 stays here.
+        here = in_process or os.name != 'posix'
+        self._isam: LocalIsam | IsamProcess = LocalIsam() if here else IsamProcess()
         self._pending_graph = gtsam.NonlinearFactorGraph()
         self._pending_values = gtsam.Values()
+        self._pending_poses: dict[int, np.ndarray] = {}  # what _pending_values holds
         self._n_nodes = 0
         self._folded = 0  # nodes folded into iSAM2
         self._prior = None
+        self._prior_pose: np.ndarray | None = None  # node 0's, while it is still pending
         self._factors: dict[int, gtsam.NonlinearFactor] = {}  # id(edge) -> its factor
         self._isam_slot: dict[int, int] = {}  # id(edge) -> its factor index in iSAM2
-        self._pending_edges: list[tuple[int, Edge]] = []  # (slot in pending graph, edge)
+        self._pending_edges: list[Edge] = []  # in the pending graph's order (after a prior)
         self._loops: list[Edge] = []  # the active loop edges, in the order they were added
         self._loop_arrays: tuple | None = None  # their (a, b, measurement), made on demand
         self.solve_stats = {'small': 0, 'iterated': 0, 'iterations': 0}  # iSAM2 loop solves
 
-    @staticmethod
-    def _new_isam() -> gtsam.ISAM2:
-        params = gtsam.ISAM2Params()
-        params.setRelinearizeThreshold(0.01)
-        params.relinearizeSkip = 1 << 30  # never on iSAM2's own count: fold() decides
-        return gtsam.ISAM2(params)
+    def close(self) -> None:
+        """Let iSAM2's child process go (in_process=False); the graph is unusable after."""
+        self._isam.close()
+
+    @property
+    def isam_pid(self) -> int | None:
+        """Return the iSAM2 child process's id, or None when iSAM2 runs in this process."""
+        return getattr(self._isam, 'pid', None)
 
     def __len__(self) -> int:
         return self._n_nodes
@@ -142,12 +474,13 @@ class PoseGraph:
             msg = f'nodes are added in order: expected {self._n_nodes}, got {node_id}'
             raise ValueError(msg)
         self._pending_values.insert(node_id, _pose(pose))
+        self._pending_poses[node_id] = np.array(pose, dtype=float)
         self._initial.insert(node_id, _pose(pose))
         if node_id == 0:
-            prior = gtsam.PriorFactorPose2(0, _pose(pose),
-                                           gtsam.noiseModel.Diagonal.Sigmas(_PRIOR_SIGMAS))
+            prior = _prior_factor(pose)
             self._pending_graph.add(prior)
             self._prior = prior
+            self._prior_pose = np.array(pose, dtype=float)
         self._n_nodes += 1
 
     def add_edge(self, a: int, b: int, pose_a: np.ndarray, pose_b: np.ndarray,
@@ -166,9 +499,8 @@ class PoseGraph:
         """Add an edge whose measurement and covariance are already in node a's frame."""
         edge = Edge(a, b, np.asarray(measurement, float), np.asarray(covariance, float), kind)
         robust = self.robust_kernel if kind == EDGE_LOOP else None
-        factor = gtsam.BetweenFactorPose2(a, b, _pose(edge.measurement),
-                                          _noise(edge.covariance, robust))
-        self._pending_edges.append((self._pending_graph.size(), edge))
+        factor = _between(a, b, edge.measurement, edge.covariance, robust)
+        self._pending_edges.append(edge)
         self._pending_graph.add(factor)
         self._factors[id(edge)] = factor
         self.edges.append(edge)
@@ -186,8 +518,7 @@ class PoseGraph:
             self._loop_arrays = None
         self.removed.append(edge)
         del self._factors[id(edge)]
-        self._isam.update(gtsam.NonlinearFactorGraph(), gtsam.Values(),
-                          [self._isam_slot.pop(id(edge))], force_relinearize=True)
+        self._isam.update(remove=(self._isam_slot.pop(id(edge)),), relinearize=True)
 
     def loop_edges(self) -> list[Edge]:
         """Return the active loop edges in the order they were added (kept, not searched)."""
@@ -221,8 +552,11 @@ class PoseGraph:
         node without its edges) and folds them into iSAM2 outside it (solve_taken), while
         new nodes and edges gather in fresh pending containers.
         """
-        taken = (self._pending_graph, self._pending_values, self._pending_edges,
+        taken = (_Fold(self._pending_graph, self._pending_values, self._pending_poses,
+                       tuple(self._pending_edges), self._prior_pose, self.robust_kernel),
                  self._n_nodes)
+        self._prior_pose = None
+        self._pending_poses = {}
         self._pending_edges = []
         self._pending_graph = gtsam.NonlinearFactorGraph()
         self._pending_values = gtsam.Values()
@@ -230,14 +564,14 @@ class PoseGraph:
 
     def fold(self, taken: tuple, *, relinearize: bool = False) -> None:
         """Fold what take_pending handed over into iSAM2 (a node with its edges)."""
-        graph, values, edges, n_nodes = taken
+        fold, n_nodes = taken
         turn = n_nodes // RELINEARIZE_SKIP > self._folded // RELINEARIZE_SKIP
         self._folded = max(self._folded, n_nodes)
-        if graph.size() or values.size():
-            slots = self._isam.update(
-                graph, values, force_relinearize=relinearize or turn).getNewFactorsIndices()
-            for position, edge in edges:
-                self._isam_slot[id(edge)] = int(slots[position])
+        if fold.graph.size() or fold.values.size():
+            slots, _ = self._isam.update(fold, relinearize=relinearize or turn)
+            first = 0 if fold.prior is None else 1  # the prior comes before the edges
+            for position, edge in enumerate(fold.edges, start=first):
+                self._isam_slot[id(edge)] = slots[position]
 
     def solve_taken(self, taken: tuple, *, iterations: int = 3) -> np.ndarray:
         """
@@ -246,9 +580,9 @@ class PoseGraph:
         iSAM2 only (the loop closer's solve outside the Mapper's lock): nodes added since
         take_pending are not in this solve; they stay pending.
         """
-        return self._poses_of(self._solve(taken, iterations), taken[3])
+        return self._poses_of(self._solve(taken, iterations), taken[1])
 
-    def _solve(self, taken: tuple, iterations: int) -> gtsam.Values:
+    def _solve(self, taken: tuple, iterations: int) -> np.ndarray:
         """
         Fold taken into iSAM2 and solve as far as its new loop edges need (iSAM2 only).
 
@@ -265,24 +599,24 @@ class PoseGraph:
             self.solve_stats['iterated'] += 1
             for _ in range(iterations):
                 self.solve_stats['iterations'] += 1
-                if not self._isam.update(force_relinearize=True).getVariablesRelinearized():
+                if not self._isam.update(relinearize=True)[1]:
                     break
-        return self._isam.calculateEstimate()
+        return self._isam.estimate()
 
     def _small_correction(self, taken: tuple) -> bool:
         """Return whether taken has loop edges and all agree with the current estimate."""
-        values, edges = taken[1], taken[2]
-        loops = [edge for _, edge in edges if edge.kind == EDGE_LOOP]
+        values = taken[0].values
+        loops = [edge for edge in taken[0].edges if edge.kind == EDGE_LOOP]
         if not loops:
             return False
-
-        def current(key: int) -> np.ndarray:
-            if values.exists(key):
-                return _array(values.atPose2(key))
-            return _array(self._isam.calculateEstimatePose2(key))
-
-        a = np.array([current(e.a) for e in loops])
-        b = np.array([current(e.b) for e in loops])
+        keys = np.array([e.a for e in loops] + [e.b for e in loops], dtype=np.int64)
+        pending = np.array([values.exists(int(k)) for k in keys], dtype=bool)
+        current = np.zeros((len(keys), 3))
+        if (~pending).any():
+            current[~pending] = self._isam.estimate_of(keys[~pending])
+        for row in np.nonzero(pending)[0].tolist():
+            current[row] = _array(values.atPose2(int(keys[row])))
+        a, b = current[:len(loops)], current[len(loops):]
         measured = np.array([e.measurement for e in loops])
         residual = pose_difference(measured, relative(a, b))
         return bool((residual <= np.array(SMALL_LOOP_RESIDUAL)).all())
@@ -292,6 +626,7 @@ class PoseGraph:
         for node_id, pose in poses.items():
             if self._pending_values.exists(node_id):
                 self._pending_values.update(node_id, _pose(pose))
+                self._pending_poses[node_id] = np.array(pose, dtype=float)
             self._initial.update(node_id, _pose(pose))
 
     def optimize(self, *, iterations: int = 3) -> np.ndarray:
@@ -302,34 +637,39 @@ class PoseGraph:
             estimate = self._solve(self.take_pending(), iterations)
         return self._poses_of(estimate, self._n_nodes)
 
-    def _batch(self) -> gtsam.Values:
+    def _batch(self) -> np.ndarray:
         """Levenberg-Marquardt over the whole graph, then restart iSAM2 from its solution."""
         self._pending_graph = gtsam.NonlinearFactorGraph()
         self._pending_values = gtsam.Values()
         self._pending_edges = []
+        self._pending_poses = {}
+        self._prior_pose = None
         graph = gtsam.NonlinearFactorGraph()  # the prior, then every active edge in order
         graph.add(self._prior)
         for edge in self.edges:
             graph.add(self._factors[id(edge)])
         guess = self._initial
-        if self._isam.size():
-            guess = self._isam.calculateEstimate()
+        isam = self._isam.isam  # batch solves run in this process (LocalIsam)
+        if isam.size():
+            guess = isam.calculateEstimate()
             for key in range(guess.size(), self._n_nodes):
                 guess.insert(key, self._initial.atPose2(key))
         params = gtsam.LevenbergMarquardtParams()
         params.setMaxIterations(50)
         estimate = gtsam.LevenbergMarquardtOptimizer(graph, guess, params).optimize()
-        self._isam = self._new_isam()
+        self._isam = LocalIsam()
         self._folded = self._n_nodes
-        slots = self._isam.update(graph, estimate).getNewFactorsIndices()
+        slots = self._isam.isam.update(graph, estimate).getNewFactorsIndices()
         self._isam_slot = {id(edge): int(slots[k + 1]) for k, edge in enumerate(self.edges)}
-        return estimate
+        return _values_array(estimate)
 
     @staticmethod
-    def _poses_of(estimate: gtsam.Values, n_nodes: int) -> np.ndarray:
-        if estimate.size() == n_nodes:  # keys 0..n-1, in order: read them at once
-            return np.asarray(gtsam.utilities.extractPose2(estimate)).reshape(-1, 3)
-        return np.array([_array(estimate.atPose2(k)) for k in range(n_nodes)])
+    def _poses_of(estimate: np.ndarray, n_nodes: int) -> np.ndarray:
+        """Return the first n_nodes rows of an estimate of keys 0..N-1 (every one folded)."""
+        if len(estimate) < n_nodes:
+            msg = f'iSAM2 holds {len(estimate)} nodes, {n_nodes} asked for: fold them first'
+            raise RuntimeError(msg)
+        return estimate[:n_nodes]
 
     def set_initial(self, node_id: int, pose: np.ndarray) -> None:
         """Record a better initial guess for a node (used by batch solves)."""

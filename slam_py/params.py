@@ -351,6 +351,12 @@ class SlamParams:
     loop_prune_residual_angle: float = _param(
         0.0873, EXTENSION, 'After a loop solve, a loop edge still turned by more than this '
         '(rad) is switched off', 0.001, 3.2)
+    # The node's pose graph solves in a child process (graph.IsamProcess): GTSAM holds the
+    # GIL for a whole iSAM2 update, so a solve on the loop closer's thread stalled the scan
+    # thread for its length (bench/scale.py's live part measures both).
+    solver_process: bool = _param(
+        True, EXTENSION, 'Solve the pose graph (iSAM2) in a process of its own, so that a '
+        "solve never stalls the node's scan thread; false solves in the node's process")
     # Sub-cell scan matching (core/refine.py): every fine match, sequential and loop, is
     # refined past Karto's search lattice by point-to-line Gauss-Newton. On by default. The
     # edges keep Karto's response covariance by default: on the corrected real logs of

@@ -1,17 +1,20 @@
 """The GTSAM pose graph: priors, edges in the right frame, solvers, robust loop edges."""
 
+import io
+
 import numpy as np
 import pytest
 from slam_py.core.se2 import compose, relative, wrap_angle
-from slam_py.graph import covariance_in_frame, EDGE_LOOP, EDGE_SEQUENTIAL, PoseGraph
+from slam_py.graph import _receive, _send, covariance_in_frame, EDGE_LOOP, EDGE_SEQUENTIAL, \
+    PoseGraph
 
 STEP = np.array([1.0, 0.0, np.pi / 2])  # four of these close a unit square
 COV = np.diag([1e-4, 1e-4, 1e-5])
 
 
-def square_graph(solver, robust=None, bad_loop=False, drift=0.02):
+def square_graph(solver, robust=None, bad_loop=False, drift=0.02, in_process=True):
     """Four sides of a square with drifting odometry, then a loop edge back to the start."""
-    graph = PoseGraph(robust, solver)
+    graph = PoseGraph(robust, solver, in_process=in_process)
     truth = [np.zeros(3)]
     for _ in range(4):
         truth.append(compose(truth[-1], STEP))
@@ -161,3 +164,61 @@ def test_adaptive_loop_solve_reaches_the_full_solve(monkeypatch, offset):
     assert np.abs(second - first[0]).max() > 0.1 * offset  # the loop moved the ring
     np.testing.assert_allclose(second[:, :2], want[:, :2], atol=1e-4)
     np.testing.assert_allclose(wrap_angle(second[:, 2] - want[:, 2]), 0.0, atol=1e-4)
+
+
+# -- iSAM2 in a process of its own ---------------------------------------------------------
+
+def test_isam2_in_its_own_process_solves_bit_for_bit_as_here():
+    """The child builds the same factors from the same numbers: the same poses, exactly."""
+    here, _ = square_graph('isam2', 'huber', bad_loop=True)
+    there, _ = square_graph('isam2', 'huber', bad_loop=True, in_process=False)
+    try:
+        assert there.isam_pid is not None and here.isam_pid is None
+        np.testing.assert_array_equal(there.optimize(), here.optimize())
+        for graph in (here, there):  # and after the back-end switches the loop edge off
+            graph.remove_edge(graph.loop_edges()[0])
+        np.testing.assert_array_equal(there.optimize(), here.optimize())
+    finally:
+        there.close()
+
+
+def test_a_closed_or_dead_isam2_process_is_a_clear_error():
+    """Closing ends the child; a child that died is named, not a hang or a garbled reply."""
+    graph, _ = square_graph('isam2', in_process=False)
+    child = graph._isam._child
+    graph.close()
+    assert child.poll() is not None  # it exited when its pipe closed
+    with pytest.raises(RuntimeError, match='closed'):
+        graph.optimize()
+    graph, _ = square_graph('isam2', in_process=False)
+    try:
+        graph._isam._child.kill()
+        graph._isam._child.wait()
+        with pytest.raises(RuntimeError, match=r'iSAM2 process \(pid \d+\) is gone'):
+            graph.optimize()
+    finally:
+        graph.close()
+
+
+def test_the_batch_solver_runs_here():
+    """A batch solve reads the whole graph in this process: no child for it."""
+    with pytest.raises(ValueError, match='in_process=False'):
+        PoseGraph(None, 'batch', in_process=False)
+
+
+def test_the_isam2_pipe_carries_numbers_only():
+    """Arrays round-trip exactly; objects are refused; an out-of-step header is refused."""
+    stream = io.BytesIO()
+    sent = {'a': np.arange(5, dtype=np.int64), 'b': np.eye(3)[None], 'c': np.array([True])}
+    _send(stream, {'op': 'x'}, sent)
+    stream.seek(0)
+    header, arrays = _receive(stream)
+    assert header == {'op': 'x'} and arrays.keys() == sent.keys()
+    for name, array in sent.items():
+        np.testing.assert_array_equal(arrays[name], array)
+        assert arrays[name].dtype == array.dtype
+    assert _receive(stream) is None  # the end of the stream
+    with pytest.raises(TypeError, match='carries'):
+        _send(io.BytesIO(), {}, {'bad': np.array([{'a': 1}], dtype=object)})
+    with pytest.raises(ValueError, match='out of step'):
+        _receive(io.BytesIO((1 << 40).to_bytes(8, 'little')))

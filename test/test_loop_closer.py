@@ -44,17 +44,27 @@ def record_values(mapper):
             for r in mapper.loop_records]
 
 
-def test_background_closer_run_after_each_scan_gives_the_inline_graph(drive, inline):
-    """The phases, run through the loop closer after every scan, build the same graph."""
+@pytest.mark.parametrize('graph_process', [False, True], ids=['isam2 here', 'isam2 process'])
+def test_background_closer_run_after_each_scan_gives_the_inline_graph(drive, inline,
+                                                                      graph_process):
+    """
+    The phases, run through the loop closer after every scan, build the same graph.
+
+    With iSAM2 in its own process too: the same factors from the same numbers, bit for bit.
+    """
     reference, taken = inline
     assert reference.stats['loop_closures'] >= 2  # there are loops to close
-    mapper = Mapper(SlamParams(), background_loops=True)
+    mapper = Mapper(SlamParams(), background_loops=True, graph_process=graph_process)
+    assert (mapper.graph.isam_pid is not None) == graph_process
     closer = LoopCloser(mapper, threading.Lock())
     outcomes = []
-    for _, args in scans(drive):
-        result = mapper.process_ranges(*args)
-        assert not result.loop_candidates  # the scan path searches no loop
-        outcomes += closer.run_all()
+    try:
+        for _, args in scans(drive):
+            result = mapper.process_ranges(*args)
+            assert not result.loop_candidates  # the scan path searches no loop
+            outcomes += closer.run_all()
+    finally:
+        mapper.close()
     np.testing.assert_array_equal(mapper.poses(), reference.poses())
     assert mapper.loop_edges() == reference.loop_edges()
     assert record_values(mapper) == record_values(reference)
@@ -167,9 +177,10 @@ def consistent(mapper) -> list[str]:
     return problems
 
 
-def test_readers_never_see_a_half_applied_update(drive):
+@pytest.mark.parametrize('graph_process', [False, True], ids=['isam2 here', 'isam2 process'])
+def test_readers_never_see_a_half_applied_update(drive, graph_process):
     """Scans, loop closing and a map reader on three threads: every read is consistent."""
-    mapper = Mapper(SlamParams(), background_loops=True)
+    mapper = Mapper(SlamParams(), background_loops=True, graph_process=graph_process)
     lock = OwnedLock()
     outside = []  # state changed without the lock
 
@@ -224,8 +235,44 @@ def test_readers_never_see_a_half_applied_update(drive):
         thread.start()
     for thread in threads:
         thread.join(timeout=300)
+    mapper.close()
     assert not errors and not problems and not outside
     assert len(set(reads)) > 5  # the reader looked many times, while the map grew
     assert mapper.stats['loop_closures'] >= 1
     assert any(e.kind == EDGE_LOOP for e in mapper.graph.edges)
     assert not consistent(mapper)
+
+
+def test_tracking_without_odometry_moves_with_the_newest_node(drive):
+    """
+    Without odometry, a solve that moves the newest node moves the tracked scans with it.
+
+    The background loop closer solves while the robot drives on, so scans are tracked past
+    the newest node when the solve lands. They keep their pose relative to that node and
+    their velocity; restarting from the node at rest predicted a robot that stood still,
+    and once it was further than the search window the tracking fell behind for good.
+    """
+    mapper = Mapper(SlamParams())
+    feed = iter(scans(drive))
+    past = 0
+    for i, (ranges, geometry, _, stamp) in feed:
+        accepted = mapper.process_ranges(ranges, geometry, None, stamp).accepted
+        past = 0 if accepted else past + 1
+        if len(mapper.nodes) >= 20 and past == 3:  # three scans tracked past the node
+            break
+    else:
+        pytest.fail('the drive never had three scans tracked past its 20th node')
+    (t0, p0), (t1, p1) = mapper._tracked
+    shift = np.array([0.3, -0.2, 0.05])  # a solve moves every node rigidly
+    mapper.apply_poses(compose(shift, mapper.poses()))
+    (u0, q0), (u1, q1) = mapper._tracked
+    assert (u0, u1) == (t0, t1)
+    np.testing.assert_allclose(q1, compose(shift, p1), atol=1e-9)
+    np.testing.assert_allclose(relative(q0, q1), relative(p0, p1), atol=1e-9)
+    first = drive.true_poses[0]
+    for _, (ranges, geometry, _, stamp) in zip(range(30), (args for _, args in feed)):
+        mapper.process_ranges(ranges, geometry, None, stamp)
+    last_stamp, last_pose = mapper._tracked[-1]
+    k = int(np.argmin(np.abs(drive.stamps - last_stamp)))
+    expected = compose(shift, relative(first, drive.true_poses[k]))
+    assert np.hypot(*(last_pose[:2] - expected[:2])) < 0.03

@@ -128,6 +128,18 @@ def truth_at(pub, stamp):
     return pub.published[int(np.argmin(np.abs(stamps - stamp)))][1]
 
 
+def truth_in_map(pub, slam, stamp):
+    """
+    Return the true pose at stamp in the node's map frame.
+
+    The map frame is where the node put its first node (node 0 never moves), and that is
+    the first scan it mapped, not the first one published (those sent while the node
+    started are not seen): the truth's motion from that scan on, from node 0's pose.
+    """
+    first = slam.mapper.nodes[0]
+    return compose(first.pose, relative(truth_at(pub, first.stamp), truth_at(pub, stamp)))
+
+
 def final_map_to_base(session, odom_key=('odom', 'base_footprint')):
     """Compose the last map -> odom with odom -> base at the same scan."""
     map_odom = session.tf.seen[('map', 'odom')][-1][1]
@@ -160,7 +172,7 @@ def test_map_to_base_matches_ground_truth_after_the_loop(loop_session):
     """After the loop, map -> odom -> base is within 0.1 m of the truth despite the drift."""
     session, pub, slam = loop_session
     stamp, pose = final_map_to_base(session)
-    truth = truth_at(pub, stamp)
+    truth = truth_in_map(pub, slam, stamp)
     odom_error = np.hypot(*(session.tf.seen[('odom', 'base_footprint')][-1][1][:2] - truth[:2]))
     assert odom_error > 0.3  # the odometry really drifted
     assert np.hypot(*(pose[:2] - truth[:2])) < 0.1
@@ -383,7 +395,7 @@ def test_odometry_gap_is_counted_and_recovered():
         gap_end = pub.start + 26.0
         assert any(stamp > gap_end for stamp in slam.mapper.stamps())
         stamp, pose = final_map_to_base(session)
-        assert np.hypot(*(pose[:2] - truth_at(pub, stamp)[:2])) < 0.2
+        assert np.hypot(*(pose[:2] - truth_in_map(pub, slam, stamp)[:2])) < 0.2
     finally:
         session.close()
 
@@ -396,12 +408,13 @@ def test_mapping_without_odometry_publishes_odom():
         slam = slam_node(session, 'sync', use_odometry=False)
         run_to_end(session, pub, slam)
         assert ('odom', 'base_footprint') in session.tf.seen
+        # one per tracked scan, most of which do not become nodes
+        assert len(session.tf.seen[('odom', 'base_footprint')]) > 2 * slam.stats['scans_accepted']
         stamp, pose = final_map_to_base(session)
-        # Without odometry the map starts at the first scan's pose. The node's odom -> base
-        # is the last node's, up to minimum_travel_distance behind the robot: since the TF
-        # chain rewrite this lands 0.11 to 0.18 m from the truth (0.1 before); see the note.
-        expected = relative(pub.published[0][1], truth_at(pub, stamp))
-        assert np.hypot(*(pose[:2] - expected[:2])) < 0.25
+        # Without odometry the map starts at the first mapped scan's pose, and odom -> base
+        # follows every tracked scan, not only the nodes: the last is the robot's last pose.
+        expected = truth_in_map(pub, slam, stamp)
+        assert np.hypot(*(pose[:2] - expected[:2])) < 0.1  # 2 to 6 mm measured
     finally:
         session.close()
 

@@ -53,7 +53,8 @@ SLAM_PY_EXTENSIONS = {'use_odometry': True, 'map_save_path': 'map',
                       'loop_match_wide_view': True, 'loop_match_wide_view_distance': 20.0,
                       'localization_minimum_response': 0.7, 'localization_lost_scans': 3,
                       'localization_search_angle_offset': 0.1745,
-                      'use_scan_refinement': True, 'scan_refinement_covariance': 'response'}
+                      'use_scan_refinement': True, 'scan_refinement_covariance': 'response',
+                      'solver_process': True}
 
 
 def test_every_slam_toolbox_parameter_has_its_default():

@@ -174,10 +174,14 @@ class Mapper:
         (core/loop_closer.py): process() queues each node's loop search in loop_queue and
         does not fold the graph into iSAM2 (the loop closer does); off, process() closes
         loops inline, the same phases in a row (offline replay, benchmarks, tests).
+    :param graph_process: run iSAM2 in a child process (graph.PoseGraph's in_process=False),
+        so that a solve on the loop closer's thread does not stall the scan thread (GTSAM
+        holds the GIL); the node does. close() ends the child.
     """
 
     def __init__(self, params: SlamParams = SlamParams(), *, solver: str = 'isam2',
-                 branch_and_bound: bool = True, background_loops: bool = False) -> None:
+                 branch_and_bound: bool = True, background_loops: bool = False,
+                 graph_process: bool = False) -> None:
         self.params = params
         self.branch_and_bound = branch_and_bound
         self.background_loops = background_loops
@@ -185,7 +189,7 @@ class Mapper:
         self.filter = ScanFilter.from_params(params)
         self.chain = RunningChain(params.scan_buffer_size,
                                   params.scan_buffer_maximum_scan_distance)
-        self.graph = PoseGraph(params.loop_robust_kernel, solver)
+        self.graph = PoseGraph(params.loop_robust_kernel, solver, in_process=not graph_process)
         self.map_builder = MapBuilder(OccupancyGrid.from_params(params))
         self.generation = 0  # changes whenever existing poses move (loop closures)
         self.index = SpatialIndex(max(params.loop_search_maximum_distance, 1.0))
@@ -206,6 +210,10 @@ class Mapper:
         self._barycenters = np.zeros((64, 2))  # every node's barycentre, base frame
         self._anchor: np.ndarray | None = None  # restored map: where the next scan starts
         self._pair_memo: dict = {}  # pair agreements the loop closer prematched
+
+    def close(self) -> None:
+        """Let the graph's iSAM2 process go (graph_process); the Mapper is unusable after."""
+        self.graph.close()
 
     # -- matchers ----------------------------------------------------------------------------
 
@@ -279,13 +287,13 @@ class Mapper:
             if odom_pose is None:
                 return self._skipped(SKIP_NOT_TRACKED)
         odom_pose = np.asarray(odom_pose, dtype=float)
+        tracked = odom_pose if matched is not None else None  # the odometry we made
         reason = self.filter.check(stamp, odom_pose)
+        if reason is None and len(scan.hits) == 0:
+            reason = SKIP_NO_HITS
         if reason is not None:
             self.stats[f'skipped_{reason}'] += 1
-            return self._skipped(reason)
-        if len(scan.hits) == 0:
-            self.stats[f'skipped_{SKIP_NO_HITS}'] += 1
-            return self._skipped(SKIP_NO_HITS)
+            return replace(self._skipped(reason), odom_pose=tracked)
         records_before = len(self.loop_records)
         pruned_before = len(self.pruned_loops)
         node, closures = self._add_node(scan, odom_pose, stamp, threshold, matched)
@@ -837,6 +845,15 @@ class Mapper:
         """Apply prepare_poses' work: nodes, caches, index, running chain, generation."""
         ids = moved.ids
         if len(ids):
+            newest = len(self.nodes) - 1
+            if self._tracked and ids[-1] == newest:
+                # Odometry-free tracking follows the newest node, as the nodes after a solve
+                # do (apply_solved): the scans tracked since keep their pose relative to it,
+                # and their velocity. Restarting from the node instead predicts a robot that
+                # stood still since then, and once it is further than the search window the
+                # tracking falls behind for good (a loop solves while the robot drives on).
+                correction = compose(moved.poses[-1], inverse(self._poses[newest]))
+                self._tracked = [(t, compose(correction, p)) for t, p in self._tracked]
             self.index.move_many(ids, moved.positions, self._positions[ids])
             self._poses[ids] = moved.poses
             self._positions[ids] = moved.positions
@@ -850,7 +867,6 @@ class Mapper:
                     in_chain[i] = moved.poses[k]
             self.chain.replace_poses(in_chain, lambda i, _: self._chain_scan(i))
             self.generation += 1  # poses moved: the next map request retraces them
-        self._tracked = []  # odometry-free tracking restarts from the corrected nodes
 
     # -- restoring a saved graph -----------------------------------------------------------
 

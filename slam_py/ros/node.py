@@ -180,7 +180,10 @@ class SlamToolboxNode(LocalizationSupport, LifecycleNode):
         """Make the mapper, TF buffer, publishers, services and worker threads."""
         p = self.params
         self.tf_buffer = TfBuffer(p.odom_frame, p.base_frame, p.tf_buffer_duration)
-        self.mapper = None if self._localizing else Mapper(p, background_loops=True)
+        # Loops close on a thread of their own, and iSAM2 solves in a process of its own
+        # (solver_process; GTSAM holds the GIL for a whole update): a scan waits for neither.
+        self.mapper = (None if self._localizing
+                       else Mapper(p, background_loops=True, graph_process=p.solver_process))
         self._initialpose_sub = None
         self._mapper_lock = threading.Lock()
         self._map_builder = MapBuilder(CoreGrid.from_params(p))
@@ -197,6 +200,7 @@ class SlamToolboxNode(LocalizationSupport, LifecycleNode):
         self._last_warn: dict[str, float] = {}
         self._map_due = threading.Event()
         self._loops_due = threading.Event()
+        self._retired: list = []  # mappers replaced by reset or deserialize, to be closed
         self._make_interfaces()
         self._freeze = LongLivedFreezer()  # the map's objects leave the full collections
         self._load_start_map()
@@ -258,6 +262,8 @@ class SlamToolboxNode(LocalizationSupport, LifecycleNode):
             getattr(self, f'destroy_{kind}')(entity)
         self._entities.clear()
         if self._configured:
+            self._retired.append(self.mapper)
+            self._close_retired()  # the threads are stopped: nothing solves any more
             self.mapper = None
             self._freeze.release()
             self._map_builder = self._map_msg = self._grid_map = None
@@ -477,6 +483,9 @@ class SlamToolboxNode(LocalizationSupport, LifecycleNode):
         self._last_scan_stamp = stamp if self._last_scan_stamp is None else max(
             stamp, self._last_scan_stamp)
         self.stats['scans_processed'] += 1
+        if not p.use_odometry and result.odom_pose is not None:  # every tracked scan's
+            self.tf_pub.publish(TFMessage(transforms=[conv.make_transform(
+                p.odom_frame, p.base_frame, result.odom_pose, msg.header.stamp)]))
         if not result.accepted:
             return
         self.stats['scans_accepted'] += 1
@@ -488,9 +497,6 @@ class SlamToolboxNode(LocalizationSupport, LifecycleNode):
             p.position_covariance_scale, p.yaw_covariance_scale))
         self._publish_loops(result.loop_candidates, result.pruned_loops)  # inline ones
         self._report_localization(result)
-        if not p.use_odometry:
-            self.tf_pub.publish(TFMessage(transforms=[conv.make_transform(
-                p.odom_frame, p.base_frame, result.odom_pose, ros_stamp)]))
 
     def _publish_loops(self, records, pruned_loops) -> None:
         """Publish loop candidates (accepted and rejected, with the gate) and pruned edges."""
@@ -504,6 +510,7 @@ class SlamToolboxNode(LocalizationSupport, LifecycleNode):
     def _loop_work(self) -> None:
         """Run the mapper's queued loop searches whenever the scan worker added nodes."""
         while self._running:
+            self._close_retired()
             if not self._loops_due.wait(0.2):
                 continue
             self._loops_due.clear()
@@ -647,14 +654,25 @@ class SlamToolboxNode(LocalizationSupport, LifecycleNode):
 
     def _restore(self, path: Path, params) -> None:
         record = read_pose_graph(path)  # refuses a bad file before anything changes
-        mapper = Mapper.from_pose_graph(record, params, background_loops=True)
+        mapper = Mapper.from_pose_graph(record, params, background_loops=True,
+                                        graph_process=params.solver_process)
         self._replace_mapper(mapper)
+
+    def _close_retired(self) -> None:
+        """Close the mappers a reset or deserialize replaced: their iSAM2 processes end."""
+        while self._retired:
+            close = getattr(self._retired.pop(), 'close', None)  # a Localizer has none
+            if close is not None:
+                close()
 
     def _replace_mapper(self, mapper: Mapper) -> None:
         """Swap in another Mapper (reset, deserialize) and start the map over with it."""
         with self._wake:
             self._queue.clear()
         with self._mapper_lock, self._map_lock:
+            if self.mapper is not None:
+                self._retired.append(self.mapper)  # the loop thread may still be in its step
+                self._loops_due.set()  # which closes it after that step
             self.mapper = mapper
             self._freeze.release()  # the old map's cycles may go at the next collection
             self._map_builder = MapBuilder(CoreGrid.from_params(self.params))
@@ -718,7 +736,8 @@ class SlamToolboxNode(LocalizationSupport, LifecycleNode):
                                     'service): the saved map is kept')
             response.result = 255  # not RESULT_SUCCESS
             return response
-        self._replace_mapper(Mapper(self.params, background_loops=True))
+        self._replace_mapper(Mapper(self.params, background_loops=True,
+                                    graph_process=self.params.solver_process))
         self.tf_buffer.clear()
         self._last_scan_stamp = None
         self._paused = bool(request.pause_new_measurements)
