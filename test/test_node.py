@@ -294,7 +294,10 @@ def test_scans_go_on_while_a_loop_match_runs(monkeypatch):
         accepted = slam.stats['scans_accepted']
         assert wait_until(lambda: slam.stats['scans_accepted'] >= accepted + 10, 30.0)
         assert not release.is_set() and slam.loops_pending() >= 1
-        assert slam.queue_length() < 5  # the scans kept up meanwhile
+        # the scans keep up meanwhile: the queue drains (a busy machine may hold a few
+        # scans for a moment), while the loop match is still held
+        assert wait_until(lambda: slam.queue_length() < 5, 10.0)
+        assert not release.is_set() and slam.loops_pending() >= 1
         release.set()
         assert wait_until(lambda: slam.mapper.stats['loop_candidates'] > 0, 30.0)
         assert wait_until(lambda: session.loop_records, 10.0)  # published by the loop thread
