@@ -130,11 +130,10 @@ def _new_isam() -> gtsam.ISAM2:
 
 @dataclass(frozen=True)
 class _Fold:
-    """What one iSAM2 update adds: the pending graph and values, and what they hold."""
+    """What one iSAM2 update adds: the pending factors and nodes, and what they hold."""
 
     graph: gtsam.NonlinearFactorGraph  # the prior (if prior is set), then edges in order
-    values: gtsam.Values
-    poses: dict[int, np.ndarray]  # the numbers values was made of (Pose2 keeps cos, sin)
+    poses: dict[int, np.ndarray]  # the new nodes' initial poses (both ends make Values of them)
     edges: tuple[Edge, ...]
     prior: np.ndarray | None  # node 0's pose, when this fold holds node 0's prior
     robust_kernel: str | None
@@ -150,7 +149,9 @@ class LocalIsam:
                relinearize: bool = False) -> tuple[list[int], int]:
         """Run one iSAM2 update; return the new factors' slots and variables relinearised."""
         graph = gtsam.NonlinearFactorGraph() if fold is None else fold.graph
-        values = gtsam.Values() if fold is None else fold.values
+        values = gtsam.Values()
+        for key, pose in ({} if fold is None else fold.poses).items():
+            values.insert(key, _pose(pose))
         result = self.isam.update(graph, values, list(remove), force_relinearize=relinearize)
         return [int(k) for k in result.getNewFactorsIndices()], \
             int(result.getVariablesRelinearized())
@@ -163,10 +164,6 @@ class LocalIsam:
         """Return the current estimate of the given nodes, (K, 3)."""
         return np.array([_array(self.isam.calculateEstimatePose2(int(k))) for k in keys],
                         dtype=float).reshape(-1, 3)
-
-    def size(self) -> int:
-        """Return the number of variables in iSAM2."""
-        return int(self.isam.getLinearizationPoint().size())
 
     def close(self) -> None:
         """Nothing to let go of in this process."""
@@ -256,7 +253,7 @@ def _fold_of(header: dict, arrays: dict[str, np.ndarray]) -> _Fold | None:
     """Rebuild _fold_arrays' fold: the same factors, in the same order."""
     if 'keys' not in arrays:
         return None
-    graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
+    graph = gtsam.NonlinearFactorGraph()
     prior = arrays.get('prior')
     if prior is not None:
         graph.add(_prior_factor(prior))
@@ -265,9 +262,8 @@ def _fold_of(header: dict, arrays: dict[str, np.ndarray]) -> _Fold | None:
             arrays['a'].tolist(), arrays['b'].tolist(), arrays['measurement'],
             arrays['covariance'], arrays['loop'].tolist()):
         graph.add(_between(a, b, measurement, covariance, robust if loop else None))
-    for key, pose in zip(arrays['keys'].tolist(), arrays['poses']):
-        values.insert(key, _pose(pose))
-    return _Fold(graph, values, {}, (), prior, robust)
+    poses = dict(zip(arrays['keys'].tolist(), arrays['poses']))
+    return _Fold(graph, poses, (), prior, robust)
 
 
 def serve(read_fd: int, write_fd: int) -> None:
@@ -292,8 +288,6 @@ def serve(read_fd: int, write_fd: int) -> None:
                     _send(replies, {}, {'poses': isam.estimate()})
                 elif op == 'estimate_of':
                     _send(replies, {}, {'poses': isam.estimate_of(arrays['keys'])})
-                elif op == 'size':
-                    _send(replies, {'size': isam.size()}, {})
                 else:
                     _send(replies, {'error': f'unknown request {op!r}'}, {})
             except Exception as err:  # the parent raises it; this process goes on
@@ -383,10 +377,6 @@ class IsamProcess:
         keys = np.asarray(keys, dtype=np.int64)
         return self._call({'op': 'estimate_of'}, {'keys': keys})[1]['poses']
 
-    def size(self) -> int:
-        """Return the number of variables in iSAM2."""
-        return int(self._call({'op': 'size'}, {})[0]['size'])
-
     def close(self) -> None:
         """End the child (it exits when its request pipe closes) and wait for it."""
         with self._lock:  # after the call in flight, if one is
@@ -443,8 +433,7 @@ class PoseGraph:
         here = in_process or os.name != 'posix'
         self._isam: LocalIsam | IsamProcess = LocalIsam() if here else IsamProcess()
         self._pending_graph = gtsam.NonlinearFactorGraph()
-        self._pending_values = gtsam.Values()
-        self._pending_poses: dict[int, np.ndarray] = {}  # what _pending_values holds
+        self._pending_poses: dict[int, np.ndarray] = {}  # new nodes' initial poses, by id
         self._n_nodes = 0
         self._folded = 0  # nodes folded into iSAM2
         self._prior = None
@@ -473,7 +462,6 @@ class PoseGraph:
         if node_id != self._n_nodes:
             msg = f'nodes are added in order: expected {self._n_nodes}, got {node_id}'
             raise ValueError(msg)
-        self._pending_values.insert(node_id, _pose(pose))
         self._pending_poses[node_id] = np.array(pose, dtype=float)
         self._initial.insert(node_id, _pose(pose))
         if node_id == 0:
@@ -552,14 +540,12 @@ class PoseGraph:
         node without its edges) and folds them into iSAM2 outside it (solve_taken), while
         new nodes and edges gather in fresh pending containers.
         """
-        taken = (_Fold(self._pending_graph, self._pending_values, self._pending_poses,
-                       tuple(self._pending_edges), self._prior_pose, self.robust_kernel),
-                 self._n_nodes)
+        taken = (_Fold(self._pending_graph, self._pending_poses, tuple(self._pending_edges),
+                       self._prior_pose, self.robust_kernel), self._n_nodes)
         self._prior_pose = None
         self._pending_poses = {}
         self._pending_edges = []
         self._pending_graph = gtsam.NonlinearFactorGraph()
-        self._pending_values = gtsam.Values()
         return taken
 
     def fold(self, taken: tuple, *, relinearize: bool = False) -> None:
@@ -567,7 +553,7 @@ class PoseGraph:
         fold, n_nodes = taken
         turn = n_nodes // RELINEARIZE_SKIP > self._folded // RELINEARIZE_SKIP
         self._folded = max(self._folded, n_nodes)
-        if fold.graph.size() or fold.values.size():
+        if fold.graph.size() or fold.poses:
             slots, _ = self._isam.update(fold, relinearize=relinearize or turn)
             first = 0 if fold.prior is None else 1  # the prior comes before the edges
             for position, edge in enumerate(fold.edges, start=first):
@@ -605,17 +591,17 @@ class PoseGraph:
 
     def _small_correction(self, taken: tuple) -> bool:
         """Return whether taken has loop edges and all agree with the current estimate."""
-        values = taken[0].values
+        poses = taken[0].poses
         loops = [edge for edge in taken[0].edges if edge.kind == EDGE_LOOP]
         if not loops:
             return False
         keys = np.array([e.a for e in loops] + [e.b for e in loops], dtype=np.int64)
-        pending = np.array([values.exists(int(k)) for k in keys], dtype=bool)
+        pending = np.array([int(k) in poses for k in keys], dtype=bool)
         current = np.zeros((len(keys), 3))
         if (~pending).any():
             current[~pending] = self._isam.estimate_of(keys[~pending])
         for row in np.nonzero(pending)[0].tolist():
-            current[row] = _array(values.atPose2(int(keys[row])))
+            current[row] = poses[int(keys[row])]
         a, b = current[:len(loops)], current[len(loops):]
         measured = np.array([e.measurement for e in loops])
         residual = pose_difference(measured, relative(a, b))
@@ -624,8 +610,7 @@ class PoseGraph:
     def move_pending(self, poses: dict[int, np.ndarray]) -> None:
         """Set new initial guesses for nodes that are still pending (not in iSAM2 yet)."""
         for node_id, pose in poses.items():
-            if self._pending_values.exists(node_id):
-                self._pending_values.update(node_id, _pose(pose))
+            if node_id in self._pending_poses:
                 self._pending_poses[node_id] = np.array(pose, dtype=float)
             self._initial.update(node_id, _pose(pose))
 
@@ -640,7 +625,6 @@ class PoseGraph:
     def _batch(self) -> np.ndarray:
         """Levenberg-Marquardt over the whole graph, then restart iSAM2 from its solution."""
         self._pending_graph = gtsam.NonlinearFactorGraph()
-        self._pending_values = gtsam.Values()
         self._pending_edges = []
         self._pending_poses = {}
         self._prior_pose = None

@@ -180,10 +180,7 @@ class SlamToolboxNode(LocalizationSupport, LifecycleNode):
         """Make the mapper, TF buffer, publishers, services and worker threads."""
         p = self.params
         self.tf_buffer = TfBuffer(p.odom_frame, p.base_frame, p.tf_buffer_duration)
-        # Loops close on a thread of their own, and iSAM2 solves in a process of its own
-        # (solver_process; GTSAM holds the GIL for a whole update): a scan waits for neither.
-        self.mapper = (None if self._localizing
-                       else Mapper(p, background_loops=True, graph_process=p.solver_process))
+        self.mapper = None if self._localizing else Mapper(p, **self._mapping(p))
         self._initialpose_sub = None
         self._mapper_lock = threading.Lock()
         self._map_builder = MapBuilder(CoreGrid.from_params(p))
@@ -654,9 +651,18 @@ class SlamToolboxNode(LocalizationSupport, LifecycleNode):
 
     def _restore(self, path: Path, params) -> None:
         record = read_pose_graph(path)  # refuses a bad file before anything changes
-        mapper = Mapper.from_pose_graph(record, params, background_loops=True,
-                                        graph_process=params.solver_process)
+        mapper = Mapper.from_pose_graph(record, params, **self._mapping(params))
         self._replace_mapper(mapper)
+
+    @staticmethod
+    def _mapping(params) -> dict:
+        """
+        Return the node's Mapper options.
+
+        Loops close on a thread of their own, and iSAM2 solves in a process of its own
+        (solver_process; GTSAM holds the GIL for a whole update): a scan waits for neither.
+        """
+        return {'background_loops': True, 'graph_process': params.solver_process}
 
     def _close_retired(self) -> None:
         """Close the mappers a reset or deserialize replaced: their iSAM2 processes end."""
@@ -736,8 +742,7 @@ class SlamToolboxNode(LocalizationSupport, LifecycleNode):
                                     'service): the saved map is kept')
             response.result = 255  # not RESULT_SUCCESS
             return response
-        self._replace_mapper(Mapper(self.params, background_loops=True,
-                                    graph_process=self.params.solver_process))
+        self._replace_mapper(Mapper(self.params, **self._mapping(self.params)))
         self.tf_buffer.clear()
         self._last_scan_stamp = None
         self._paused = bool(request.pause_new_measurements)
