@@ -27,6 +27,7 @@ import time
 
 import numpy as np
 from slam_py.core.mapper import Mapper
+from slam_py.core.matcher import CorrelativeScanMatcher, MatcherConfig
 from slam_py.core.scan import LaserMount
 from slam_py.core.se2 import compose
 from slam_py.fileio.logs import LaserRecord, read_log
@@ -166,6 +167,8 @@ def main() -> None:
     print('# slam_toolbox default parameters; both systems get the scans the filter takes; '
           'per-scan time of accepted scans; speed = recording duration / wall time')
     print('\n'.join(skipped) if skipped else '# every real-recording row is present')
+    print(f'# kernels warmed up first ({warm_up(params):.2f} s: numba loads each loop-search '
+          'kernel once per process, so the first search of a run would time that instead)')
     header = (f"| {'run':34s} | {'system':9s} | {'scans':>5s} | {'median ms':>9s} | "
               f"{'p95 ms':>7s} | {'loops':>5s} | {'ATE m':>7s} | {'speed':>7s} |")
     print(header)
@@ -196,10 +199,12 @@ def main() -> None:
     # scored poses: coarse poses a loop search scores, all searches of the run summed; the
     # exhaustive pass scores every lattice pose, branch and bound every node sum at any
     # level of its tree (MatchResult.scored_poses); x = exhaustive / B&B
-    print(f"| {'run':34s} | loop searches | B&B median ms | exhaustive median ms | time x "
+    print(f"| {'run':34s} | loop searches | B&B median / p95 / max ms "
+          '| exhaustive median / p95 / max ms | time x (median) | time x (total) '
           '| B&B scored poses | exhaustive scored poses | poses x '
           '| same verdicts | ATE iSAM2 | ATE batch | loop solve iSAM2 ms | batch ms |')
-    print('|' + '-' * 36 + '|---------------|---------------|----------------------|--------'
+    print('|' + '-' * 36 + '|---------------|---------------------------'
+          '|----------------------------------|-----------------|----------------'
           '|------------------|-------------------------|---------'
           '|---------------|-----------|-----------|---------------------|----------|')
     for name, mapper, brute, batch, truth, taken in search_rows:
@@ -215,8 +220,10 @@ def main() -> None:
         ex_poses = sum(r.scored_poses for r in brute.loop_records)
         time_x = _ratio(np.median(ex_ms) if ex_ms else 0.0,
                         np.median(bnb_ms) if bnb_ms else 0.0)
-        print(f'| {name:34s} | {len(bnb_ms):13d} | {_med(bnb_ms):13s} | {_med(ex_ms):20s} | '
-              f'{time_x:6s} | {bnb_poses:16d} | {ex_poses:23d} | '
+        total_x = _ratio(sum(ex_ms), sum(bnb_ms))
+        print(f'| {name:34s} | {len(bnb_ms):13d} | {_spread(bnb_ms):25s} | '
+              f'{_spread(ex_ms):32s} | {time_x:15s} | {total_x:14s} | '
+              f'{bnb_poses:16d} | {ex_poses:23d} | '
               f'{_ratio(ex_poses, bnb_poses):7s} | {str(same):13s} | {_fmt(ate_i):9s} | '
               f'{_fmt(ate_b):9s} | {solve_i:19s} | {solve_b:8s} |')
     print()
@@ -233,8 +240,24 @@ def _quarters(mapper) -> str:
     return ' / '.join(f'{np.median(t[k * q:(k + 1) * q]):.2f}' for k in range(4))
 
 
-def _med(values) -> str:
-    return f'{np.median(values):.2f}' if values else '-'
+def warm_up(params) -> float:
+    """Run one loop search each way on a made-up scan, so numba loads the kernels; seconds."""
+    started = time.perf_counter()
+    angles = np.linspace(-np.pi, np.pi, 180, endpoint=False)
+    hits = np.stack([3.0 * np.cos(angles), 2.0 * np.sin(angles)], axis=1)
+    matcher = CorrelativeScanMatcher(MatcherConfig.loop(params, 12.0))
+    for branch_and_bound in (True, False):
+        matcher.match(hits, np.zeros(3), hits + 0.05, penalize=False, refine=False,
+                      branch_and_bound=branch_and_bound, distinct=(0.3, 0.1))
+    return time.perf_counter() - started
+
+
+def _spread(values) -> str:
+    """Median / p95 / max of a list of ms, or '-'."""
+    if not values:
+        return '-'
+    spread = (np.median(values), np.percentile(values, 95), np.max(values))
+    return ' / '.join(f'{v:.2f}' for v in spread)
 
 
 def _ratio(num, den) -> str:

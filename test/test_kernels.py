@@ -275,8 +275,9 @@ def test_branch_and_bound_returns_the_band_in_nonzero_order(seed):
     cols = rng.integers(-20, 21, (5, 30))
     n_pos, step, band = 13, 2, 150
     pooled = pooled_levels(grid, step, int(np.ceil(np.log2(n_pos))) + 1)
-    a, y, x, s, scored = kernels.branch_and_bound(pooled, rows, cols, 22, 24, step, n_pos,
-                                                  band)
+    a, y, x, s, scored, finished = kernels.branch_and_bound(pooled, rows, cols, 22, 24, step,
+                                                            n_pos, band, 10 ** 9)
+    assert finished
     brute = _brute_window(grid, rows, cols, 22, 24, step, n_pos)
     ea, ey, ex = np.nonzero(brute >= brute.max() - band)
     np.testing.assert_array_equal(a, ea)
@@ -287,6 +288,22 @@ def test_branch_and_bound_returns_the_band_in_nonzero_order(seed):
     levels = pooled.shape[0]
     nodes = sum((-(-n_pos // 2 ** h)) ** 2 for h in range(levels)) * rows.shape[0]
     assert len(a) <= scored <= nodes
+    # with too small a budget it gives up and says so
+    *kept, scored, finished = kernels.branch_and_bound(pooled, rows, cols, 22, 24, step,
+                                                       n_pos, band, 6)
+    assert not finished and all(len(k) == 0 for k in kept) and scored <= 6 + 4
+
+
+def test_branch_and_bound_gives_up_at_once_on_a_band_wider_than_any_bound():
+    from slam_py.core.matcher import pooled_levels
+
+    grid = np.full((40, 40), 3, dtype=np.uint8)
+    rows = np.zeros((2, 4), dtype=np.int64)
+    cols = np.arange(8).reshape(2, 4)
+    pooled = pooled_levels(grid, 2, 4)
+    *_, scored, finished = kernels.branch_and_bound(pooled, rows, cols, 10, 10, 2, 8, 12,
+                                                    10 ** 9)
+    assert not finished and scored == 2  # the two roots, nothing below
 
 
 def test_branch_and_bound_one_position_window():
@@ -294,7 +311,8 @@ def test_branch_and_bound_one_position_window():
     rows = np.array([[0, 1], [2, 3]])
     cols = np.array([[0, 0], [1, 1]])
     pooled = grid[None].copy()
-    a, y, x, s, scored = kernels.branch_and_bound(pooled, rows, cols, 4, 4, 2, 1, 0)
-    assert scored == 2
+    a, y, x, s, scored, finished = kernels.branch_and_bound(pooled, rows, cols, 4, 4, 2, 1, 0,
+                                                            10)
+    assert finished and scored == 2
     np.testing.assert_array_equal(a, [1])
     assert s[0] == int(grid[6, 5]) + int(grid[7, 5])

@@ -32,6 +32,24 @@ def test_branch_and_bound_returns_the_exhaustive_optimum(seed):
     np.testing.assert_allclose(bnb.covariance, exhaustive.covariance, atol=1e-12)
 
 
+def test_branch_and_bound_that_gives_up_returns_the_exhaustive_answer():
+    """A weak, flat response (a scan against unrelated points) falls back to the full pass."""
+    rng = np.random.default_rng(5)
+    hits = scan_at(np.array([4.0, 1.0, 0.1]))
+    reference = rng.uniform(-2.0, 10.0, (60, 2))
+    matcher = CorrelativeScanMatcher(LOOP_CONFIG)
+    exhaustive = matcher.match(hits, np.array([4.0, 1.0, 0.0]), reference, penalize=False,
+                               refine=False, distinct=(0.3, 0.0873))
+    bnb = matcher.match(hits, np.array([4.0, 1.0, 0.0]), reference, penalize=False,
+                        refine=False, branch_and_bound=True, distinct=(0.3, 0.0873))
+    # the tree gave up and the exhaustive pass ran: more than the window's poses scored
+    assert bnb.scored_poses > exhaustive.scored_poses
+    np.testing.assert_allclose(bnb.pose, exhaustive.pose, atol=1e-12)
+    assert bnb.response == exhaustive.response
+    assert bnb.runner_up == exhaustive.runner_up
+    np.testing.assert_allclose(bnb.covariance, exhaustive.covariance, atol=1e-12)
+
+
 def test_branch_and_bound_refuses_penalties():
     """Its bound does not model the motion penalties, so it refuses them."""
     with pytest.raises(ValueError, match='penalties'):

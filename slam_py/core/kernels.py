@@ -305,7 +305,7 @@ def _four_sums(level, a, y0, x0, half, offset_rows, offset_cols, row0, col0, ste
 
 
 @numba.njit(cache=True, nogil=True)
-def branch_and_bound(pooled, offset_rows, offset_cols, row0, col0, step, n_pos, band):
+def branch_and_bound(pooled, offset_rows, offset_cols, row0, col0, step, n_pos, band, budget):
     """
     Exact search of a window of n_pos x n_pos positions and every angle (Hess et al. 2016).
 
@@ -318,10 +318,17 @@ def branch_and_bound(pooled, offset_rows, offset_cols, row0, col0, step, n_pos, 
     covariance and runner-up use. Each kept position's ancestors bound it from above and so
     are never pruned, which makes the result exact.
 
+    A node sum is a scattered read per offset, many times the cost of a position of the
+    exhaustive search (correlate_sliced's strided vector loads). When the band is wide (a
+    flat or weak response: below band, every position is in it) the tree cannot prune, so
+    the search gives up once it has scored budget nodes, and at once when no root reaches
+    band, and says so; the caller then runs the exhaustive search, which gives the same
+    answer.
+
     :returns: angle, y, x indices and sums of those positions, in (angle, y, x) order
-        as numpy.nonzero gives them, and the number of window positions scored at any
-        level (a node's sum counts once; the exhaustive search scores
-        n_angles * n_pos * n_pos).
+        as numpy.nonzero gives them; the number of window positions scored at any level
+        (a node's sum counts once; the exhaustive search scores n_angles * n_pos * n_pos);
+        and whether the search finished (False: it gave up, the arrays are empty).
     """
     top = pooled.shape[0] - 1
     n_angles = offset_rows.shape[0]
@@ -337,10 +344,13 @@ def branch_and_bound(pooled, offset_rows, offset_cols, row0, col0, step, n_pos, 
     out_y.pop()
     out_x.pop()
     out_s.pop()
+    empty = np.zeros(0, dtype=np.int64)
     best = np.int64(-1)
+    highest = np.int64(0)
     for a in range(n_angles):
         bound = _block_sum(pooled[top], a, 0, 0, offset_rows, offset_cols, row0, col0, step)
         scored += 1
+        highest = max(highest, np.int64(bound))
         if top == 0:  # a one-position window: the roots are the leaves
             out_a.append(np.int64(a))
             out_y.append(np.int64(0))
@@ -350,10 +360,14 @@ def branch_and_bound(pooled, offset_rows, offset_cols, row0, col0, step, n_pos, 
         else:
             heapq.heappush(heap, (np.int64(-bound), np.int64(top), np.int64(a), np.int64(0),
                                   np.int64(0)))
+    if top > 0 and highest <= band:
+        return empty, empty, empty, empty, scored, False  # the whole window is in the band
     while len(heap) > 0:
         neg, h, a, y0, x0 = heapq.heappop(heap)
         if best >= 0 and -neg < best - band:
             break  # every remaining node is bounded lower still
+        if scored >= budget:
+            return empty, empty, empty, empty, scored, False
         half = np.int64(1) << (h - 1)
         sums = _four_sums(pooled[h - 1], a, y0, x0, half, offset_rows, offset_cols, row0,
                           col0, step)
@@ -384,7 +398,7 @@ def branch_and_bound(pooled, offset_rows, offset_cols, row0, col0, step, n_pos, 
     kept = keep_s >= best - band
     keep_a, keep_y, keep_x, keep_s = keep_a[kept], keep_y[kept], keep_x[kept], keep_s[kept]
     order = np.argsort((keep_a * n_pos + keep_y) * n_pos + keep_x)
-    return keep_a[order], keep_y[order], keep_x[order], keep_s[order], scored
+    return keep_a[order], keep_y[order], keep_x[order], keep_s[order], scored, True
 
 
 @numba.njit(cache=True, nogil=True)

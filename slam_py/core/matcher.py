@@ -48,6 +48,8 @@ ANGLE_PENALTY_GAIN = 0.2
 TOLERANCE = 1e-6  # Karto's KT_TOLERANCE, for "equal" responses
 EXPANSION_STEP = math.radians(20.0)
 EXPANSION_TRIES = 3
+# A branch-and-bound node sum costs about this many exhaustive positions (bench/slam.py)
+BNB_NODE_COST = 16
 NEAR_BEST = 0.1  # Karto keeps coarse responses within 0.1 of the best for its covariance
 
 
@@ -333,9 +335,19 @@ class CorrelativeScanMatcher:
         row0, col0 = lookup.centre_cell
         first = int(karto_round(dxy[0] / cfg.resolution))
         n_points = rows.shape[1]
+        window = len(dth) * n_pos * n_pos
         # Karto keeps responses within 0.1 of the best: 10 * N in summed grid values.
-        a_idx, y_idx, x_idx, sums, scored = branch_and_bound(
-            pooled, rows, cols, row0 + first, col0 + first, 2, n_pos, 10 * n_points)
+        band = 10 * n_points
+        a_idx, y_idx, x_idx, sums, scored, finished = branch_and_bound(
+            pooled, rows, cols, row0 + first, col0 + first, 2, n_pos, band,
+            max(window // BNB_NODE_COST, 1))
+        if not finished:
+            # a wide band (flat or weak response): the exhaustive pass is cheaper, same answer
+            dense = correlate_sliced(lookup.grid, rows, cols, row0 + first, col0 + first, 2,
+                                     n_pos, n_pos)
+            a_idx, y_idx, x_idx = np.nonzero(dense >= dense.max() - band)
+            sums = dense[a_idx, y_idx, x_idx].astype(np.int64)
+            scored += window
         response = sums / (n_points * float(OCCUPIED))
         tied = sums == sums.max()
         angles = centre[2] + dth[a_idx[tied]]
