@@ -19,6 +19,15 @@ and max milliseconds per accepted scan and per stage:
 
 then nodes, loop edges at the quarter's end, ATE over the whole run and peak RSS.
 
+The background part maps the same run with the node's split, in this process and without
+ROS: the Mapper made with background_loops, a LoopCloser stepping on a thread of its own and
+iSAM2 in a child process (graph.IsamProcess), one lock between them, as the SLAM node runs
+them; the scans are fed at --background-rate (40 Hz: a feed as fast as the scan path takes
+them holds the lock all the time and the loop closer never gets it). Per quarter: the ms
+per accepted scan (process_ranges with the wait for the lock, median, p95, max), the nodes,
+the loop edges accepted so far and the loop searches still queued at the quarter's end.
+After the last scan the queue is run to its end; then ATE, loop closures and peak RSS.
+
 The live part runs the SLAM node (sync, in this process, launch-free) on the first scans of
 the same run, fed as fast as it keeps up: each scan (with its odometry on /tf) is published
 once the map -> odom carrying the previous scan's stamp has arrived. Per quarter of the
@@ -30,8 +39,11 @@ process of its own: graph.IsamProcess). It is bounded by --live-nodes and --live
 it needs ROS (run it through tools/isolated.sh, so that nothing leaves this machine).
 
 Run: tools/isolated.sh .venv/bin/python bench/scale.py [--nodes N] [--seed S]
-         [--live-nodes M] [--live-seconds T] [--part offline|live|both]
+         [--live-nodes M] [--live-seconds T] [--part offline|background|live|both|all]
+         [--background-rate HZ]
          [--solver process|here|both]
+
+--part both (the default) runs the offline and the live part; all runs the three.
 
 --solver both (the default) runs the live part twice, iSAM2 in a process of its own (the
 node's default) and then in the node's process, side by side.
@@ -49,6 +61,7 @@ import threading
 import time
 
 import numpy as np
+from slam_py.core.loop_closer import LoopCloser
 from slam_py.core.mapper import Mapper
 from slam_py.gcpolicy import LongLivedFreezer
 from slam_py.params import SlamParams
@@ -108,6 +121,69 @@ def map_the_run(seq, params: SlamParams):
     return mapper, taken, loops_at, stages, np.array(map_seconds), np.array(map_at)
 
 
+def background(seq, rate: float) -> None:
+    """Map the run with the loop closer on a thread of its own, as the node does; print it."""
+    params = SlamParams()
+    print(f'# background: kernels warmed up first ({warm_up(seq, params):.1f} s)')
+    mapper = Mapper(params, background_loops=True, graph_process=True)
+    lock = threading.Lock()
+    closer = LoopCloser(mapper, lock)
+    due, stop = threading.Event(), threading.Event()
+
+    def close_loops():
+        while not stop.is_set():
+            if not due.wait(0.05):
+                continue
+            due.clear()
+            while not stop.is_set() and closer.step() is not None:
+                pass
+
+    thread = threading.Thread(target=close_loops, daemon=True)
+    geometry = geometry_of(seq.model)
+    taken, seconds, loops_at, queued_at = [], [], [], []
+    freeze = LongLivedFreezer()
+    began = time.perf_counter()
+    thread.start()
+    for i, (stamp, odom, ranges) in enumerate(zip(seq.stamps, seq.odom_poses, seq.ranges)):
+        wait = began + i / rate - time.perf_counter()
+        if wait > 0:
+            time.sleep(wait)
+        started = time.perf_counter()
+        with lock:
+            accepted = mapper.process_ranges(ranges, geometry, odom, stamp).accepted
+            if accepted:
+                seconds.append(time.perf_counter() - started)
+                taken.append(i)
+                loops_at.append(mapper.stats['loop_closures'])
+                queued_at.append(len(mapper.loop_queue))
+                freeze(len(mapper.nodes))
+        if accepted:
+            due.set()
+    fed = time.perf_counter() - began
+    stop.set()
+    thread.join()
+    closer.run_all()  # the searches still queued, to the end
+    wall = time.perf_counter() - began
+    ms = np.array(seconds) * 1e3
+    n = len(taken)
+    print(f'# background: {rate:.0f} scans/s fed; loop closer on a thread, iSAM2 in a process')
+    print('| quarter | nodes | scan ms median / p95 / max | loop edges | loop searches queued |')
+    print('|---------|-------|----------------------------|------------|----------------------|')
+    bounds = [round(k * n / 4) for k in range(5)]
+    for k in range(4):
+        lo, hi = bounds[k], bounds[k + 1]
+        print(f'| {k + 1} | {hi:5d} | {_stats(ms[lo:hi])} | {loops_at[hi - 1]} | '
+              f'{queued_at[hi - 1]} |')
+    print(f'| all | {n:5d} | {_stats(ms)} | {loops_at[-1]} | {max(queued_at)} (peak) |')
+    ate = ate_rmse(mapper.poses(), seq.true_poses[taken])
+    child = process_peak_mb(mapper.graph.isam_pid)
+    print(f'# fed in {fed:.0f} s, queue run out at {wall:.0f} s; then ATE {ate:.3f} m, loop '
+          f'closures {mapper.stats["loop_closures"]}, pruned {mapper.stats["loop_pruned"]}; '
+          f'peak RSS {peak_rss_mb():.0f} MB (this process, every part run so far) + '
+          f'{child:.0f} MB (its iSAM2 process)')
+    mapper.close()
+
+
 def _stats(ms: np.ndarray) -> str:
     if len(ms) == 0:
         return '-'
@@ -123,7 +199,10 @@ def main() -> None:
                         help='the live node maps at most this many nodes')
     parser.add_argument('--live-seconds', type=float, default=240.0,
                         help='the live node is fed for at most this long')
-    parser.add_argument('--part', choices=('offline', 'live', 'both'), default='both')
+    parser.add_argument('--part', choices=('offline', 'background', 'live', 'both', 'all'),
+                        default='both')
+    parser.add_argument('--background-rate', type=float, default=40.0,
+                        help='scans per second fed to the background part')
     parser.add_argument('--solver', choices=('process', 'here', 'both'), default='both',
                         help="the live node's solver_process: iSAM2 in a process of its "
                              "own, in the node's process, or both runs, one after the other")
@@ -136,9 +215,11 @@ def main() -> None:
     print(f'# street_walk: {len(seq.stamps)} scans of {seq.model.n_beams} beams, '
           f'{len(seq.world.segments)} segments, simulated in '
           f'{time.perf_counter() - began:.0f} s; slam_toolbox default parameters')
-    if args.part != 'live':
+    if args.part in ('offline', 'both', 'all'):
         offline(seq)
-    if args.part != 'offline':
+    if args.part in ('background', 'all'):
+        background(seq, args.background_rate)
+    if args.part in ('live', 'both', 'all'):
         for solver_process in {'process': (True,), 'here': (False,),
                                'both': (True, False)}[args.solver]:
             live(seq, args.live_nodes, args.live_seconds, solver_process)
