@@ -129,14 +129,18 @@ def background(seq, rate: float) -> None:
     lock = threading.Lock()
     closer = LoopCloser(mapper, lock)
     due, stop = threading.Event(), threading.Event()
+    failed = []
 
     def close_loops():
-        while not stop.is_set():
-            if not due.wait(0.05):
-                continue
-            due.clear()
-            while not stop.is_set() and closer.step() is not None:
-                pass
+        try:
+            while not stop.is_set():
+                if not due.wait(0.05):
+                    continue
+                due.clear()
+                while not stop.is_set() and closer.step() is not None:
+                    pass
+        except Exception as err:  # re-raised once the feed is over
+            failed.append(err)
 
     thread = threading.Thread(target=close_loops, daemon=True)
     geometry = geometry_of(seq.model)
@@ -144,26 +148,38 @@ def background(seq, rate: float) -> None:
     freeze = LongLivedFreezer()
     began = time.perf_counter()
     thread.start()
-    for i, (stamp, odom, ranges) in enumerate(zip(seq.stamps, seq.odom_poses, seq.ranges)):
-        wait = began + i / rate - time.perf_counter()
-        if wait > 0:
-            time.sleep(wait)
-        started = time.perf_counter()
-        with lock:
-            accepted = mapper.process_ranges(ranges, geometry, odom, stamp).accepted
+    try:
+        for i, (stamp, odom, ranges) in enumerate(zip(seq.stamps, seq.odom_poses,
+                                                      seq.ranges)):
+            wait = began + i / rate - time.perf_counter()
+            if wait > 0:
+                time.sleep(wait)
+            started = time.perf_counter()
+            with lock:
+                accepted = mapper.process_ranges(ranges, geometry, odom, stamp).accepted
+                if accepted:
+                    seconds.append(time.perf_counter() - started)
+                    taken.append(i)
+                    loops_at.append(mapper.stats['loop_closures'])
+                    queued_at.append(len(mapper.loop_queue))
             if accepted:
-                seconds.append(time.perf_counter() - started)
-                taken.append(i)
-                loops_at.append(mapper.stats['loop_closures'])
-                queued_at.append(len(mapper.loop_queue))
                 freeze(len(mapper.nodes))
-        if accepted:
-            due.set()
-    fed = time.perf_counter() - began
-    stop.set()
-    thread.join()
-    closer.run_all()  # the searches still queued, to the end
-    wall = time.perf_counter() - began
+                due.set()
+            if failed:
+                break
+        fed = time.perf_counter() - began
+        stop.set()
+        thread.join()
+        if failed:
+            raise RuntimeError('the loop closer failed') from failed[0]
+        closer.run_all()  # the searches still queued, to the end
+        wall = time.perf_counter() - began
+        ate = ate_rmse(mapper.poses(), seq.true_poses[taken])
+        child = process_peak_mb(mapper.graph.isam_pid)
+    finally:
+        stop.set()
+        thread.join(timeout=60.0)
+        mapper.close()
     ms = np.array(seconds) * 1e3
     n = len(taken)
     print(f'# background: {rate:.0f} scans/s fed; loop closer on a thread, iSAM2 in a process')
@@ -175,13 +191,10 @@ def background(seq, rate: float) -> None:
         print(f'| {k + 1} | {hi:5d} | {_stats(ms[lo:hi])} | {loops_at[hi - 1]} | '
               f'{queued_at[hi - 1]} |')
     print(f'| all | {n:5d} | {_stats(ms)} | {loops_at[-1]} | {max(queued_at)} (peak) |')
-    ate = ate_rmse(mapper.poses(), seq.true_poses[taken])
-    child = process_peak_mb(mapper.graph.isam_pid)
     print(f'# fed in {fed:.0f} s, queue run out at {wall:.0f} s; then ATE {ate:.3f} m, loop '
           f'closures {mapper.stats["loop_closures"]}, pruned {mapper.stats["loop_pruned"]}; '
           f'peak RSS {peak_rss_mb():.0f} MB (this process, every part run so far) + '
           f'{child:.0f} MB (its iSAM2 process)')
-    mapper.close()
 
 
 def _stats(ms: np.ndarray) -> str:
@@ -382,6 +395,7 @@ def feed_node(seq, max_nodes: int, max_seconds: float, solver_process: bool) -> 
     ate = ate_rmse(estimate, seq.true_poses[taken]) if len(taken) else float('nan')
     isam_peak = process_peak_mb(slam.mapper.graph.isam_pid)
     executor.shutdown(timeout_sec=2.0)
+    spinner.join(timeout=10.0)  # the nodes go only once the executor's thread is out of spin
     for node in (feeder, slam):
         node.destroy_node()
     context.try_shutdown()

@@ -357,6 +357,12 @@ class SlamParams:
     solver_process: bool = _param(
         True, EXTENSION, 'Solve the pose graph (iSAM2) in a process of its own, so that a '
         "solve never stalls the node's scan thread; false solves in the node's process")
+    # slam_toolbox publishes map -> odom on its transform_publish_period timer only, so the
+    # correction for a new scan waits up to a period (20 ms at the defaults) after the scan
+    # is processed; this also publishes it at once (the timer still runs).
+    transform_publish_on_scan: bool = _param(
+        True, EXTENSION, 'Also publish map -> odom as soon as a scan is mapped, not only '
+        'every transform_publish_period (which, at 0, still turns all publishing off)')
     # Sub-cell scan matching (core/refine.py): every fine match, sequential and loop, is
     # refined past Karto's search lattice by point-to-line Gauss-Newton. On by default. The
     # edges keep Karto's response covariance by default: on the corrected real logs of

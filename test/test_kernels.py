@@ -304,6 +304,10 @@ def test_branch_and_bound_gives_up_at_once_on_a_band_wider_than_any_bound():
     *_, scored, finished = kernels.branch_and_bound(pooled, rows, cols, 10, 10, 2, 8, 12,
                                                     10 ** 9)
     assert not finished and scored == 2  # the two roots, nothing below
+    # a budget of 0 never gives up: every position is in the band and comes back
+    a, y, x, s, scored, finished = kernels.branch_and_bound(pooled, rows, cols, 10, 10, 2, 8,
+                                                            12, 0)
+    assert finished and len(a) == 2 * 8 * 8 and np.all(s == 12)
 
 
 def test_branch_and_bound_one_position_window():

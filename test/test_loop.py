@@ -5,6 +5,7 @@ import pytest
 from slam_py.core.loop import (
     candidate_chains, gate_coarse, near_chains, REJECT_COARSE_RESPONSE, REJECT_COARSE_VARIANCE,
     SpatialIndex)
+from slam_py.core import matcher as matcher_module
 from slam_py.core.matcher import CorrelativeScanMatcher, MatcherConfig
 from slam_py.params import SlamParams
 from test_matcher import reference_at, scan_at
@@ -12,9 +13,12 @@ from test_matcher import reference_at, scan_at
 LOOP_CONFIG = MatcherConfig.loop(SlamParams(), 12.0)
 
 
+@pytest.mark.parametrize('give_up', [False, True])
 @pytest.mark.parametrize('seed', range(4))
-def test_branch_and_bound_returns_the_exhaustive_optimum(seed):
-    """Pose, response and covariance equal the exhaustive search over the loop window."""
+def test_branch_and_bound_returns_the_exhaustive_optimum(seed, give_up, monkeypatch):
+    """Pose, response, covariance and runner-up equal the exhaustive search's."""
+    if give_up:  # a budget of one node: the tree gives up at once, the exhaustive pass runs
+        monkeypatch.setattr(matcher_module, 'BNB_NODE_COST', 10 ** 9)
     rng = np.random.default_rng(seed)
     truth = np.array([4.0 + rng.uniform(-1, 1), 1.0, rng.uniform(-0.2, 0.2)])
     hits = scan_at(truth)
@@ -24,12 +28,17 @@ def test_branch_and_bound_returns_the_exhaustive_optimum(seed):
     predicted = truth + np.array([rng.uniform(-3, 3), rng.uniform(-0.5, 0.5),
                                   rng.uniform(-0.3, 0.3)])
     matcher = CorrelativeScanMatcher(LOOP_CONFIG)
-    exhaustive = matcher.match(hits, predicted, reference, penalize=False, refine=False)
+    exhaustive = matcher.match(hits, predicted, reference, penalize=False, refine=False,
+                               distinct=(0.3, 0.0873))
     bnb = matcher.match(hits, predicted, reference, penalize=False, refine=False,
-                        branch_and_bound=True)
+                        branch_and_bound=True, distinct=(0.3, 0.0873))
+    assert exhaustive.response > 0.3  # a clear peak, so the band is narrow
     np.testing.assert_allclose(bnb.pose, exhaustive.pose, atol=1e-12)
     assert bnb.response == exhaustive.response
+    assert bnb.runner_up == exhaustive.runner_up
     np.testing.assert_allclose(bnb.covariance, exhaustive.covariance, atol=1e-12)
+    # the exhaustive pass ran after the tree gave up, or the tree alone scored far fewer
+    assert (bnb.scored_poses > exhaustive.scored_poses) == give_up
 
 
 def test_branch_and_bound_that_gives_up_returns_the_exhaustive_answer():

@@ -403,6 +403,23 @@ def test_odometry_gap_is_counted_and_recovered():
         session.close()
 
 
+def test_map_to_odom_is_published_for_every_mapped_scan():
+    """transform_publish_on_scan: each node's map -> odom goes out at once, not a period later."""
+    session = Session()
+    try:
+        pub = publisher(session, drift=False)
+        # a period longer than the run: the timer alone would publish once or twice
+        slam = slam_node(session, 'sync', transform_publish_period=30.0)
+        run_to_end(session, pub, slam)
+        lead = slam.params.transform_timeout
+        published = {round(t - lead, 6) for t, _ in session.tf.seen.get(('map', 'odom'), [])}
+        nodes = [round(n.stamp, 6) for n in slam.mapper.nodes]
+        assert len(nodes) > 5
+        assert all(stamp in published for stamp in nodes)
+    finally:
+        session.close()
+
+
 def test_mapping_without_odometry_publishes_odom():
     """With use_odometry false the node publishes odom -> base itself (REP 105 holds)."""
     session = Session()

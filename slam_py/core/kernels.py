@@ -323,7 +323,8 @@ def branch_and_bound(pooled, offset_rows, offset_cols, row0, col0, step, n_pos, 
     flat or weak response: below band, every position is in it) the tree cannot prune, so
     the search gives up once it has scored budget nodes, and at once when no root reaches
     band, and says so; the caller then runs the exhaustive search, which gives the same
-    answer.
+    answer. A budget of 0 or less never gives up (a whole-map search, whose exhaustive
+    pass would not fit in memory).
 
     :returns: angle, y, x indices and sums of those positions, in (angle, y, x) order
         as numpy.nonzero gives them; the number of window positions scored at any level
@@ -360,13 +361,13 @@ def branch_and_bound(pooled, offset_rows, offset_cols, row0, col0, step, n_pos, 
         else:
             heapq.heappush(heap, (np.int64(-bound), np.int64(top), np.int64(a), np.int64(0),
                                   np.int64(0)))
-    if top > 0 and highest <= band:
+    if budget > 0 and top > 0 and highest <= band:
         return empty, empty, empty, empty, scored, False  # the whole window is in the band
     while len(heap) > 0:
         neg, h, a, y0, x0 = heapq.heappop(heap)
         if best >= 0 and -neg < best - band:
             break  # every remaining node is bounded lower still
-        if scored >= budget:
+        if 0 < budget <= scored:
             return empty, empty, empty, empty, scored, False
         half = np.int64(1) << (h - 1)
         sums = _four_sums(pooled[h - 1], a, y0, x0, half, offset_rows, offset_cols, row0,

@@ -376,8 +376,10 @@ class Localizer:
                     max(p.loop_match_ambiguity_angle, RECOVERY_DISTINCT[1]))
         centre, side = self.whole_map(float(predicted[2]))
         matcher = self._matcher('recovery', threshold, side)
+        # the whole map at every heading: its exhaustive pass would not fit in memory
         coarse = matcher.match(coarse_hits, centre, self._every_hit, penalize=False,
-                               refine=False, branch_and_bound=True, distinct=distinct)
+                               refine=False, branch_and_bound=True, exhaustive_fallback=False,
+                               distinct=distinct)
         found = {'coarse_response': float(coarse.response), 'runner_up': float(coarse.runner_up)}
         fine = None
         if coarse.response > p.loop_match_minimum_response_coarse:

@@ -22,7 +22,10 @@ lattice's.
 
 For the large loop-closure window the coarse pass can instead run as an exact
 branch-and-bound search over a max-pooled grid pyramid (Hess et al. 2016), which returns the
-same optimum, ties and covariance as the exhaustive search at a fraction of its cost.
+same optimum, ties and covariance as the exhaustive search. Karto's covariance needs every
+pose within 0.1 of the best response, so the tree can prune only below that band; when the
+band is wide (a flat or weak response) the search gives up after about the exhaustive
+pass's cost (BNB_NODE_COST) and runs that pass instead, with the same result.
 
 Where Karto is slow this is not: the lookup grid only covers the cells the scan can reach
 from the window instead of a fixed 2451 x 2451 grid, the rotated point sets are computed once
@@ -203,7 +206,7 @@ class CorrelativeScanMatcher:
 
     def match(self, hits: np.ndarray, predicted_pose: np.ndarray, reference: np.ndarray, *,
               penalize: bool = True, refine: bool = True,
-              branch_and_bound: bool = False,
+              branch_and_bound: bool = False, exhaustive_fallback: bool = True,
               distinct: tuple[float, float] | None = None) -> MatchResult:
         """
         Find the pose of a scan against reference points.
@@ -215,6 +218,8 @@ class CorrelativeScanMatcher:
         :param refine: run the fine pass (Karto's doRefineMatch).
         :param branch_and_bound: run the coarse pass as an exact branch-and-bound search
             (only without penalties, whose bound it does not model).
+        :param exhaustive_fallback: let branch and bound give up for the exhaustive pass
+            when the band is wide (False: it never does; for windows too large to hold).
         :param distinct: (metres, radians): report as runner_up the best coarse response of
             a pose further than this from the optimum (the second peak; see runner_up).
         """
@@ -235,7 +240,8 @@ class CorrelativeScanMatcher:
             rows, cols = self._offsets(hits, centre[2] + dth, cfg.resolution)
             lookup = self._lookup(reference, centre, rows, cols)
             if branch_and_bound:
-                coarse = self._coarse_bnb(lookup, rows, cols, centre, dth, distinct)
+                coarse = self._coarse_bnb(lookup, rows, cols, centre, dth, distinct,
+                                          exhaustive_fallback)
             else:
                 coarse = self._coarse(lookup, rows, cols, centre, dth, penalize, distinct)
             scored += coarse[5]
@@ -324,7 +330,7 @@ class CorrelativeScanMatcher:
             on_angle_border = bool(np.any(ends >= best - NEAR_BEST))
         return mean, covariance, best, second, on_angle_border, response.size
 
-    def _coarse_bnb(self, lookup, rows, cols, centre, dth, distinct=None):
+    def _coarse_bnb(self, lookup, rows, cols, centre, dth, distinct=None, fallback=True):
         """Run the coarse pass by branch and bound: the same result as _coarse unpenalised."""
         cfg = self.config
         step = 2 * cfg.resolution
@@ -340,7 +346,7 @@ class CorrelativeScanMatcher:
         band = 10 * n_points
         a_idx, y_idx, x_idx, sums, scored, finished = branch_and_bound(
             pooled, rows, cols, row0 + first, col0 + first, 2, n_pos, band,
-            max(window // BNB_NODE_COST, 1))
+            max(window // BNB_NODE_COST, 1) if fallback else 0)
         if not finished:
             # a wide band (flat or weak response): the exhaustive pass is cheaper, same answer
             dense = correlate_sliced(lookup.grid, rows, cols, row0 + first, col0 + first, 2,

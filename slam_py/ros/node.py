@@ -486,6 +486,8 @@ class SlamToolboxNode(LocalizationSupport, LifecycleNode):
         if not result.accepted:
             return
         self.stats['scans_accepted'] += 1
+        if p.transform_publish_on_scan and p.transform_publish_period > 0:
+            self._publish_map_to_odom()  # not a period later: the timer's message, now
         self._loops_due.set()
         self._freeze(self.stats['scans_accepted'])  # nodes, or localized scans
         ros_stamp = msg.header.stamp
