@@ -40,7 +40,7 @@ it needs ROS (run it through tools/isolated.sh, so that nothing leaves this mach
 
 Run: tools/isolated.sh .venv/bin/python bench/scale.py [--nodes N] [--seed S]
          [--live-nodes M] [--live-seconds T] [--part offline|background|live|both|all]
-         [--background-rate HZ]
+         [--background-rate HZ] [--transform-on-scan true|false|both]
          [--solver process|here|both]
 
 --part both (the default) runs the offline and the live part; all runs the three.
@@ -214,6 +214,8 @@ def main() -> None:
                         help='the live node is fed for at most this long')
     parser.add_argument('--part', choices=('offline', 'background', 'live', 'both', 'all'),
                         default='both')
+    parser.add_argument('--transform-on-scan', choices=('true', 'false', 'both'),
+                        default='true', help="the live node's transform_publish_on_scan")
     parser.add_argument('--background-rate', type=float, default=40.0,
                         help='scans per second fed to the background part')
     parser.add_argument('--solver', choices=('process', 'here', 'both'), default='both',
@@ -235,7 +237,9 @@ def main() -> None:
     if args.part in ('live', 'both', 'all'):
         for solver_process in {'process': (True,), 'here': (False,),
                                'both': (True, False)}[args.solver]:
-            live(seq, args.live_nodes, args.live_seconds, solver_process)
+            for on_scan in {'true': (True,), 'false': (False,),
+                            'both': (True, False)}[args.transform_on_scan]:
+                live(seq, args.live_nodes, args.live_seconds, solver_process, on_scan)
 
 
 def warm_up(seq, params: SlamParams, scans: int = 40) -> float:
@@ -307,12 +311,14 @@ class LiveRun:
     isam_peak_mb: float  # the node's iSAM2 process
 
 
-def feed_node(seq, max_nodes: int, max_seconds: float, solver_process: bool) -> LiveRun:
+def feed_node(seq, max_nodes: int, max_seconds: float, solver_process: bool,
+              on_scan: bool = True) -> LiveRun:
     """
     Run the SLAM node in this process and feed it the run, each scan once the last is done.
 
     A scan is done when the map -> odom carrying its stamp arrives (the node publishes it
-    every transform_publish_period, stamped transform_timeout ahead), or after 2 s.
+    as soon as the scan is mapped and every transform_publish_period, stamped
+    transform_timeout ahead; --transform-on-scan false: on the period only), or after 2 s.
     """
     import rclpy  # the live part alone needs ROS
     from rclpy.parameter import Parameter
@@ -327,7 +333,8 @@ def feed_node(seq, max_nodes: int, max_seconds: float, solver_process: bool) -> 
     context = rclpy.context.Context()
     rclpy.init(context=context)
     slam = SlamToolboxNode('sync', context=context, parameter_overrides=[
-        Parameter('solver_process', value=solver_process)])
+        Parameter('solver_process', value=solver_process),
+        Parameter('transform_publish_on_scan', value=on_scan)])
     feeder = rclpy.create_node('scale_feeder', context=context)
     lead = slam.params.transform_timeout
     arrived: dict[float, float] = {}
@@ -405,13 +412,15 @@ def feed_node(seq, max_nodes: int, max_seconds: float, solver_process: bool) -> 
                    isam_peak)
 
 
-def live(seq, max_nodes: int, max_seconds: float, solver_process: bool) -> None:
+def live(seq, max_nodes: int, max_seconds: float, solver_process: bool,
+         on_scan: bool = True) -> None:
     """Feed the run to the SLAM node as fast as it keeps up; print the latency table."""
     began = time.perf_counter()
-    run = feed_node(seq, max_nodes, max_seconds, solver_process)
+    run = feed_node(seq, max_nodes, max_seconds, solver_process, on_scan)
     wall = time.perf_counter() - began
     n = len(run.latency)
     where = 'a process of its own' if solver_process else "the node's process"
+    where += '' if on_scan else '; map -> odom on its timer only'  # transform_publish_on_scan
     print(f'# live node (sync, background loop closer, iSAM2 in {where}): {n} scans fed in '
           f'{wall:.0f} s, '
           f'{run.nodes[-1] if n else 0} nodes; latency: scan published -> map -> odom '

@@ -494,7 +494,7 @@ def test_tf_chain_and_a_mount_only_on_tf():
         slam = slam_node(session, 'sync', base_frame='base_link')
         assert wait_until(lambda: slam.stats['scans_accepted'] > 15, 60.0), dict(slam.stats)
         assert wait_until(lambda: ('map', 'odom') in session.tf.seen, 5.0)
-        assert slam.stats['scans_dropped_no_odometry'] <= 2
+        assert slam.stats['scans_dropped_no_odometry'] <= 2, dict(slam.stats)
         assert slam.stats['scans_dropped_no_mount'] <= 2  # the first scan asks for its frame
         assert pub.index > 0
     finally:
