@@ -2,10 +2,10 @@
 
 import numpy as np
 import pytest
+from slam_py.core import matcher as matcher_module
 from slam_py.core.loop import (
     candidate_chains, gate_coarse, near_chains, REJECT_COARSE_RESPONSE, REJECT_COARSE_VARIANCE,
     SpatialIndex)
-from slam_py.core import matcher as matcher_module
 from slam_py.core.matcher import CorrelativeScanMatcher, MatcherConfig
 from slam_py.params import SlamParams
 from test_matcher import reference_at, scan_at
