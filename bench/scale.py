@@ -185,9 +185,7 @@ def background(seq, rate: float) -> None:
     print(f'# background: {rate:.0f} scans/s fed; loop closer on a thread, iSAM2 in a process')
     print('| quarter | nodes | scan ms median / p95 / max | loop edges | loop searches queued |')
     print('|---------|-------|----------------------------|------------|----------------------|')
-    bounds = [round(k * n / 4) for k in range(5)]
-    for k in range(4):
-        lo, hi = bounds[k], bounds[k + 1]
+    for k, lo, hi in _quarters(n):
         print(f'| {k + 1} | {hi:5d} | {_stats(ms[lo:hi])} | {loops_at[hi - 1]} | '
               f'{queued_at[hi - 1]} |')
     print(f'| all | {n:5d} | {_stats(ms)} | {loops_at[-1]} | {max(queued_at)} (peak) |')
@@ -195,6 +193,19 @@ def background(seq, rate: float) -> None:
           f'closures {mapper.stats["loop_closures"]}, pruned {mapper.stats["loop_pruned"]}; '
           f'peak RSS {peak_rss_mb():.0f} MB (this process, every part run so far) + '
           f'{child:.0f} MB (its iSAM2 process)')
+
+
+def _quarters(n: int):
+    """Yield (k, first, end) of each quarter of n items: the rows of every table here."""
+    bounds = [round(k * n / 4) for k in range(5)]
+    for k in range(4):
+        yield k, bounds[k], bounds[k + 1]
+
+
+def _variants(choice: str) -> tuple[bool, ...]:
+    """Return the settings a true|false (or process|here) or both option asks for."""
+    return {'true': (True,), 'process': (True,), 'false': (False,), 'here': (False,),
+            'both': (True, False)}[choice]
 
 
 def _stats(ms: np.ndarray) -> str:
@@ -235,10 +246,8 @@ def main() -> None:
     if args.part in ('background', 'all'):
         background(seq, args.background_rate)
     if args.part in ('live', 'both', 'all'):
-        for solver_process in {'process': (True,), 'here': (False,),
-                               'both': (True, False)}[args.solver]:
-            for on_scan in {'true': (True,), 'false': (False,),
-                            'both': (True, False)}[args.transform_on_scan]:
+        for solver_process in _variants(args.solver):
+            for on_scan in _variants(args.transform_on_scan):
                 live(seq, args.live_nodes, args.live_seconds, solver_process, on_scan)
 
 
@@ -280,9 +289,7 @@ def offline(seq) -> None:
               + ' | loop edges |')
     print(header)
     print('|' + '|'.join('-' * len(c) for c in header.split('|')[1:-1]) + '|')
-    bounds = [round(k * n / 4) for k in range(5)]
-    for k in range(4):
-        lo, hi = bounds[k], bounds[k + 1]
+    for k, lo, hi in _quarters(n):
         cells = [_stats(stages[s][lo:hi] * 1e3) for s in STAGES[:-1]]
         in_quarter = (map_at > lo) & (map_at <= hi)
         cells.append(_stats(map_s[in_quarter] * 1e3))
@@ -429,9 +436,7 @@ def live(seq, max_nodes: int, max_seconds: float, solver_process: bool,
           'loop searches queued |')
     print('|---------|-------|-------|-------------------------------|---------------|'
           '----------------------|')
-    bounds = [round(k * n / 4) for k in range(5)]
-    for k in range(4):
-        lo, hi = bounds[k], bounds[k + 1]
+    for k, lo, hi in _quarters(n):
         if hi <= lo:
             continue
         print(f'| {k + 1} | {hi:5d} | {run.nodes[hi - 1]:5d} | '
