@@ -41,9 +41,13 @@ it needs ROS (run it through tools/isolated.sh, so that nothing leaves this mach
 Run: tools/isolated.sh .venv/bin/python bench/scale.py [--nodes N] [--seed S]
          [--live-nodes M] [--live-seconds T] [--part offline|background|live|both|all]
          [--background-rate HZ] [--transform-on-scan true|false|both]
-         [--solver process|here|both]
+         [--solver process|here|both] [--niceness N [N ...]]
 
 --part both (the default) runs the offline and the live part; all runs the three.
+
+--niceness sets background_thread_niceness (the loop closer's and map builder's threads
+and the iSAM2 process yield to the scan thread); several values run the background and the
+live part once per value.
 
 --solver both (the default) runs the live part twice, iSAM2 in a process of its own (the
 node's default) and then in the node's process, side by side.
@@ -61,10 +65,10 @@ import threading
 import time
 
 import numpy as np
-from slam_py.core.loop_closer import LoopCloser
+from slam_py.core.loop_closer import LoopCloser, lower_thread_priority
 from slam_py.core.mapper import Mapper
 from slam_py.gcpolicy import LongLivedFreezer
-from slam_py.params import SlamParams
+from slam_py.params import make_params, SlamParams
 from slam_py.sim.metrics import ate_rmse
 from slam_py.sim.scenarios import geometry_of, street_walk
 
@@ -121,9 +125,9 @@ def map_the_run(seq, params: SlamParams):
     return mapper, taken, loops_at, stages, np.array(map_seconds), np.array(map_at)
 
 
-def background(seq, rate: float) -> None:
+def background(seq, rate: float, niceness: int) -> None:
     """Map the run with the loop closer on a thread of its own, as the node does; print it."""
-    params = SlamParams()
+    params = make_params({'background_thread_niceness': niceness})
     print(f'# background: kernels warmed up first ({warm_up(seq, params):.1f} s)')
     mapper = Mapper(params, background_loops=True, graph_process=True)
     lock = threading.Lock()
@@ -132,6 +136,7 @@ def background(seq, rate: float) -> None:
     failed = []
 
     def close_loops():
+        lower_thread_priority(params.background_thread_niceness)  # as the node's thread
         try:
             while not stop.is_set():
                 if not due.wait(0.05):
@@ -182,7 +187,8 @@ def background(seq, rate: float) -> None:
         mapper.close()
     ms = np.array(seconds) * 1e3
     n = len(taken)
-    print(f'# background: {rate:.0f} scans/s fed; loop closer on a thread, iSAM2 in a process')
+    print(f'# background: {rate:.0f} scans/s fed; loop closer on a thread, iSAM2 in a '
+          f'process, both at niceness {niceness} (background_thread_niceness)')
     print('| quarter | nodes | scan ms median / p95 / max | loop edges | loop searches queued |')
     print('|---------|-------|----------------------------|------------|----------------------|')
     for k, lo, hi in _quarters(n):
@@ -208,6 +214,11 @@ def _variants(choice: str) -> tuple[bool, ...]:
             'both': (True, False)}[choice]
 
 
+def _niceness(value: int | None) -> int:
+    """Return a --niceness value, None meaning background_thread_niceness's default."""
+    return SlamParams().background_thread_niceness if value is None else value
+
+
 def _stats(ms: np.ndarray) -> str:
     if len(ms) == 0:
         return '-'
@@ -229,6 +240,10 @@ def main() -> None:
                         default='true', help="the live node's transform_publish_on_scan")
     parser.add_argument('--background-rate', type=float, default=40.0,
                         help='scans per second fed to the background part')
+    parser.add_argument('--niceness', type=int, nargs='+', default=[None],
+                        help='background_thread_niceness of the background and live parts; '
+                             'several values run each part once per value (default: '
+                             "the parameter's default)")
     parser.add_argument('--solver', choices=('process', 'here', 'both'), default='both',
                         help="the live node's solver_process: iSAM2 in a process of its "
                              "own, in the node's process, or both runs, one after the other")
@@ -244,11 +259,14 @@ def main() -> None:
     if args.part in ('offline', 'both', 'all'):
         offline(seq)
     if args.part in ('background', 'all'):
-        background(seq, args.background_rate)
+        for niceness in args.niceness:
+            background(seq, args.background_rate, _niceness(niceness))
     if args.part in ('live', 'both', 'all'):
         for solver_process in _variants(args.solver):
             for on_scan in _variants(args.transform_on_scan):
-                live(seq, args.live_nodes, args.live_seconds, solver_process, on_scan)
+                for niceness in args.niceness:
+                    live(seq, args.live_nodes, args.live_seconds, solver_process, on_scan,
+                         _niceness(niceness))
 
 
 def warm_up(seq, params: SlamParams, scans: int = 40) -> float:
@@ -319,7 +337,7 @@ class LiveRun:
 
 
 def feed_node(seq, max_nodes: int, max_seconds: float, solver_process: bool,
-              on_scan: bool = True) -> LiveRun:
+              on_scan: bool = True, niceness: int = 10) -> LiveRun:
     """
     Run the SLAM node in this process and feed it the run, each scan once the last is done.
 
@@ -341,7 +359,8 @@ def feed_node(seq, max_nodes: int, max_seconds: float, solver_process: bool,
     rclpy.init(context=context)
     slam = SlamToolboxNode('sync', context=context, parameter_overrides=[
         Parameter('solver_process', value=solver_process),
-        Parameter('transform_publish_on_scan', value=on_scan)])
+        Parameter('transform_publish_on_scan', value=on_scan),
+        Parameter('background_thread_niceness', value=niceness)])
     feeder = rclpy.create_node('scale_feeder', context=context)
     lead = slam.params.transform_timeout
     arrived: dict[float, float] = {}
@@ -420,14 +439,15 @@ def feed_node(seq, max_nodes: int, max_seconds: float, solver_process: bool,
 
 
 def live(seq, max_nodes: int, max_seconds: float, solver_process: bool,
-         on_scan: bool = True) -> None:
+         on_scan: bool = True, niceness: int = 10) -> None:
     """Feed the run to the SLAM node as fast as it keeps up; print the latency table."""
     began = time.perf_counter()
-    run = feed_node(seq, max_nodes, max_seconds, solver_process, on_scan)
+    run = feed_node(seq, max_nodes, max_seconds, solver_process, on_scan, niceness)
     wall = time.perf_counter() - began
     n = len(run.latency)
     where = 'a process of its own' if solver_process else "the node's process"
     where += '' if on_scan else '; map -> odom on its timer only'  # transform_publish_on_scan
+    where += f'; background threads at niceness {niceness}'  # background_thread_niceness
     print(f'# live node (sync, background loop closer, iSAM2 in {where}): {n} scans fed in '
           f'{wall:.0f} s, '
           f'{run.nodes[-1] if n else 0} nodes; latency: scan published -> map -> odom '

@@ -303,7 +303,7 @@ class IsamProcess:
     process ends (its request pipe closes). One request at a time: a lock serialises them.
     """
 
-    def __init__(self) -> None:
+    def __init__(self, niceness: int = 0) -> None:
         child_read, parent_write = os.pipe()
         parent_read, child_write = os.pipe()
         package_root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -311,6 +311,8 @@ class IsamProcess:
         env['PYTHONPATH'] = os.pathsep.join(
             [p for p in env.get('PYTHONPATH', '').split(os.pathsep) if p] + [package_root])
         code = f'from slam_py.graph import serve; serve({child_read}, {child_write})'
+        if niceness > 0:  # the child solves for a background loop closer: yield to scans
+            code = f'import os; os.nice({int(niceness)}); {code}'
         try:
             self._child = subprocess.Popen([sys.executable, '-c', code], env=env,
                                            pass_fds=(child_read, child_write),
@@ -414,10 +416,12 @@ class PoseGraph:
     :param in_process: run iSAM2 in this process; False runs it in a child process of its
         own (IsamProcess; iSAM2 solver only), so that its updates do not hold this
         process's GIL. close() ends the child.
+    :param process_niceness: the child's niceness (os.nice), for a child that solves only
+        for a background loop closer.
     """
 
     def __init__(self, robust_kernel: str | None = None, solver: str = 'isam2', *,
-                 in_process: bool = True) -> None:
+                 in_process: bool = True, process_niceness: int = 0) -> None:
         if solver not in SOLVERS:
             msg = f'solver must be one of {SOLVERS}, not {solver!r}'
             raise ValueError(msg)
@@ -431,7 +435,8 @@ class PoseGraph:
         self._initial = gtsam.Values()
         # The child needs POSIX pipes handed down (pass_fds); elsewhere iSAM2 stays here.
         here = in_process or os.name != 'posix'
-        self._isam: LocalIsam | IsamProcess = LocalIsam() if here else IsamProcess()
+        self._isam: LocalIsam | IsamProcess = (LocalIsam() if here
+                                               else IsamProcess(process_niceness))
         self._pending_graph = gtsam.NonlinearFactorGraph()
         self._pending_poses: dict[int, np.ndarray] = {}  # new nodes' initial poses, by id
         self._n_nodes = 0

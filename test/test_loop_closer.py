@@ -1,15 +1,20 @@
 """The background loop closer (core/loop_closer.py) against inline loop closing."""
 
+import os
+from pathlib import Path
+import sys
 import threading
 import time
 
+import numba
 import numpy as np
 import pytest
-from slam_py.core.loop_closer import LoopCloser
+from slam_py.core import kernels
+from slam_py.core.loop_closer import LoopCloser, lower_thread_priority
 from slam_py.core.mapper import Mapper
 from slam_py.core.se2 import compose, inverse, relative
 from slam_py.graph import EDGE_LOOP
-from slam_py.params import SlamParams
+from slam_py.params import make_params, SlamParams
 from slam_py.sim.lidar import SCAN_360
 from slam_py.sim.metrics import ate_rmse
 from slam_py.sim.scenarios import building_loop, geometry_of
@@ -276,3 +281,65 @@ def test_tracking_without_odometry_moves_with_the_newest_node(drive):
     k = int(np.argmin(np.abs(drive.stamps - last_stamp)))
     expected = compose(shift, relative(first, drive.true_poses[k]))
     assert np.hypot(*(last_pose[:2] - expected[:2])) < 0.03
+
+
+def _niceness_of_tasks() -> dict[int, int]:
+    """Return each thread of this process (Linux task id) with its niceness (/proc stat)."""
+    tasks = {}
+    for stat in Path('/proc/self/task').glob('*/stat'):
+        fields = stat.read_text().rsplit(')', 1)[1].split()
+        tasks[int(stat.parent.name)] = int(fields[16])  # field 19 of proc(5): nice
+    return tasks
+
+
+@pytest.mark.skipif(not sys.platform.startswith('linux'), reason='a per-thread niceness is '
+                    'Linux behaviour; elsewhere lower_thread_priority changes nothing')
+def test_a_lowered_thread_and_its_kernel_workers_yield_but_the_caller_does_not():
+    """The loop closer's niceness reaches its own numba workers and nothing else."""
+    grid = np.ones((300, 300), dtype=np.int32)
+    offsets = np.zeros((8, 200), dtype=np.int32)
+    kernels.correlate_sliced(grid, offsets, offsets, 0, 0, 1, 20, 20)  # the caller's workers
+    before = _niceness_of_tasks()
+    seen = {}
+
+    def background():
+        seen['lowered'] = lower_thread_priority(7)
+        kernels.correlate_sliced(grid, offsets, offsets, 0, 0, 1, 20, 20)  # its own workers
+        seen['tid'] = threading.get_native_id()
+        seen['tasks'] = _niceness_of_tasks()
+        seen['unchanged'] = lower_thread_priority(0)
+
+    thread = threading.Thread(target=background)
+    thread.start()
+    thread.join()
+    own = before[threading.get_native_id()]
+    assert seen['lowered'] and not seen['unchanged']
+    assert seen['tasks'][seen['tid']] == min(19, own + 7)
+    new_tasks = {t: n for t, n in seen['tasks'].items() if t not in before}
+    assert seen['tid'] in new_tasks
+    if numba.config.NUMBA_NUM_THREADS > 1 and numba.threading_layer() == 'omp':
+        assert len(new_tasks) > 1, 'the thread ran its parallel kernel without workers'
+    assert set(new_tasks.values()) == {min(19, own + 7)}
+    assert {t: seen['tasks'][t] for t in before if t in seen['tasks']} == \
+        {t: n for t, n in before.items() if t in seen['tasks']}
+    assert os.getpriority(os.PRIO_PROCESS, threading.get_native_id()) == own
+
+
+@pytest.mark.skipif(not sys.platform.startswith('linux'), reason='the iSAM2 process needs '
+                    'POSIX pipes, and per-thread niceness is Linux behaviour')
+def test_the_background_mappers_isam2_process_yields_and_the_inline_ones_does_not():
+    """background_thread_niceness reaches the iSAM2 child of a background Mapper only."""
+    params = make_params({'background_thread_niceness': 4})
+    own = os.getpriority(os.PRIO_PROCESS, 0)
+    background = Mapper(params, background_loops=True, graph_process=True)
+    inline = Mapper(params, graph_process=True)
+    try:
+        deadline = time.monotonic() + 30.0  # the child lowers itself as it starts
+        while (os.getpriority(os.PRIO_PROCESS, background.graph.isam_pid) != min(19, own + 4)
+               and time.monotonic() < deadline):
+            time.sleep(0.05)
+        assert os.getpriority(os.PRIO_PROCESS, background.graph.isam_pid) == min(19, own + 4)
+        assert os.getpriority(os.PRIO_PROCESS, inline.graph.isam_pid) == own
+    finally:
+        background.close()
+        inline.close()

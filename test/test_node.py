@@ -420,6 +420,25 @@ def test_map_to_odom_is_published_for_every_mapped_scan():
         session.close()
 
 
+@pytest.mark.skipif(not sys.platform.startswith('linux'),
+                    reason='a per-thread niceness is Linux behaviour')
+def test_loop_closing_and_map_building_threads_yield_to_the_scan_thread():
+    """background_thread_niceness lowers the loop and map threads, not the scan thread."""
+    session = Session()
+    try:
+        slam = slam_node(session, 'async', background_thread_niceness=6)
+        deadline = time.monotonic() + 10.0
+        while len(slam.background_thread_ids) < 2 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        own = os.getpriority(os.PRIO_PROCESS, threading.get_native_id())
+        assert set(slam.background_thread_ids) == {'slam_py_loops', 'slam_py_map'}
+        for tid in slam.background_thread_ids.values():
+            assert os.getpriority(os.PRIO_PROCESS, tid) == min(19, own + 6)
+        assert os.getpriority(os.PRIO_PROCESS, slam._worker.native_id) == own
+    finally:
+        session.close()
+
+
 def test_mapping_without_odometry_publishes_odom():
     """With use_odometry false the node publishes odom -> base itself (REP 105 holds)."""
     session = Session()

@@ -26,10 +26,33 @@ A reader holding the lock sees the graph before or after an update, never half o
 from __future__ import annotations
 
 from dataclasses import dataclass
+import os
+import sys
+import threading
 import time
 
 from slam_py.core.loop import LoopRecord
 from slam_py.core.mapper import LoopJob, Mapper
+
+
+def lower_thread_priority(niceness: int) -> bool:
+    """
+    Add niceness to the calling thread's, so background work yields its cores to the scan path.
+
+    On Linux a thread's niceness is its own (setpriority on its thread id), and threads it
+    starts afterwards inherit it: numba's OpenMP workers for the thread's parallel kernels are
+    its own pool, made on its first parallel call, so they run at the lowered priority too.
+    The scheduler then gives a runnable scan thread about ten times the CPU share of a
+    thread at niceness 10; idle cores still go to the background at once. Elsewhere a
+    process's priority is shared by all its threads, so nothing is changed.
+
+    :returns: whether the priority was changed.
+    """
+    if niceness <= 0 or not sys.platform.startswith('linux'):
+        return False
+    tid = threading.get_native_id()
+    os.setpriority(os.PRIO_PROCESS, tid, min(19, os.getpriority(os.PRIO_PROCESS, tid) + niceness))
+    return True
 
 
 @dataclass(frozen=True)

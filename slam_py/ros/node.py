@@ -39,7 +39,7 @@ from rclpy.qos import qos_profile_sensor_data
 from sensor_msgs.msg import LaserScan
 from slam_py.core.grid import MapBuilder, OccupancyGrid as CoreGrid
 from slam_py.core.localizer import start_pose
-from slam_py.core.loop_closer import LoopCloser
+from slam_py.core.loop_closer import LoopCloser, lower_thread_priority
 from slam_py.core.mapper import Mapper
 from slam_py.core.scan import LaserMount
 from slam_py.core.se2 import z_down
@@ -198,6 +198,7 @@ class SlamToolboxNode(LocalizationSupport, LifecycleNode):
         self._map_due = threading.Event()
         self._loops_due = threading.Event()
         self._retired: list = []  # mappers replaced by reset or deserialize, to be closed
+        self.background_thread_ids: dict[str, int] = {}  # thread name -> its native id
         self._make_interfaces()
         self._freeze = LongLivedFreezer()  # the map's objects leave the full collections
         self._load_start_map()
@@ -506,8 +507,14 @@ class SlamToolboxNode(LocalizationSupport, LifecycleNode):
 
     # -- the loop closer: loop searches and solves off the scan path -------------------------
 
+    def _yield_to_scans(self) -> None:
+        """Lower this background thread's priority (background_thread_niceness), note its id."""
+        lower_thread_priority(self.params.background_thread_niceness)
+        self.background_thread_ids[threading.current_thread().name] = threading.get_native_id()
+
     def _loop_work(self) -> None:
         """Run the mapper's queued loop searches whenever the scan worker added nodes."""
+        self._yield_to_scans()
         while self._running:
             self._close_retired()
             if not self._loops_due.wait(0.2):
@@ -560,6 +567,7 @@ class SlamToolboxNode(LocalizationSupport, LifecycleNode):
 
     def _map_work(self) -> None:
         """Build and publish the map whenever the map_update_interval timer says so."""
+        self._yield_to_scans()
         while self._running:
             if self._map_due.wait(0.2):
                 self._map_due.clear()
