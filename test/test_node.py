@@ -117,9 +117,25 @@ def slam_node(session, processing='async', **overrides):
                                        parameter_overrides=params))
 
 
-def run_to_end(session, pub, slam, timeout=90.0):
+def run_to_end(session, pub, slam, timeout=90.0, stall=20.0, longest=180.0):
+    """
+    Wait for the publisher to finish and the node to work through what it received.
+
+    A slow machine leaves the sync node a queue to drain after the publisher is done
+    (hundreds of scans without odometry, where every scan is matched); it may take up to
+    `longest` seconds as long as it keeps processing, and fails after `stall` seconds of
+    no progress.
+    """
     assert wait_until(lambda: pub.done, timeout), 'the publisher did not finish'
-    assert wait_until(slam.idle, 20.0)
+    began = time.monotonic()
+    progress = (slam.stats['scans_processed'], slam.stats['loop_searches'])
+    while not wait_until(slam.idle, stall):
+        now = (slam.stats['scans_processed'], slam.stats['loop_searches'])
+        assert now != progress, f'the node stopped making progress: {dict(slam.stats)}, ' \
+                                f'{slam.queue_length()} scans queued'
+        assert time.monotonic() - began < longest, \
+            f'the node was still busy after {longest:.0f} s: {dict(slam.stats)}'
+        progress = now
     time.sleep(0.5)
 
 
