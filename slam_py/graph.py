@@ -311,8 +311,9 @@ class IsamProcess:
         env['PYTHONPATH'] = os.pathsep.join(
             [p for p in env.get('PYTHONPATH', '').split(os.pathsep) if p] + [package_root])
         code = f'from slam_py.graph import serve; serve({child_read}, {child_write})'
-        if niceness > 0:  # the child solves for a background loop closer: yield to scans
-            code = f'import os; os.nice({int(niceness)}); {code}'
+        if niceness > 0 and sys.platform.startswith('linux'):  # it solves for a background
+            # loop closer: yield to the scans (a sandbox that forbids it changes nothing)
+            code = f'import os\ntry:\n os.nice({int(niceness)})\nexcept OSError:\n pass\n{code}'
         try:
             self._child = subprocess.Popen([sys.executable, '-c', code], env=env,
                                            pass_fds=(child_read, child_write),

@@ -366,11 +366,12 @@ class SlamParams:
     # The node's loop closer and map builder run on threads of their own beside the scan
     # thread; on a robot's few cores their kernels took the scan thread's cores (bench/
     # scale.py --part background, 10,000 nodes on 2 cores: per-scan p95 26.8 and 27.8 ms at
-    # niceness 0, 24.9 and 25.1 at 10). Linux only (a thread's niceness is its own there).
+    # niceness 0, 24.9 and 25.1 at 10). Linux with numba's GNU OpenMP only
+    # (core/loop_closer.thread_priority_unsupported says why not elsewhere).
     background_thread_niceness: int = _param(
         10, EXTENSION, 'Niceness added to the loop-closing and map-building threads, their '
         "kernels' worker threads and the iSAM2 process, so the scan thread gets the cores "
-        "first; 0 keeps them at the node's priority (Linux only)", 0, 19)
+        "first; 0 keeps them at the node's priority (Linux with numba's GNU OpenMP)", 0, 19)
     # Sub-cell scan matching (core/refine.py): every fine match, sequential and loop, is
     # refined past Karto's search lattice by point-to-line Gauss-Newton. On by default. The
     # edges keep Karto's response covariance by default: on the corrected real logs of

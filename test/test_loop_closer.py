@@ -9,8 +9,9 @@ import time
 import numba
 import numpy as np
 import pytest
-from slam_py.core import kernels
-from slam_py.core.loop_closer import LoopCloser, lower_thread_priority
+from slam_py.core import kernels, loop_closer
+from slam_py.core.loop_closer import (LoopCloser, lower_thread_priority,
+                                      thread_priority_unsupported)
 from slam_py.core.mapper import Mapper
 from slam_py.core.se2 import compose, inverse, relative
 from slam_py.graph import EDGE_LOOP
@@ -292,8 +293,11 @@ def _niceness_of_tasks() -> dict[int, int]:
     return tasks
 
 
-@pytest.mark.skipif(not sys.platform.startswith('linux'), reason='a per-thread niceness is '
-                    'Linux behaviour; elsewhere lower_thread_priority changes nothing')
+UNSUPPORTED = thread_priority_unsupported()
+
+
+@pytest.mark.skipif(UNSUPPORTED is not None,
+                    reason=f'lower_thread_priority changes nothing: {UNSUPPORTED}')
 def test_a_lowered_thread_and_its_kernel_workers_yield_but_the_caller_does_not():
     """The loop closer's niceness reaches its own numba workers and nothing else."""
     grid = np.ones((300, 300), dtype=np.int32)
@@ -313,16 +317,33 @@ def test_a_lowered_thread_and_its_kernel_workers_yield_but_the_caller_does_not()
     thread.start()
     thread.join()
     own = before[threading.get_native_id()]
+    lowered = min(19, own + 7)
     assert seen['lowered'] and not seen['unchanged']
-    assert seen['tasks'][seen['tid']] == min(19, own + 7)
-    new_tasks = {t: n for t, n in seen['tasks'].items() if t not in before}
-    assert seen['tid'] in new_tasks
-    if numba.config.NUMBA_NUM_THREADS > 1 and numba.threading_layer() == 'omp':
-        assert len(new_tasks) > 1, 'the thread ran its parallel kernel without workers'
-    assert set(new_tasks.values()) == {min(19, own + 7)}
+    assert seen['tasks'][seen['tid']] == lowered
+    new_lowered = [t for t, n in seen['tasks'].items() if t not in before and n == lowered]
+    if numba.config.NUMBA_NUM_THREADS > 1:  # the thread and at least one worker of its own
+        assert len(new_lowered) > 1, 'its parallel kernel ran on workers it did not lower'
     assert {t: seen['tasks'][t] for t in before if t in seen['tasks']} == \
         {t: n for t, n in before.items() if t in seen['tasks']}
     assert os.getpriority(os.PRIO_PROCESS, threading.get_native_id()) == own
+
+
+def test_shared_kernel_workers_leave_every_thread_at_its_priority(monkeypatch):
+    """Under TBB (one worker pool for all threads) lowering a thread would lower scans too."""
+    monkeypatch.setattr(loop_closer, '_threading_layer', lambda: 'tbb')
+    assert 'shares its workers' in thread_priority_unsupported() or \
+        not sys.platform.startswith('linux')
+    seen = {}
+
+    def background():
+        seen['lowered'] = lower_thread_priority(7)
+        seen['niceness'] = os.getpriority(os.PRIO_PROCESS, threading.get_native_id())
+
+    own = os.getpriority(os.PRIO_PROCESS, 0)
+    thread = threading.Thread(target=background)
+    thread.start()
+    thread.join()
+    assert seen == {'lowered': False, 'niceness': own}
 
 
 @pytest.mark.skipif(not sys.platform.startswith('linux'), reason='the iSAM2 process needs '
@@ -333,6 +354,9 @@ def test_the_background_mappers_isam2_process_yields_and_the_inline_ones_does_no
     own = os.getpriority(os.PRIO_PROCESS, 0)
     background = Mapper(params, background_loops=True, graph_process=True)
     inline = Mapper(params, graph_process=True)
+    # without loop closing the scan path folds every node into iSAM2 itself
+    unlooped = Mapper(make_params({'background_thread_niceness': 4, 'do_loop_closing': False}),
+                      background_loops=True, graph_process=True)
     try:
         deadline = time.monotonic() + 30.0  # the child lowers itself as it starts
         while (os.getpriority(os.PRIO_PROCESS, background.graph.isam_pid) != min(19, own + 4)
@@ -340,6 +364,8 @@ def test_the_background_mappers_isam2_process_yields_and_the_inline_ones_does_no
             time.sleep(0.05)
         assert os.getpriority(os.PRIO_PROCESS, background.graph.isam_pid) == min(19, own + 4)
         assert os.getpriority(os.PRIO_PROCESS, inline.graph.isam_pid) == own
+        assert os.getpriority(os.PRIO_PROCESS, unlooped.graph.isam_pid) == own
     finally:
         background.close()
         inline.close()
+        unlooped.close()

@@ -21,6 +21,7 @@ import pytest
 import rclpy
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.parameter import Parameter
+from slam_py.core.loop_closer import thread_priority_unsupported
 from slam_py.core.mapper import Mapper
 from slam_py.core.se2 import compose, relative
 from slam_py.ros.common import MAP_QOS, TF_QOS
@@ -436,8 +437,8 @@ def test_map_to_odom_is_published_for_every_mapped_scan():
         session.close()
 
 
-@pytest.mark.skipif(not sys.platform.startswith('linux'),
-                    reason='a per-thread niceness is Linux behaviour')
+@pytest.mark.skipif(thread_priority_unsupported() is not None,
+                    reason=f'no per-thread priority: {thread_priority_unsupported()}')
 def test_loop_closing_and_map_building_threads_yield_to_the_scan_thread():
     """background_thread_niceness lowers the loop and map threads, not the scan thread."""
     session = Session()

@@ -26,6 +26,7 @@ A reader holding the lock sees the graph before or after an update, never half o
 from __future__ import annotations
 
 from dataclasses import dataclass
+import importlib
 import os
 import sys
 import threading
@@ -35,23 +36,69 @@ from slam_py.core.loop import LoopRecord
 from slam_py.core.mapper import LoopJob, Mapper
 
 
+def thread_priority_unsupported() -> str | None:
+    """
+    Say why lower_thread_priority cannot lower a thread here, or return None when it can.
+
+    Only where a thread's niceness is its own (Linux) and numba runs a thread's parallel
+    kernels on workers that thread starts itself (GNU OpenMP gives each calling thread its
+    own pool). TBB and the workqueue share one pool between threads: its workers would
+    carry the niceness of whichever thread started them, the scan thread's kernels
+    included, so there nothing is lowered.
+    """
+    if not sys.platform.startswith('linux'):
+        return f'thread priorities are per process on {sys.platform}'
+    layer = _threading_layer()
+    if layer != 'omp':
+        return f"numba's {layer} threading layer shares its workers between threads"
+    from numba.np.ufunc import omppool
+    if omppool.openmp_vendor != 'GNU':
+        return f"numba's OpenMP is {omppool.openmp_vendor}'s, whose workers are shared"
+    return None
+
+
+def _threading_layer() -> str:
+    """Return numba's threading layer, the one it will pick if no kernel has launched one."""
+    import numba
+    try:
+        return numba.threading_layer()
+    except ValueError:  # not launched yet: numba's own order, as kernels.py configured it
+        pass
+    wanted = numba.config.THREADING_LAYER
+    order = {'omp': ('omp',), 'tbb': ('tbb',), 'workqueue': ('workqueue',), 'safe': ('tbb',),
+             'threadsafe': ('tbb', 'omp')}.get(wanted,
+                                               tuple(numba.config.THREADING_LAYER_PRIORITY))
+    for layer in order:
+        try:
+            if layer != 'workqueue':
+                importlib.import_module(f'numba.np.ufunc.{layer}pool')
+            return layer
+        except ImportError:
+            continue
+    return 'workqueue'
+
+
 def lower_thread_priority(niceness: int) -> bool:
     """
     Add niceness to the calling thread's, so background work yields its cores to the scan path.
 
     On Linux a thread's niceness is its own (setpriority on its thread id), and threads it
-    starts afterwards inherit it: numba's OpenMP workers for the thread's parallel kernels are
-    its own pool, made on its first parallel call, so they run at the lowered priority too.
-    The scheduler then gives a runnable scan thread about ten times the CPU share of a
-    thread at niceness 10; idle cores still go to the background at once. Elsewhere a
-    process's priority is shared by all its threads, so nothing is changed.
+    starts afterwards inherit it: numba's GNU OpenMP workers for the thread's parallel
+    kernels are its own pool, made on its first parallel call, so they run at the lowered
+    priority too. The scheduler then gives a runnable scan thread about ten times the CPU
+    share of a thread at niceness 10; idle cores still go to the background at once. Where
+    thread_priority_unsupported says why not, or the system refuses, nothing is changed.
 
     :returns: whether the priority was changed.
     """
-    if niceness <= 0 or not sys.platform.startswith('linux'):
+    if niceness <= 0 or thread_priority_unsupported() is not None:
         return False
     tid = threading.get_native_id()
-    os.setpriority(os.PRIO_PROCESS, tid, min(19, os.getpriority(os.PRIO_PROCESS, tid) + niceness))
+    try:
+        os.setpriority(os.PRIO_PROCESS, tid,
+                       min(19, os.getpriority(os.PRIO_PROCESS, tid) + niceness))
+    except OSError:  # a sandbox that forbids it: the thread runs at the node's priority
+        return False
     return True
 
 

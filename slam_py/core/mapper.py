@@ -177,7 +177,8 @@ class Mapper:
     :param graph_process: run iSAM2 in a child process (graph.PoseGraph's in_process=False),
         so that a solve on the loop closer's thread does not stall the scan thread (GTSAM
         holds the GIL); the node does. close() ends the child. With background_loops the
-        child runs at params.background_thread_niceness, as the loop closer's thread does.
+        child (with do_loop_closing: otherwise the scan path folds the graph itself) runs at
+        params.background_thread_niceness, as the loop closer's thread does.
     """
 
     def __init__(self, params: SlamParams = SlamParams(), *, solver: str = 'isam2',
@@ -193,7 +194,7 @@ class Mapper:
         # In the node's split only the loop closer calls iSAM2, so its process yields too.
         self.graph = PoseGraph(params.loop_robust_kernel, solver, in_process=not graph_process,
                                process_niceness=params.background_thread_niceness
-                               if background_loops else 0)
+                               if background_loops and params.do_loop_closing else 0)
         self.map_builder = MapBuilder(OccupancyGrid.from_params(params))
         self.generation = 0  # changes whenever existing poses move (loop closures)
         self.index = SpatialIndex(max(params.loop_search_maximum_distance, 1.0))

@@ -39,7 +39,8 @@ from rclpy.qos import qos_profile_sensor_data
 from sensor_msgs.msg import LaserScan
 from slam_py.core.grid import MapBuilder, OccupancyGrid as CoreGrid
 from slam_py.core.localizer import start_pose
-from slam_py.core.loop_closer import LoopCloser, lower_thread_priority
+from slam_py.core.loop_closer import (LoopCloser, lower_thread_priority,
+                                      thread_priority_unsupported)
 from slam_py.core.mapper import Mapper
 from slam_py.core.scan import LaserMount
 from slam_py.core.se2 import z_down
@@ -509,8 +510,13 @@ class SlamToolboxNode(LocalizationSupport, LifecycleNode):
 
     def _yield_to_scans(self) -> None:
         """Lower this background thread's priority (background_thread_niceness), note its id."""
-        lower_thread_priority(self.params.background_thread_niceness)
-        self.background_thread_ids[threading.current_thread().name] = threading.get_native_id()
+        niceness = self.params.background_thread_niceness
+        name = threading.current_thread().name
+        if not lower_thread_priority(niceness) and niceness > 0:
+            why = thread_priority_unsupported() or 'the system refused setpriority'
+            self._warn(f'niceness {name}',
+                       f'background_thread_niceness {niceness} not applied to {name}: {why}')
+        self.background_thread_ids[name] = threading.get_native_id()
 
     def _loop_work(self) -> None:
         """Run the mapper's queued loop searches whenever the scan worker added nodes."""
