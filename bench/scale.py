@@ -214,11 +214,6 @@ def _variants(choice: str) -> tuple[bool, ...]:
             'both': (True, False)}[choice]
 
 
-def _niceness(value: int | None) -> int:
-    """Return a --niceness value, None meaning background_thread_niceness's default."""
-    return SlamParams().background_thread_niceness if value is None else value
-
-
 def _stats(ms: np.ndarray) -> str:
     if len(ms) == 0:
         return '-'
@@ -240,7 +235,8 @@ def main() -> None:
                         default='true', help="the live node's transform_publish_on_scan")
     parser.add_argument('--background-rate', type=float, default=40.0,
                         help='scans per second fed to the background part')
-    parser.add_argument('--niceness', type=int, nargs='+', default=[None],
+    parser.add_argument('--niceness', type=int, nargs='+',
+                        default=[SlamParams().background_thread_niceness],
                         help='background_thread_niceness of the background and live parts; '
                              'several values run each part once per value (default: '
                              "the parameter's default)")
@@ -260,13 +256,13 @@ def main() -> None:
         offline(seq)
     if args.part in ('background', 'all'):
         for niceness in args.niceness:
-            background(seq, args.background_rate, _niceness(niceness))
+            background(seq, args.background_rate, niceness)
     if args.part in ('live', 'both', 'all'):
         for solver_process in _variants(args.solver):
             for on_scan in _variants(args.transform_on_scan):
                 for niceness in args.niceness:
                     live(seq, args.live_nodes, args.live_seconds, solver_process, on_scan,
-                         _niceness(niceness))
+                         niceness)
 
 
 def warm_up(seq, params: SlamParams, scans: int = 40) -> float:
@@ -337,7 +333,7 @@ class LiveRun:
 
 
 def feed_node(seq, max_nodes: int, max_seconds: float, solver_process: bool,
-              on_scan: bool = True, niceness: int = 10) -> LiveRun:
+              on_scan: bool, niceness: int) -> LiveRun:
     """
     Run the SLAM node in this process and feed it the run, each scan once the last is done.
 
@@ -438,8 +434,8 @@ def feed_node(seq, max_nodes: int, max_seconds: float, solver_process: bool,
                    isam_peak)
 
 
-def live(seq, max_nodes: int, max_seconds: float, solver_process: bool,
-         on_scan: bool = True, niceness: int = 10) -> None:
+def live(seq, max_nodes: int, max_seconds: float, solver_process: bool, on_scan: bool,
+         niceness: int) -> None:
     """Feed the run to the SLAM node as fast as it keeps up; print the latency table."""
     began = time.perf_counter()
     run = feed_node(seq, max_nodes, max_seconds, solver_process, on_scan, niceness)

@@ -66,8 +66,9 @@ def _threading_layer() -> str:
         pass
     wanted = numba.config.THREADING_LAYER
     order = {'omp': ('omp',), 'tbb': ('tbb',), 'workqueue': ('workqueue',), 'safe': ('tbb',),
-             'threadsafe': ('tbb', 'omp')}.get(wanted,
-                                               tuple(numba.config.THREADING_LAYER_PRIORITY))
+             'threadsafe': ('tbb', 'omp'),
+             'forksafe': ('tbb', 'workqueue')}.get(  # Linux's forksafe: no OpenMP
+                 wanted, tuple(numba.config.THREADING_LAYER_PRIORITY))
     for layer in order:
         try:
             if layer != 'workqueue':
