@@ -122,6 +122,27 @@ def test_spatial_index_matches_brute_force():
         assert index.within(centre, 3.0) == want
 
 
+def test_spatial_index_moves_many_as_one_by_one():
+    """move_many re-indexes as move() per node, across cells too, and queries stay exact."""
+    rng = np.random.default_rng(1)
+    points = rng.uniform(-20, 20, (300, 2))
+    one, many = SpatialIndex(3.0), SpatialIndex(3.0)
+    for i, xy in enumerate(points):
+        one.add(i, xy)
+        many.add(i, xy)
+    ids = np.sort(rng.choice(300, 120, replace=False))
+    moved = points[ids] + rng.normal(0.0, 4.0, (120, 2))  # many leave their cell
+    for i, xy in zip(ids, moved):
+        one.move(int(i), xy)
+    many.move_many(ids, moved, points[ids])
+    now = points.copy()
+    now[ids] = moved
+    for centre in rng.uniform(-20, 20, (30, 2)):
+        want = np.nonzero(np.hypot(*(now - centre).T) < 3.0)[0].tolist()
+        assert one.within(centre, 3.0) == want
+        assert many.within(centre, 3.0) == want
+
+
 def test_sparse_chains_qualify_by_path_length():
     """Few widely spaced nodes covering enough path form a candidate; few close ones do not."""
     sparse = np.array([(1.0 * i, 0.0) for i in range(7)] + [(3.0, 0.2)])

@@ -102,20 +102,34 @@ def gate_coarse(response: float, covariance: np.ndarray, min_response: float,
 
 
 class SpatialIndex:
-    """A hash grid of node positions for radius queries that stay cheap as the map grows."""
+    """
+    A hash grid of node positions for radius queries that stay cheap as the map grows.
+
+    The positions are one array by node id, so a solve that moves thousands of nodes
+    re-indexes them with one array store (move_many) and only the nodes that change cell
+    touch the hash grid: the loop closer does that under the node's mapper lock.
+    """
 
     def __init__(self, cell: float) -> None:
         self.cell = max(cell, 1e-3)
         self._cells: dict[tuple[int, int], list[int]] = defaultdict(list)
-        self._xy: dict[int, np.ndarray] = {}
+        self._xy = np.zeros((0, 2))  # by node id; rows of ids never added are unused
         self._keys: dict[int, tuple[int, int]] = {}  # each node's cell
 
     def _key(self, xy) -> tuple[int, int]:
         return int(math.floor(xy[0] / self.cell)), int(math.floor(xy[1] / self.cell))
 
+    def _hold(self, node_id: int) -> None:
+        """Grow the position array (doubling) to hold node_id."""
+        if node_id >= len(self._xy):
+            grown = np.zeros((max(2 * len(self._xy), node_id + 1, 64), 2))
+            grown[:len(self._xy)] = self._xy
+            self._xy = grown
+
     def add(self, node_id: int, xy: np.ndarray) -> None:
         """Index one node at a position."""
-        self._xy[node_id] = np.array(xy, dtype=float)  # a copy: callers pass views
+        self._hold(node_id)
+        self._xy[node_id] = xy
         self._keys[node_id] = self._key(xy)
         self._cells[self._keys[node_id]].append(node_id)
 
@@ -127,25 +141,25 @@ class SpatialIndex:
             self._cells[old].remove(node_id)
             self._cells[new].append(node_id)
             self._keys[node_id] = new
-        self._xy[node_id] = np.array(xy, dtype=float)  # a copy: callers pass views
+        self._xy[node_id] = xy
 
     def move_many(self, node_ids: np.ndarray, xy: np.ndarray, old_xy: np.ndarray) -> None:
         """Re-index nodes (ascending) from old_xy to xy (N, 2), as move() one by one."""
-        xy = np.array(xy, dtype=float)  # a copy: its rows are kept
-        new_keys = np.floor(xy / self.cell).astype(np.int64)
+        node_ids = np.asarray(node_ids, dtype=np.int64)
+        new_keys = np.floor(np.asarray(xy) / self.cell).astype(np.int64)
         old_keys = np.floor(np.asarray(old_xy) / self.cell).astype(np.int64)
-        ids = np.asarray(node_ids).tolist()
-        for k in np.nonzero((new_keys != old_keys).any(axis=1))[0].tolist():
-            node_id, new = ids[k], (int(new_keys[k, 0]), int(new_keys[k, 1]))
+        changed = np.nonzero((new_keys != old_keys).any(axis=1))[0]
+        for node_id, kx, ky in zip(node_ids[changed].tolist(), new_keys[changed, 0].tolist(),
+                                   new_keys[changed, 1].tolist()):
             self._cells[self._keys[node_id]].remove(node_id)
-            self._cells[new].append(node_id)
-            self._keys[node_id] = new
-        self._xy.update(zip(ids, xy))
+            self._cells[(kx, ky)].append(node_id)
+            self._keys[node_id] = (kx, ky)
+        self._xy[node_ids] = xy
 
     def rebuild(self, positions: np.ndarray) -> None:
         """Re-index every node at new positions (after an optimisation)."""
         self._cells.clear()
-        self._xy.clear()
+        self._xy = np.zeros((0, 2))
         self._keys.clear()
         for node_id, xy in enumerate(positions):
             self.add(node_id, xy)
@@ -155,14 +169,15 @@ class SpatialIndex:
         kx, ky = self._key(xy)
         reach = int(math.ceil(radius / self.cell))
         limit = radius * radius + 1e-6  # Karto's KT_TOLERANCE on squared distances
-        found = []
+        near = []
         for ix in range(kx - reach, kx + reach + 1):
             for iy in range(ky - reach, ky + reach + 1):
-                for node_id in self._cells.get((ix, iy), ()):
-                    d = self._xy[node_id] - xy
-                    if d[0] * d[0] + d[1] * d[1] < limit:
-                        found.append(node_id)
-        return sorted(found)
+                near.extend(self._cells.get((ix, iy), ()))
+        if not near:
+            return []
+        ids = np.array(near, dtype=np.int64)
+        d = self._xy[ids] - np.asarray(xy, dtype=float)[:2]
+        return np.sort(ids[d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1] < limit]).tolist()
 
 
 def consistency_limit(path_length: float, params) -> tuple[float, float]:

@@ -119,16 +119,18 @@ def _within(a: np.ndarray, b: np.ndarray, distinct: tuple[float, float]) -> bool
     return bool(moved <= distinct[0] and turned <= distinct[1])
 
 
-@dataclass(frozen=True)
+@dataclass
 class MovedNodes:
     """Nodes moved by a solve, prepared (Mapper.prepare_poses) and not applied yet."""
 
     ids: np.ndarray  # the nodes that move, ascending
     poses: np.ndarray  # their new poses
     positions: np.ndarray  # their new reference positions
-    nodes: list[Node]  # the nodes at their new poses
-    end: int  # the poses covered nodes up to here (exclusive)
+    nodes: list[Node]  # nodes start to end - 1 as they are after the solve (moved or not)
+    start: int  # the poses covered nodes from here
+    end: int  # up to here (exclusive)
     last: np.ndarray | None  # the new pose of node end - 1
+    replaced: list[Node] | None = None  # the nodes before the commit, freed with this object
 
 
 @dataclass
@@ -842,8 +844,11 @@ class Mapper:
         ids = rows + start
         moved = poses[rows]
         positions = self._reference_positions(ids, moved)
-        nodes = [self.nodes[i].moved(pose) for i, pose in zip(ids.tolist(), moved)]
-        return MovedNodes(ids, moved, positions, nodes, start + len(poses),
+        # the whole range's nodes, moved or not: one slice assignment under the lock
+        nodes = self.nodes[start:start + len(poses)]
+        for k, i, pose in zip(rows.tolist(), ids.tolist(), moved):
+            nodes[k] = self.nodes[i].moved(pose)
+        return MovedNodes(ids, moved, positions, nodes, start, start + len(poses),
                           poses[-1].copy() if len(poses) else None)
 
     def _commit_poses(self, moved: MovedNodes) -> None:
@@ -862,9 +867,10 @@ class Mapper:
             self.index.move_many(ids, moved.positions, self._positions[ids])
             self._poses[ids] = moved.poses
             self._positions[ids] = moved.positions
-            nodes = self.nodes
-            for i, node in zip(ids.tolist(), moved.nodes):
-                nodes[i] = node
+            # The nodes replaced are freed with `moved`, after the caller's lock (freeing
+            # thousands of them costs about as much as the assignment itself).
+            moved.replaced = self.nodes[moved.start:moved.end]
+            self.nodes[moved.start:moved.end] = moved.nodes
             in_chain = {}
             for i in self.chain.node_ids:
                 k = int(np.searchsorted(ids, i))

@@ -65,6 +65,7 @@ PROCESSING_MODES = ('async', 'sync')
 SYNC_QUEUE_LIMIT = 10000  # a bound on memory if processing falls far behind
 QUEUE_REPORTS = (100, 1000, 5000)  # sync queue lengths that are reported
 WARN_PERIOD_S = 5.0
+ARRIVAL_POLL_S = 0.05  # a waiting scan re-checks at least this often (shutdown, deadlines)
 GIL_SWITCH_INTERVAL_S = 0.0005  # Python's default, 0.005 s, on each of a scan's GIL waits
 # Lifecycle transitions by label (lifecycle_msgs/Transition), for requests that name one.
 TRANSITION_IDS = {
@@ -192,6 +193,10 @@ class SlamToolboxNode(LocalizationSupport, LifecycleNode):
         self._queue: deque = deque(
             maxlen=p.scan_queue_size if self.processing == 'async' else SYNC_QUEUE_LIMIT)
         self._wake = threading.Condition()
+        # Counts transforms and scans as they arrive: a scan waiting for its transforms
+        # wakes on the message it waits for (_wait_for), not on a polling period.
+        self._arrivals = threading.Condition()
+        self._arrival_count = 0
         self._running = True
         self._last_scan_stamp: float | None = None
         self._newest_scan_stamp = float('-inf')
@@ -360,6 +365,7 @@ class SlamToolboxNode(LocalizationSupport, LifecycleNode):
         self.stats['scans_received'] += 1
         self._newest_scan_stamp = max(self._newest_scan_stamp,
                                       conv.stamp_to_seconds(msg.header.stamp))
+        self._arrived()  # a scan waiting for transforms may be too old now
         if self._paused:
             self.stats['scans_paused'] += 1
             return
@@ -384,6 +390,12 @@ class SlamToolboxNode(LocalizationSupport, LifecycleNode):
                              f'({t.header.frame_id} -> {t.child_frame_id})')
         return False
 
+    def _arrived(self) -> None:
+        """Wake a scan waiting in _wait_for: a transform or a newer scan came in."""
+        with self._arrivals:
+            self._arrival_count += 1
+            self._arrivals.notify_all()
+
     def _on_tf(self, msg: TFMessage) -> None:
         for t in msg.transforms:
             if not self._finite(t, '/tf'):
@@ -394,6 +406,7 @@ class SlamToolboxNode(LocalizationSupport, LifecycleNode):
                                   z_down(t.transform.rotation)):
                 self.get_logger().warning(
                     'time went backwards on /tf (a restarted recording?): TF buffer cleared')
+        self._arrived()
 
     def _on_tf_static(self, msg: TFMessage) -> None:
         for t in msg.transforms:
@@ -402,6 +415,7 @@ class SlamToolboxNode(LocalizationSupport, LifecycleNode):
             self.tf_buffer.add_static(t.header.frame_id, t.child_frame_id,
                                       conv.transform_pose2(t.transform),
                                       z_down(t.transform.rotation))
+        self._arrived()
 
     # -- the worker: scans through the Mapper ------------------------------------------------
 
@@ -430,19 +444,26 @@ class SlamToolboxNode(LocalizationSupport, LifecycleNode):
 
     def _wait_for(self, ready, stamp: float, timeout: float):
         """
-        Poll ready() until it returns a value, or give up after timeout.
+        Call ready() until it returns a value, or give up after timeout.
 
         The wait ends after timeout wall seconds, or as soon as the scan stream itself has
         moved more than timeout past the scan (the transform would be late anyway), so a
         queue of scans behind a gap in TF is dropped at once instead of one timeout each.
+        Between calls it sleeps until a transform or a scan arrives (at most ARRIVAL_POLL_S),
+        so a scan whose odometry comes a moment after it waits that moment only.
         """
         deadline = time.monotonic() + timeout
         while True:
+            with self._arrivals:
+                seen = self._arrival_count
             value = ready()
-            if (value is not None or time.monotonic() >= deadline or not self._running
+            left = deadline - time.monotonic()
+            if (value is not None or left <= 0.0 or not self._running
                     or self._newest_scan_stamp - stamp > timeout):
                 return value
-            time.sleep(0.005)
+            with self._arrivals:
+                self._arrivals.wait_for(lambda: self._arrival_count != seen,
+                                        timeout=min(left, ARRIVAL_POLL_S))
 
     def _process(self, msg: LaserScan) -> None:
         p = self.params
