@@ -137,6 +137,7 @@ class _Fold:
     edges: tuple[Edge, ...]
     prior: np.ndarray | None  # node 0's pose, when this fold holds node 0's prior
     robust_kernel: str | None
+    removals: tuple[int, ...] = ()  # iSAM2 slots of the factors of edges switched off
 
 
 class LocalIsam:
@@ -432,13 +433,14 @@ class PoseGraph:
         self.robust_kernel = robust_kernel
         self.solver = solver
         self.edges: list[Edge] = []  # the active edges, in the order they were added
-        self.removed: list[Edge] = []  # edges switched off by remove_edge
+        self.removed: list[Edge] = []  # edges switched off (switch_off, remove_edge)
         self._initial = gtsam.Values()
         # The child needs POSIX pipes handed down (pass_fds); elsewhere iSAM2 stays here.
         here = in_process or os.name != 'posix'
         self._isam: LocalIsam | IsamProcess = (LocalIsam() if here
                                                else IsamProcess(process_niceness))
         self._pending_graph = gtsam.NonlinearFactorGraph()
+        self._pending_removals: list[int] = []  # slots of edges switched off, not folded yet
         self._pending_poses: dict[int, np.ndarray] = {}  # new nodes' initial poses, by id
         self._n_nodes = 0
         self._folded = 0  # nodes folded into iSAM2
@@ -504,15 +506,30 @@ class PoseGraph:
         return edge
 
     def remove_edge(self, edge: Edge) -> None:
-        """Switch an edge off: its factor leaves iSAM2 and the graph (optimize() re-solves)."""
-        self.update()
+        """Switch an edge off: its factor leaves the graph and, on the next fold, iSAM2."""
+        self.update()  # the edge's factor is in iSAM2 then
+        self.switch_off(edge)
+
+    def switch_off(self, edge: Edge) -> None:
+        """
+        Switch a folded edge off: it leaves the graph now, and iSAM2 with the next fold.
+
+        The background loop closer calls it under the Mapper's lock, then takes the removal
+        with the pending nodes and edges (take_pending) and solves outside the lock, as
+        for a loop; optimize() and update() fold it too.
+        """
+        slot = self._isam_slot.get(id(edge))
+        if slot is None:
+            msg = f'edge {edge.a} -> {edge.b} is not in iSAM2 yet: fold it first (update())'
+            raise ValueError(msg)
         self.edges.remove(edge)
         if edge.kind == EDGE_LOOP:
             self._loops.remove(edge)
             self._loop_arrays = None
         self.removed.append(edge)
         del self._factors[id(edge)]
-        self._isam.update(remove=(self._isam_slot.pop(id(edge)),), relinearize=True)
+        del self._isam_slot[id(edge)]
+        self._pending_removals.append(slot)
 
     def loop_edges(self) -> list[Edge]:
         """Return the active loop edges in the order they were added (kept, not searched)."""
@@ -547,8 +564,10 @@ class PoseGraph:
         new nodes and edges gather in fresh pending containers.
         """
         taken = (_Fold(self._pending_graph, self._pending_poses, tuple(self._pending_edges),
-                       self._prior_pose, self.robust_kernel), self._n_nodes)
+                       self._prior_pose, self.robust_kernel, tuple(self._pending_removals)),
+                 self._n_nodes)
         self._prior_pose = None
+        self._pending_removals = []
         self._pending_poses = {}
         self._pending_edges = []
         self._pending_graph = gtsam.NonlinearFactorGraph()
@@ -559,8 +578,9 @@ class PoseGraph:
         fold, n_nodes = taken
         turn = n_nodes // RELINEARIZE_SKIP > self._folded // RELINEARIZE_SKIP
         self._folded = max(self._folded, n_nodes)
-        if fold.graph.size() or fold.poses:
-            slots, _ = self._isam.update(fold, relinearize=relinearize or turn)
+        if fold.graph.size() or fold.poses or fold.removals:
+            slots, _ = self._isam.update(fold, remove=fold.removals,
+                                         relinearize=relinearize or turn)
             first = 0 if fold.prior is None else 1  # the prior comes before the edges
             for position, edge in enumerate(fold.edges, start=first):
                 self._isam_slot[id(edge)] = slots[position]
@@ -599,7 +619,7 @@ class PoseGraph:
         """Return whether taken has loop edges and all agree with the current estimate."""
         poses = taken[0].poses
         loops = [edge for edge in taken[0].edges if edge.kind == EDGE_LOOP]
-        if not loops:
+        if not loops or taken[0].removals:  # an edge switched off moves what it held
             return False
         keys = np.array([e.a for e in loops] + [e.b for e in loops], dtype=np.int64)
         pending = np.array([int(k) in poses for k in keys], dtype=bool)
@@ -634,6 +654,7 @@ class PoseGraph:
         self._pending_edges = []
         self._pending_poses = {}
         self._prior_pose = None
+        self._pending_removals = []  # the iSAM2 that holds them is replaced below
         graph = gtsam.NonlinearFactorGraph()  # the prior, then every active edge in order
         graph.add(self._prior)
         for edge in self.edges:

@@ -12,7 +12,7 @@ import pytest
 from slam_py.core import kernels, loop_closer
 from slam_py.core.loop_closer import (LoopCloser, lower_thread_priority,
                                       thread_priority_unsupported)
-from slam_py.core.mapper import Mapper
+from slam_py.core.mapper import LoopJob, Mapper
 from slam_py.core.se2 import compose, inverse, relative
 from slam_py.graph import EDGE_LOOP
 from slam_py.params import make_params, SlamParams
@@ -77,6 +77,69 @@ def test_background_closer_run_after_each_scan_gives_the_inline_graph(drive, inl
     assert sum(len(o.records) for o in outcomes) == len(reference.loop_records)
     np.testing.assert_array_equal(mapper.map_to_odom, reference.map_to_odom)
     assert mapper.generation == reference.generation
+
+
+def force_a_false_loop(mapper, a: int = 10, b: int = 40):
+    """Add a loop edge claiming node b 1 m and 11 degrees off, as weak as the chain a..b."""
+    good = mapper.poses()
+    sequential = np.mean([np.diag(e.covariance) for e in mapper.graph.edges
+                          if e.kind != EDGE_LOOP], axis=0)
+    mapper.graph.add_edge(a, b, good[a], good[b] + np.array([1.0, 0.5, 0.2]),
+                          np.diag((b - a) * sequential), EDGE_LOOP)
+    mapper.adjacency[a].add(b)
+    mapper.adjacency[b].add(a)
+    return good
+
+
+@pytest.mark.parametrize('graph_process', [False, True], ids=['isam2 here', 'isam2 process'])
+def test_background_pruning_solves_outside_the_lock_as_inline(drive, graph_process):
+    """
+    The back-end's pruning in the loop closer: the same edge off, the same poses, bit for bit.
+
+    The edge is switched off under the lock and every re-solve runs outside it.
+    """
+    inline = Mapper(SlamParams())
+    background = Mapper(SlamParams(), background_loops=True, graph_process=graph_process)
+    lock = OwnedLock()
+    closer = LoopCloser(background, lock)
+    try:
+        for _, args in scans(drive):
+            inline.process_ranges(*args)
+            background.process_ranges(*args)
+            closer.run_all()
+        np.testing.assert_array_equal(background.poses(), inline.poses())
+        before = force_a_false_loop(inline)
+        force_a_false_loop(background)
+        newest = len(inline.nodes) - 1
+        inline.apply_poses(inline.graph.optimize())
+        assert np.abs(inline.poses() - before).max() > 0.1  # the false edge bends the map
+        inline.prune_loops(newest)
+
+        solved_under_lock, switched_outside = [], []
+        solve_taken, switch_off = background.graph.solve_taken, background.graph.switch_off
+
+        def solve(*args, **kwargs):
+            solved_under_lock.append(lock.held())
+            return solve_taken(*args, **kwargs)
+
+        def off(*args, **kwargs):
+            switched_outside.append(not lock.held())
+            return switch_off(*args, **kwargs)
+        background.graph.solve_taken, background.graph.switch_off = solve, off
+        with lock:
+            taken = background.graph.take_pending()
+        closer.solve(LoopJob(newest, 3.0), taken)
+        assert solved_under_lock == [False, False] and switched_outside == [False]
+        for mapper in (inline, background):
+            assert mapper.stats['loop_pruned'] == 1
+            assert (mapper.pruned_loops[0]['from'], mapper.pruned_loops[0]['to']) == (10, 40)
+            assert 40 not in mapper.adjacency[10]
+            assert np.abs(mapper.poses() - before).max() < 0.02  # unbent
+        np.testing.assert_array_equal(background.poses(), inline.poses())
+        assert consistent(background) == []
+    finally:
+        inline.close()
+        background.close()
 
 
 def test_scans_added_during_matches_and_solves_move_with_the_solve(drive, inline):

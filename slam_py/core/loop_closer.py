@@ -156,14 +156,7 @@ class LoopCloser:
                     m.loop_solved(job)
                     continue
                 taken = m.graph.take_pending()
-            began = time.perf_counter()
-            moved = m.prepare_poses(m.graph.solve_taken(taken))
-            solving += time.perf_counter() - began
-            with lock:
-                began = time.perf_counter()
-                m.apply_solved(moved)
-                m.loop_solved(job)
-                m.timing['background_apply'].append(time.perf_counter() - began)
+            solving += self.solve(job, taken)
         seconds = time.perf_counter() - started
         with lock:
             m.timing['background_loop_search'].append(seconds)
@@ -171,6 +164,35 @@ class LoopCloser:
             return LoopOutcome(node_id, tuple(m.loop_records[records:]),
                                tuple(m.pruned_loops[pruned:]), len(m.loop_queue), seconds,
                                solving)
+
+    def solve(self, job: LoopJob, taken: tuple) -> float:
+        """
+        Solve what an accepted loop called for, prune, and apply; return the seconds solving.
+
+        Each solve runs outside the lock and its poses are applied under it. With loop
+        verification the back-end's pruning follows (Mapper.prune_loops' steps): under the
+        lock the worst contradicted loop edge is switched off, and its re-solve runs outside
+        the lock like the loop's, so a scan never waits for a solve.
+
+        :param taken: the graph's take_pending(), taken under the lock.
+        """
+        m, lock = self.mapper, self.lock
+        solving = 0.0
+        while True:
+            began = time.perf_counter()
+            moved = m.prepare_poses(m.graph.solve_taken(taken))
+            solving += time.perf_counter() - began
+            with lock:
+                began = time.perf_counter()
+                m.apply_solved(moved)
+                pruned = m.params.loop_verification and m.switch_off_worst_loop(job.node_id)
+                if pruned:
+                    taken = m.graph.take_pending()  # with the removal
+                else:
+                    m.loop_solved(job, prune=False)
+                m.timing['background_apply'].append(time.perf_counter() - began)
+            if not pruned:
+                return solving
 
     def run_all(self) -> list[LoopOutcome]:
         """Run every queued loop search (tests and offline use); return their outcomes."""

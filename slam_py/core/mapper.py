@@ -593,10 +593,15 @@ class Mapper:
             return known
         return self._pair_agrees(node_id, other, pose, threshold, wide_query)
 
-    def loop_solved(self, job: LoopJob) -> None:
-        """After the solve the accepted loop called for (poses applied): prune, go on."""
+    def loop_solved(self, job: LoopJob, *, prune: bool = True) -> None:
+        """
+        After the solve the accepted loop called for (poses applied): prune, go on.
+
+        :param prune: run prune_loops (with loop_verification); False where the caller
+            pruned already (the background loop closer, which re-solves outside its lock).
+        """
         job.solve_due = False
-        if self.params.loop_verification:
+        if prune and self.params.loop_verification:
             self.prune_loops(job.node_id)
         newest = self.nodes[-1]
         self.map_to_odom = compose(newest.pose, inverse(newest.odom_pose))
@@ -799,26 +804,40 @@ class Mapper:
 
         A true loop agrees with the rest of the graph once it is solved; a false one that
         conflicts with other loops and links keeps a residual of decimetres or degrees.
+        The background loop closer runs the same steps with each re-solve outside its
+        lock (switch_off_worst_loop, then a solve as for a loop).
         """
+        self.graph.update()  # every loop edge in iSAM2 (a no-op after a solve)
+        while self.switch_off_worst_loop(node_id):
+            self.apply_poses(self.graph.optimize())
+
+    def switch_off_worst_loop(self, node_id: int) -> bool:
+        """
+        Switch off the loop edge the current poses contradict most, if one is past the limits.
+
+        Bookkeeping only: the edge leaves the graph, the adjacency and the loop edges at
+        once, and iSAM2 with the next solve (graph.switch_off). Returns whether one was.
+        """
+        loops = self.graph.loop_edges()
+        if not loops:
+            return False
         limits = np.array([self.params.loop_prune_residual_distance,
                            self.params.loop_prune_residual_angle])
-        while True:
-            loops = self.graph.loop_edges()
-            residuals = self.graph.loop_residuals(self._poses[:len(self.nodes)])
-            scores = (residuals / limits).max(axis=1) if len(loops) else np.zeros(0)
-            if not len(loops) or scores.max() <= 1.0:
-                return
-            k = int(np.argmax(scores))
-            worst, worst_residual = loops[k], residuals[k].tolist()
-            self.graph.remove_edge(worst)
-            self.adjacency[worst.a].discard(worst.b)
-            self.adjacency[worst.b].discard(worst.a)
-            self.stats['loop_pruned'] += 1
-            self.pruned_loops.append({'from': worst.a, 'to': worst.b, 'at_node': node_id,
-                                      'residual': worst_residual})
-            _LOG.info('loop edge %d -> %d switched off: residual %.3f m, %.3f rad',
-                      worst.a, worst.b, *worst_residual)
-            self.apply_poses(self.graph.optimize())
+        residuals = self.graph.loop_residuals(self._poses[:len(self.nodes)])
+        scores = (residuals / limits).max(axis=1)
+        if scores.max() <= 1.0:
+            return False
+        k = int(np.argmax(scores))
+        worst, worst_residual = loops[k], residuals[k].tolist()
+        self.graph.switch_off(worst)
+        self.adjacency[worst.a].discard(worst.b)
+        self.adjacency[worst.b].discard(worst.a)
+        self.stats['loop_pruned'] += 1
+        self.pruned_loops.append({'from': worst.a, 'to': worst.b, 'at_node': node_id,
+                                  'residual': worst_residual})
+        _LOG.info('loop edge %d -> %d switched off: residual %.3f m, %.3f rad',
+                  worst.a, worst.b, *worst_residual)
+        return True
 
     def apply_poses(self, poses: np.ndarray) -> None:
         """
