@@ -26,7 +26,8 @@ them; the scans are fed at --background-rate (40 Hz: a feed as fast as the scan 
 them holds the lock all the time and the loop closer never gets it). Per quarter: the ms
 per accepted scan (process_ranges with the wait for the lock, median, p95, max), the nodes,
 the loop edges accepted so far and the loop searches still queued at the quarter's end.
-After the last scan the queue is run to its end; then ATE, loop closures and peak RSS.
+After the last scan the queue is run to its end; then ATE, loop closures, peak RSS, and the
+loop closer's time per search solving outside the lock and applying solves under it.
 
 The live part runs the SLAM node (sync, in this process, launch-free) on the first scans of
 the same run, fed as fast as it keeps up: each scan (with its odometry on /tf) is published
@@ -37,11 +38,14 @@ closures at the quarter's end and the loop searches still queued behind the back
 closer; peak RSS of the node's process and of its iSAM2 process (the node solves in a
 process of its own: graph.IsamProcess). It is bounded by --live-nodes and --live-seconds;
 it needs ROS (run it through tools/isolated.sh, so that nothing leaves this machine).
+The scans are published by a feeder in a process of its own, as a laser driver is on a
+robot (--feeder here: in the node's process, where its publishing and callbacks share the
+node's interpreter and executor; both: one run each).
 
 Run: tools/isolated.sh .venv/bin/python bench/scale.py [--nodes N] [--seed S]
          [--live-nodes M] [--live-seconds T] [--part offline|background|live|both|all]
          [--background-rate HZ] [--transform-on-scan true|false|both]
-         [--solver process|here|both] [--niceness N [N ...]]
+         [--solver process|here|both] [--feeder process|here|both] [--niceness N [N ...]]
 
 --part both (the default) runs the offline and the live part; all runs the three.
 
@@ -195,6 +199,10 @@ def background(seq, rate: float, niceness: int) -> None:
         print(f'| {k + 1} | {hi:5d} | {_stats(ms[lo:hi])} | {loops_at[hi - 1]} | '
               f'{queued_at[hi - 1]} |')
     print(f'| all | {n:5d} | {_stats(ms)} | {loops_at[-1]} | {max(queued_at)} (peak) |')
+    for key, label in (('background_loop_solve', 'solves outside the lock'),
+                       ('background_apply', 'applying a solve, under the lock')):
+        print(f'# loop closer, {label}: ms median / p95 / max '
+              f'{_stats(np.array(mapper.timing.get(key, [])) * 1e3)}')
     print(f'# fed in {fed:.0f} s, queue run out at {wall:.0f} s; then ATE {ate:.3f} m, loop '
           f'closures {mapper.stats["loop_closures"]}, pruned {mapper.stats["loop_pruned"]}; '
           f'peak RSS {peak_rss_mb():.0f} MB (this process, every part run so far) + '
@@ -240,6 +248,9 @@ def main() -> None:
                         help='background_thread_niceness of the background and live parts; '
                              'several values run each part once per value (default: '
                              "the parameter's default)")
+    parser.add_argument('--feeder', choices=('process', 'here', 'both'), default='process',
+                        help="the live part's scan publisher: in a process of its own (as a "
+                             "laser driver is), in the node's process, or both runs")
     parser.add_argument('--solver', choices=('process', 'here', 'both'), default='both',
                         help="the live node's solver_process: iSAM2 in a process of its "
                              "own, in the node's process, or both runs, one after the other")
@@ -258,11 +269,12 @@ def main() -> None:
         for niceness in args.niceness:
             background(seq, args.background_rate, niceness)
     if args.part in ('live', 'both', 'all'):
-        for solver_process in _variants(args.solver):
-            for on_scan in _variants(args.transform_on_scan):
-                for niceness in args.niceness:
-                    live(seq, args.live_nodes, args.live_seconds, solver_process, on_scan,
-                         niceness)
+        for child_feeder in _variants(args.feeder):
+            for solver_process in _variants(args.solver):
+                for on_scan in _variants(args.transform_on_scan):
+                    for niceness in args.niceness:
+                        live(seq, args.live_nodes, args.live_seconds, solver_process, on_scan,
+                             niceness, child_feeder)
 
 
 def warm_up(seq, params: SlamParams, scans: int = 40) -> float:
@@ -332,24 +344,134 @@ class LiveRun:
     isam_peak_mb: float  # the node's iSAM2 process
 
 
+class ScanFeeder:
+    """
+    The live part's scan publisher, a ROS node of its own.
+
+    It publishes each scan with its odometry and waits for the map -> odom carrying its
+    stamp. It runs in the SLAM node's process (--feeder here: it shares that process's GIL and
+    executor) or in a process of its own (--feeder process, the default, as a robot's laser
+    driver is): feed_in_child.
+    """
+
+    START = 1.0  # the first scan's stamp, seconds
+
+    def __init__(self, context, model, topic: str, map_frame: str, odom_frame: str,
+                 base_frame: str, lead: float) -> None:
+        from rclpy import create_node
+        from sensor_msgs.msg import LaserScan
+        from slam_py.ros.common import TF_QOS, TF_STATIC_QOS
+        from tf2_msgs.msg import TFMessage
+        self.model, self.lead = model, lead
+        self.map_frame, self.odom_frame, self.base_frame = map_frame, odom_frame, base_frame
+        self.node = create_node('scale_feeder', context=context)
+        self.arrived: dict[float, float] = {}
+        self.wake = threading.Condition()
+        self.node.create_subscription(TFMessage, '/tf', self._on_tf, TF_QOS)
+        self.tf_pub = self.node.create_publisher(TFMessage, '/tf', TF_QOS)
+        self.static_pub = self.node.create_publisher(TFMessage, '/tf_static', TF_STATIC_QOS)
+        self.scan_pub = self.node.create_publisher(LaserScan, topic, 10)
+
+    def _on_tf(self, msg) -> None:
+        from slam_py.ros import conversions as conv
+        now = time.perf_counter()
+        for t in msg.transforms:
+            if t.header.frame_id == self.map_frame:
+                with self.wake:
+                    self.arrived.setdefault(
+                        round(conv.stamp_to_seconds(t.header.stamp) - self.lead, 6), now)
+                    self.wake.notify_all()
+
+    def wait_for_node(self, timeout: float = 30.0) -> bool:
+        """Wait until the SLAM node subscribes to the scans and /tf (DDS discovery)."""
+        deadline = time.perf_counter() + timeout
+        while time.perf_counter() < deadline:
+            if self.scan_pub.get_subscription_count() and self.tf_pub.get_subscription_count():
+                return True
+            time.sleep(0.05)
+        return False
+
+    def publish_static(self) -> None:
+        """Publish the laser's mount at the base's origin (on /tf_static, latched)."""
+        from slam_py.ros import conversions as conv
+        from tf2_msgs.msg import TFMessage
+        self.static_pub.publish(TFMessage(transforms=[conv.make_transform(
+            self.base_frame, 'laser', (0.0, 0.0, 0.0), conv.seconds_to_stamp(self.START))]))
+
+    def feed(self, stamp: float, odom, ranges) -> float | None:
+        """Publish one scan and its odometry; return the latency (s), None after 2 s."""
+        from sensor_msgs.msg import LaserScan
+        from slam_py.ros import conversions as conv
+        from std_msgs.msg import Header
+        from tf2_msgs.msg import TFMessage
+        m = self.model
+        t = round(self.START + float(stamp), 6)
+        ros_stamp = conv.seconds_to_stamp(t)
+        self.tf_pub.publish(TFMessage(transforms=[conv.make_transform(
+            self.odom_frame, self.base_frame, odom, ros_stamp)]))
+        scan = LaserScan(header=Header(stamp=ros_stamp, frame_id='laser'),
+                         angle_min=m.angle_min, angle_max=m.angle_max,
+                         angle_increment=m.angle_increment, range_min=m.range_min,
+                         range_max=m.range_max)
+        scan.ranges = np.where(np.isfinite(ranges), ranges, np.inf).astype(np.float32).tolist()
+        sent = time.perf_counter()
+        self.scan_pub.publish(scan)
+        with self.wake:
+            if not self.wake.wait_for(lambda: t in self.arrived, timeout=2.0):
+                return None
+            return self.arrived.pop(t) - sent
+
+
+def feed_in_child(conn, data_path: str, settings: dict) -> None:
+    """
+    Run the feeder in a process of its own (multiprocessing, spawned): scans from data_path.
+
+    Protocol over conn: 'ready' once its node is up, then it waits for 'go'; per scan it
+    sends the latency (s) or None; it stops at the last scan or on 'stop', then sends 'done'.
+    """
+    import rclpy
+    from rclpy.executors import SingleThreadedExecutor
+    from slam_py.sim.lidar import LidarModel
+    data = np.load(data_path)
+    context = rclpy.context.Context()
+    rclpy.init(context=context)
+    feeder = ScanFeeder(context, LidarModel(**settings.pop('model')), **settings)
+    executor = SingleThreadedExecutor(context=context)
+    executor.add_node(feeder.node)
+    spinner = threading.Thread(target=executor.spin, daemon=True)
+    spinner.start()
+    try:
+        feeder.publish_static()
+        conn.send('ready' if feeder.wait_for_node() else 'no SLAM node subscribed in 30 s')
+        if conn.recv() == 'go':
+            for stamp, odom, ranges in zip(data['stamps'], data['odom_poses'], data['ranges']):
+                if conn.poll() and conn.recv() == 'stop':
+                    break
+                conn.send(feeder.feed(stamp, odom, ranges))
+        conn.send('done')
+    finally:
+        executor.shutdown(timeout_sec=2.0)
+        spinner.join(timeout=10.0)
+        feeder.node.destroy_node()
+        context.try_shutdown()
+
+
 def feed_node(seq, max_nodes: int, max_seconds: float, solver_process: bool,
-              on_scan: bool, niceness: int) -> LiveRun:
+              on_scan: bool, niceness: int, child_feeder: bool = True) -> LiveRun:
     """
     Run the SLAM node in this process and feed it the run, each scan once the last is done.
 
     A scan is done when the map -> odom carrying its stamp arrives (the node publishes it
     as soon as the scan is mapped and every transform_publish_period, stamped
     transform_timeout ahead; --transform-on-scan false: on the period only), or after 2 s.
+    The feeder runs in a process of its own (child_feeder) or in this one (ScanFeeder).
     """
+    import multiprocessing
+    import tempfile
     import rclpy  # the live part alone needs ROS
     from rclpy.parameter import Parameter
     from rclpy.executors import SingleThreadedExecutor
-    from sensor_msgs.msg import LaserScan
-    from slam_py.ros import conversions as conv
-    from slam_py.ros.common import TF_QOS, TF_STATIC_QOS
     from slam_py.ros.node import SlamToolboxNode
-    from std_msgs.msg import Header
-    from tf2_msgs.msg import TFMessage
 
     context = rclpy.context.Context()
     rclpy.init(context=context)
@@ -357,62 +479,61 @@ def feed_node(seq, max_nodes: int, max_seconds: float, solver_process: bool,
         Parameter('solver_process', value=solver_process),
         Parameter('transform_publish_on_scan', value=on_scan),
         Parameter('background_thread_niceness', value=niceness)])
-    feeder = rclpy.create_node('scale_feeder', context=context)
-    lead = slam.params.transform_timeout
-    arrived: dict[float, float] = {}
-    wake = threading.Condition()
-
-    def on_tf(msg):
-        now = time.perf_counter()
-        for t in msg.transforms:
-            if t.header.frame_id == slam.params.map_frame:
-                with wake:
-                    arrived.setdefault(round(conv.stamp_to_seconds(t.header.stamp) - lead, 6),
-                                       now)
-                    wake.notify_all()
-
-    feeder.create_subscription(TFMessage, '/tf', on_tf, TF_QOS)
-    tf_pub = feeder.create_publisher(TFMessage, '/tf', TF_QOS)
-    static_pub = feeder.create_publisher(TFMessage, '/tf_static', TF_STATIC_QOS)
-    scan_pub = feeder.create_publisher(LaserScan, slam.params.scan_topic, 10)
+    p = slam.params
+    settings = {'topic': p.scan_topic, 'map_frame': p.map_frame, 'odom_frame': p.odom_frame,
+                'base_frame': p.base_frame, 'lead': p.transform_timeout}
     executor = SingleThreadedExecutor(context=context)
-    for node in (slam, feeder):
-        executor.add_node(node)
-    spinner = threading.Thread(target=executor.spin, daemon=True)
-    spinner.start()
-    base, odom_frame = slam.params.base_frame, slam.params.odom_frame
-    start = 1.0
-    static_pub.publish(TFMessage(transforms=[conv.make_transform(
-        base, 'laser', (0.0, 0.0, 0.0), conv.seconds_to_stamp(start))]))
-    time.sleep(1.0)  # discovery: the node hears the feeder
-    m = seq.model
+    executor.add_node(slam)
     latency, nodes, loops, queued = [], [], [], []
     missed = 0
     deadline = time.perf_counter() + max_seconds
-    for k in range(len(seq.stamps)):
-        if len(slam.mapper.nodes) >= max_nodes or time.perf_counter() > deadline:
-            break
-        t = round(start + float(seq.stamps[k]), 6)
-        stamp = conv.seconds_to_stamp(t)
-        tf_pub.publish(TFMessage(transforms=[conv.make_transform(
-            odom_frame, base, seq.odom_poses[k], stamp)]))
-        scan = LaserScan(header=Header(stamp=stamp, frame_id='laser'),
-                         angle_min=m.angle_min, angle_max=m.angle_max,
-                         angle_increment=m.angle_increment, range_min=m.range_min,
-                         range_max=m.range_max)
-        scan.ranges = np.where(np.isfinite(seq.ranges[k]), seq.ranges[k],
-                               np.inf).astype(np.float32).tolist()
-        sent = time.perf_counter()
-        scan_pub.publish(scan)
-        with wake:
-            got = wake.wait_for(lambda: t in arrived, timeout=2.0)
-        if not got:
+
+    def record(value) -> bool:
+        """Keep one scan's outcome; return whether the feed should go on."""
+        nonlocal missed
+        if value is None:
             missed += 1
-            continue
-        latency.append(arrived[t] - sent)
-        nodes.append(len(slam.mapper.nodes))
-        loops.append(slam.mapper.stats['loop_closures'])
-        queued.append(slam.loops_pending())
+        else:
+            latency.append(value)
+            nodes.append(len(slam.mapper.nodes))
+            loops.append(slam.mapper.stats['loop_closures'])
+            queued.append(slam.loops_pending())
+        return len(slam.mapper.nodes) < max_nodes and time.perf_counter() <= deadline
+
+    with tempfile.TemporaryDirectory() as folder:
+        child = None
+        if child_feeder:
+            data_path = os.path.join(folder, 'scans.npz')
+            np.savez(data_path, stamps=seq.stamps, odom_poses=seq.odom_poses,
+                     ranges=seq.ranges)
+            spawn = multiprocessing.get_context('spawn')
+            conn, child_conn = spawn.Pipe()
+            model = {f: getattr(seq.model, f) for f in seq.model.__dataclass_fields__}
+            child = spawn.Process(target=feed_in_child, daemon=True, args=(
+                child_conn, data_path, {**settings, 'model': model}))
+            child.start()
+        else:
+            feeder = ScanFeeder(context, seq.model, **settings)
+            executor.add_node(feeder.node)
+        spinner = threading.Thread(target=executor.spin, daemon=True)
+        spinner.start()
+        if child is not None:
+            if (state := conn.recv()) != 'ready':
+                raise RuntimeError(f'the feeder process: {state}')
+            time.sleep(1.0)  # discovery: the node hears the feeder's /tf_static too
+            conn.send('go')
+            stopped = False
+            while (item := conn.recv()) != 'done':
+                if not record(item) and not stopped:
+                    conn.send('stop')
+                    stopped = True
+            child.join(timeout=30.0)
+        else:
+            feeder.publish_static()
+            time.sleep(1.0)  # discovery: the node hears the feeder
+            for stamp, odom, ranges in zip(seq.stamps, seq.odom_poses, seq.ranges):
+                if not record(feeder.feed(stamp, odom, ranges)):
+                    break
     began = time.perf_counter()
     while slam.loops_pending() and time.perf_counter() - began < 600:
         time.sleep(0.05)
@@ -420,13 +541,14 @@ def feed_node(seq, max_nodes: int, max_seconds: float, solver_process: bool,
     with slam._mapper_lock:
         estimate = slam.mapper.poses()
         stamps = slam.mapper.stamps()
-    taken = np.searchsorted(np.round(start + seq.stamps, 6), np.round(stamps, 6))
+    taken = np.searchsorted(np.round(ScanFeeder.START + seq.stamps, 6), np.round(stamps, 6))
     ate = ate_rmse(estimate, seq.true_poses[taken]) if len(taken) else float('nan')
     isam_peak = process_peak_mb(slam.mapper.graph.isam_pid)
     executor.shutdown(timeout_sec=2.0)
     spinner.join(timeout=10.0)  # the nodes go only once the executor's thread is out of spin
-    for node in (feeder, slam):
-        node.destroy_node()
+    if not child_feeder:
+        feeder.node.destroy_node()
+    slam.destroy_node()
     context.try_shutdown()
     timing = {k: list(v) for k, v in slam.mapper.timing.items()}
     slam.mapper.close()  # its iSAM2 process ends before the next run
@@ -435,15 +557,18 @@ def feed_node(seq, max_nodes: int, max_seconds: float, solver_process: bool,
 
 
 def live(seq, max_nodes: int, max_seconds: float, solver_process: bool, on_scan: bool,
-         niceness: int) -> None:
+         niceness: int, child_feeder: bool = True) -> None:
     """Feed the run to the SLAM node as fast as it keeps up; print the latency table."""
     began = time.perf_counter()
-    run = feed_node(seq, max_nodes, max_seconds, solver_process, on_scan, niceness)
+    run = feed_node(seq, max_nodes, max_seconds, solver_process, on_scan, niceness,
+                    child_feeder)
     wall = time.perf_counter() - began
     n = len(run.latency)
     where = 'a process of its own' if solver_process else "the node's process"
     where += '' if on_scan else '; map -> odom on its timer only'  # transform_publish_on_scan
     where += f'; background threads at niceness {niceness}'  # background_thread_niceness
+    where += ('; scans published by a process of its own' if child_feeder
+              else "; scans published in the node's process")
     print(f'# live node (sync, background loop closer, iSAM2 in {where}): {n} scans fed in '
           f'{wall:.0f} s, '
           f'{run.nodes[-1] if n else 0} nodes; latency: scan published -> map -> odom '
