@@ -386,7 +386,9 @@ class ScanFeeder:
         """Wait until the SLAM node subscribes to the scans and /tf (DDS discovery)."""
         deadline = time.perf_counter() + timeout
         while time.perf_counter() < deadline:
-            if self.scan_pub.get_subscription_count() and self.tf_pub.get_subscription_count():
+            # /tf: the feeder's own subscription and the node's
+            if self.scan_pub.get_subscription_count() and \
+                    self.tf_pub.get_subscription_count() >= 2:
                 return True
             time.sleep(0.05)
         return False
@@ -512,22 +514,29 @@ def feed_node(seq, max_nodes: int, max_seconds: float, solver_process: bool,
             child = spawn.Process(target=feed_in_child, daemon=True, args=(
                 child_conn, data_path, {**settings, 'model': model}))
             child.start()
+            child_conn.close()  # this end is the child's: its exit reads as end of file here
         else:
             feeder = ScanFeeder(context, seq.model, **settings)
             executor.add_node(feeder.node)
         spinner = threading.Thread(target=executor.spin, daemon=True)
         spinner.start()
         if child is not None:
-            if (state := conn.recv()) != 'ready':
-                raise RuntimeError(f'the feeder process: {state}')
-            time.sleep(1.0)  # discovery: the node hears the feeder's /tf_static too
-            conn.send('go')
-            stopped = False
-            while (item := conn.recv()) != 'done':
-                if not record(item) and not stopped:
-                    conn.send('stop')
-                    stopped = True
-            child.join(timeout=30.0)
+            try:
+                if (state := conn.recv()) != 'ready':
+                    raise RuntimeError(f'the feeder process: {state}')
+                time.sleep(1.0)  # discovery: the node hears the feeder's /tf_static too
+                conn.send('go')
+                stopped = False
+                while (item := conn.recv()) != 'done':
+                    if not record(item) and not stopped:
+                        conn.send('stop')
+                        stopped = True
+            except EOFError:
+                raise RuntimeError('the feeder process ended without finishing') from None
+            finally:
+                child.join(timeout=30.0)
+                if child.is_alive():
+                    child.terminate()
         else:
             feeder.publish_static()
             time.sleep(1.0)  # discovery: the node hears the feeder

@@ -9,8 +9,10 @@ Karto's LinkInfo does). Between loop closures the graph grows incrementally in i
 iSAM2 with extra relinearisation steps or by a batch Levenberg-Marquardt solve of the whole
 graph (bench/slam.py compares them). Loop edges can carry a robust kernel
 (ceres_loss_function: HuberLoss, CauchyLoss), and an accepted edge can be switched off
-again (remove_edge): its factor leaves iSAM2 and the batch graph, which is how the Mapper's
-back-end drops a loop closure that the rest of the graph contradicts.
+again (switch_off, remove_edge): it leaves the graph at once and its factor leaves iSAM2 with
+the next fold (the background loop closer's solve, outside the Mapper's lock) and the batch
+graph, which is how the Mapper's back-end drops a loop closure that the rest of the graph
+contradicts.
 
 GTSAM's Python bindings hold the GIL for the whole of an iSAM2 update, so a solve on a
 background thread stalls every other thread of the process for its length (a 10,000-node

@@ -263,9 +263,9 @@ def test_readers_never_see_a_half_applied_update(drive, graph_process):
         setattr(owner, name, call)
 
     for name in ('_commit_poses', 'apply_solved', 'loop_pick', 'loop_finish', 'loop_solved',
-                 'process_ranges'):
+                 'switch_off_worst_loop', 'process_ranges'):
         guarded(mapper, name)
-    for name in ('add_node', 'add_measured_edge', 'remove_edge', 'take_pending',
+    for name in ('add_node', 'add_measured_edge', 'remove_edge', 'switch_off', 'take_pending',
                  'move_pending'):
         guarded(mapper.graph, name)
     closer = LoopCloser(mapper, lock)
