@@ -3,9 +3,9 @@ The mapper lock held while the back-end switches off a false loop edge, as the m
 
 A street walk (sim.scenarios.street_walk) is mapped with the node's split (a background
 Mapper, its LoopCloser stepped every 8 scans, iSAM2 in a child process) up to --nodes
-nodes; then, --edges times, a false loop edge is forced between two nodes 30 apart (1 m and
-11 degrees off, weighted like the 30 sequential edges between them), solved, and switched
-off by the back-end. Two ways, each on a map of its own:
+nodes; then, --edges times, a false loop edge is forced between two nodes 30 apart
+(sim.faults.force_false_loop: 1 m and 11 degrees off, weighted like the 30 sequential edges
+between them), solved, and switched off by the back-end. Two ways, each on a map of its own:
 
 - inline: the solve outside the lock, then Mapper.prune_loops under it (the offline
   replay's steps, and the node's loop closer's before the re-solve moved out of the lock);
@@ -31,8 +31,8 @@ import time
 import numpy as np
 from slam_py.core.loop_closer import LoopCloser
 from slam_py.core.mapper import LoopJob, Mapper
-from slam_py.graph import EDGE_LOOP
 from slam_py.params import make_params
+from slam_py.sim.faults import force_false_loop
 from slam_py.sim.scenarios import geometry_of, street_walk
 
 
@@ -69,17 +69,6 @@ def build(seq, params, nodes: int):
             break
     closer.run_all()
     return mapper, lock, closer
-
-
-def force_false_loop(mapper, a: int, b: int) -> None:
-    """Add a loop edge a -> b 1 m and 11 degrees off, as weak as the chain between them."""
-    poses = mapper.poses()
-    chain = np.mean([np.diag(e.covariance) for e in mapper.graph.edges
-                     if e.kind != EDGE_LOOP], axis=0)
-    mapper.graph.add_edge(a, b, poses[a], poses[b] + np.array([1.0, 0.5, 0.2]),
-                          np.diag((b - a) * chain), EDGE_LOOP)
-    mapper.adjacency[a].add(b)
-    mapper.adjacency[b].add(a)
 
 
 def prune(way: str, mapper, lock, closer) -> None:

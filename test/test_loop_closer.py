@@ -16,6 +16,7 @@ from slam_py.core.mapper import LoopJob, Mapper
 from slam_py.core.se2 import compose, inverse, relative
 from slam_py.graph import EDGE_LOOP
 from slam_py.params import make_params, SlamParams
+from slam_py.sim.faults import force_false_loop
 from slam_py.sim.lidar import SCAN_360
 from slam_py.sim.metrics import ate_rmse
 from slam_py.sim.scenarios import building_loop, geometry_of
@@ -79,18 +80,6 @@ def test_background_closer_run_after_each_scan_gives_the_inline_graph(drive, inl
     assert mapper.generation == reference.generation
 
 
-def force_a_false_loop(mapper, a: int = 10, b: int = 40):
-    """Add a loop edge claiming node b 1 m and 11 degrees off, as weak as the chain a..b."""
-    good = mapper.poses()
-    sequential = np.mean([np.diag(e.covariance) for e in mapper.graph.edges
-                          if e.kind != EDGE_LOOP], axis=0)
-    mapper.graph.add_edge(a, b, good[a], good[b] + np.array([1.0, 0.5, 0.2]),
-                          np.diag((b - a) * sequential), EDGE_LOOP)
-    mapper.adjacency[a].add(b)
-    mapper.adjacency[b].add(a)
-    return good
-
-
 @pytest.mark.parametrize('graph_process', [False, True], ids=['isam2 here', 'isam2 process'])
 def test_background_pruning_solves_outside_the_lock_as_inline(drive, graph_process):
     """
@@ -108,8 +97,8 @@ def test_background_pruning_solves_outside_the_lock_as_inline(drive, graph_proce
             background.process_ranges(*args)
             closer.run_all()
         np.testing.assert_array_equal(background.poses(), inline.poses())
-        before = force_a_false_loop(inline)
-        force_a_false_loop(background)
+        before = force_false_loop(inline, 10, 40)
+        force_false_loop(background, 10, 40)
         newest = len(inline.nodes) - 1
         inline.apply_poses(inline.graph.optimize())
         assert np.abs(inline.poses() - before).max() > 0.1  # the false edge bends the map

@@ -14,6 +14,7 @@ from slam_py.core.scan import scan_to_points
 from slam_py.core.se2 import compose, pose_difference, relative, transform_points
 from slam_py.graph import EDGE_LOOP, EDGE_SEQUENTIAL, PoseGraph
 from slam_py.params import SlamParams
+from slam_py.sim.faults import force_false_loop
 from slam_py.sim.lidar import cast, SCAN_360
 from slam_py.sim.metrics import (ate_rmse, edge_disputed, edge_errors, false_edges,
                                  reference_disagrees, revisits, unclosed)
@@ -183,16 +184,10 @@ def test_back_end_switches_off_a_contradicted_loop_edge():
     truth = seq.true_poses[taken]
     loops_before = len(mapper.loop_edges())
     assert loops_before >= 1
-    good = mapper.poses()
     # Node 40 claimed to be 1 m and 11 degrees from where node 10 sees it, by a match as
     # weak as the 30 sequential edges between them together: the graph cannot bend to it.
     a, b = 10, 40
-    claim = good[b] + np.array([1.0, 0.5, 0.2])
-    sequential = np.mean([np.diag(e.covariance) for e in mapper.graph.edges
-                          if e.kind == EDGE_SEQUENTIAL], axis=0)
-    mapper.graph.add_edge(a, b, good[a], claim, np.diag((b - a) * sequential), EDGE_LOOP)
-    mapper.adjacency[a].add(b)
-    mapper.adjacency[b].add(a)
+    force_false_loop(mapper, a, b)
     mapper.apply_poses(mapper.graph.optimize())
     assert ate_rmse(mapper.poses(), truth) > 0.1  # the map is folded
     mapper.prune_loops(len(mapper.nodes) - 1)
