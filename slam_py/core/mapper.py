@@ -865,8 +865,8 @@ class Mapper:
         positions = self._reference_positions(ids, moved)
         # the whole range's nodes, moved or not: one slice assignment under the lock
         nodes = self.nodes[start:start + len(poses)]
-        for k, i, pose in zip(rows.tolist(), ids.tolist(), moved):
-            nodes[k] = self.nodes[i].moved(pose)
+        for k, pose in zip(rows.tolist(), moved):
+            nodes[k] = nodes[k].moved(pose)
         return MovedNodes(ids, moved, positions, nodes, start, start + len(poses),
                           poses[-1].copy() if len(poses) else None)
 
