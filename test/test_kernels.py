@@ -251,6 +251,129 @@ def test_point_to_line_system_matches_twin():
     assert total == pytest.approx((want_r[use] ** 2).sum()) and used == use.sum()
 
 
+def eigen_twin_check(matrix):
+    """Assert symmetric_eigen's values and vectors against numpy's eigh."""
+    values, vectors = kernels.symmetric_eigen(matrix)
+    np.testing.assert_allclose(np.sort(values), np.linalg.eigh(matrix)[0],
+                               atol=1e-12 * max(1.0, np.abs(matrix).max()))
+    np.testing.assert_allclose(vectors.T @ vectors, np.eye(len(matrix)), atol=1e-12)
+    np.testing.assert_allclose(vectors @ np.diag(values) @ vectors.T, matrix,
+                               atol=1e-12 * max(1.0, np.abs(matrix).max()))
+
+
+def test_symmetric_eigen_matches_numpy():
+    """Jacobi's eigen-pairs agree with LAPACK's, on ill-scaled, singular and diagonal input."""
+    rng = np.random.default_rng(11)
+    for n in (2, 3):
+        for _ in range(50):
+            a = rng.normal(size=(n, n)) * rng.choice([1e-4, 1.0, 1e4], size=(n, n))
+            eigen_twin_check(a @ a.T)
+        eigen_twin_check(np.diag(rng.uniform(0.0, 5.0, n)))
+        eigen_twin_check(np.zeros((n, n)))
+    line = np.array([1.0, 2.0, 0.5])
+    eigen_twin_check(np.outer(line, line))  # rank one: two zero eigenvalues
+
+
+def refine_passes_twin(hits, slots, moments, origin, size, nx, ny, start, low, high, scale,
+                       max_gate, min_gate, heading, associations, min_points, min_neighbours,
+                       line_ratio, gate_deviations, degenerate_ratio, slack, converged):
+    """Run the refinement's passes in numpy, as core/refine.py ran them before the kernel."""
+    def solve(hessian, gradient, scale):
+        scaled_h = hessian / np.outer(scale, scale)
+        values, vectors = np.linalg.eigh(scaled_h)
+        keep = values > degenerate_ratio * max(values[-1], 0.0)
+        if values[-1] <= 0.0:
+            return np.zeros(len(gradient)), True
+        coefficients = (vectors[:, keep].T @ (gradient / scale)) / values[keep]
+        return -(vectors[:, keep] @ coefficients) / scale, not bool(keep.all())
+
+    def covariance(hessian, variance, scale):
+        values, vectors = np.linalg.eigh(hessian / np.outer(scale, scale))
+        keep = values > degenerate_ratio * max(values[-1], 0.0)
+        inverse = (vectors[:, keep] / values[keep]) @ vectors[:, keep].T
+        return variance * inverse / np.outer(scale, scale)
+
+    offset = np.zeros(3)
+    gate = max_gate
+    for _ in range(associations):
+        pose = start + offset
+        c, s = np.cos(pose[2]), np.sin(pose[2])
+        queries = hits @ np.array([[c, s], [-s, c]]) + pose[:2]
+        centres, normals, found = lines_twin_from_bins(slots, moments, origin, size, nx, ny,
+                                                       queries, min_neighbours, line_ratio)
+        residuals = kernels.point_to_line_system(hits, *pose, centres, normals, found)[0]
+        inside = np.abs(residuals[found])
+        inside = inside[inside <= gate]
+        if len(inside) >= min_points:
+            gate = min(max(gate_deviations * 1.4826 * float(np.median(inside)), min_gate), gate)
+        use = found & (np.abs(residuals) <= gate)
+        _, hessian, gradient, total, used = kernels.point_to_line_system(
+            hits, *pose, centres, normals, use)
+        if used < min_points:
+            return False, None, None, used, True
+        if heading:
+            step, degenerate = solve(hessian, gradient, scale)
+        else:
+            step, degenerate = solve(hessian[:2, :2], gradient[:2], scale[:2])
+            step = np.append(step, 0.0)
+        free = offset + step
+        moved = np.clip(free, slack * low, slack * high)
+        done = np.abs((moved - offset) * scale).max() < converged
+        offset = moved
+        if done:
+            break
+    fitted = np.zeros((3, 3))
+    if heading:
+        fitted = covariance(hessian, total / (used - 3), scale)
+    else:
+        fitted[:2, :2] = covariance(hessian[:2, :2], total / (used - 2), scale[:2])
+    return True, free, fitted, used, degenerate
+
+
+def lines_twin_from_bins(slots, moments, origin, size, nx, ny, queries, min_count, max_ratio):
+    """Return local_lines' result (its own twin is test_local_lines_matches_twin)."""
+    return kernels.local_lines(slots, moments, origin[0], origin[1], size, nx, ny,
+                               np.ascontiguousarray(queries), min_count, max_ratio)
+
+
+@pytest.mark.parametrize('heading', [True, False])
+def test_refine_passes_matches_twin(heading):
+    """Pose offset, covariance, points used and degeneracy as the numpy passes give them."""
+    from slam_py.core import refine
+    rng = np.random.default_rng(12)
+    t = rng.uniform(0.0, 6.0, 900)
+    room = np.concatenate([np.stack([t, 0.0 * t], 1), np.stack([0.0 * t, t], 1),
+                           np.stack([t, 0.4 * t + 2.0], 1)])[rng.permutation(2700)][:1200]
+    corridor = np.concatenate([np.stack([t, 0.0 * t], 1), np.stack([t, 0.0 * t + 2.0], 1)])
+    checked = 0
+    for walls, degenerate in ((room, False), (corridor, True)):
+        walls = walls + rng.normal(0.0, 0.004, walls.shape)
+        for _ in range(10):
+            truth = np.array([rng.uniform(1.0, 2.0), rng.uniform(0.5, 1.0),
+                              rng.normal(0.0, 0.1)])
+            c, s = np.cos(truth[2]), np.sin(truth[2])
+            inside = walls[(walls[:, 0] > 0.5) & (walls[:, 0] < 5.5)][::2]
+            hits = (inside - truth[:2]) @ np.array([[c, -s], [s, c]])
+            hits = np.ascontiguousarray(hits + rng.normal(0.0, 0.005, hits.shape))
+            start = truth + rng.normal(0.0, [0.01, 0.01, 0.003])
+            low, high = np.array([-0.03, -0.03, -0.01]), np.array([0.03, 0.03, 0.01])
+            lines = refine.LineReference(walls, hits, 0.5)
+            scale = np.array([1.0, 1.0, 2.0])
+            args = (hits, lines.slots, lines.moments, lines.origin, refine.BIN_SIZE,
+                    *lines.shape, start, low, high, scale, 0.1, 0.01, heading,
+                    refine.ASSOCIATIONS, refine.MIN_POINTS, refine.MIN_NEIGHBOURS,
+                    refine.LINE_RATIO, refine.GATE_DEVIATIONS, refine.DEGENERATE, refine.SLACK,
+                    refine.CONVERGED)
+            got = kernels.refine_passes(*args[:3], args[3][0], args[3][1], *args[4:])
+            want = refine_passes_twin(*args)
+            assert got[0] == want[0] and got[3] == want[3] and got[4] == want[4]
+            assert got[4] == degenerate  # a corridor's axis is dropped, with or without heading
+            np.testing.assert_allclose(got[1], want[1], atol=1e-9)
+            np.testing.assert_allclose(got[2], want[2], rtol=1e-6, atol=1e-15)
+            checked += 1
+    assert checked == 20
+
+
 def _brute_window(grid, rows, cols, row0, col0, step, n_pos):
     """Numpy twin of the exhaustive window: every angle and position's grid sum."""
     height, width = grid.shape

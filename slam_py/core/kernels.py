@@ -543,3 +543,159 @@ def point_to_line_system(hits, x, y, theta, centres, normals, use):
         total += r * r
         used += 1
     return residuals, hessian, gradient, total, used
+
+
+@numba.njit(cache=True, nogil=True)
+def symmetric_eigen(matrix):
+    """
+    Return the eigenvalues and eigenvectors (columns) of a small symmetric matrix.
+
+    Cyclic Jacobi rotations (Golub and Van Loan, section 8.5): each rotation zeroes one
+    off-diagonal pair; sweeps run until the off-diagonal part is negligible. For the 2 x 2
+    and 3 x 3 normal equations of the refinement, without LAPACK (numba's np.linalg needs
+    SciPy). The values are in no particular order.
+    """
+    n = matrix.shape[0]
+    m = matrix.copy()
+    vectors = np.eye(n)
+    for _ in range(32):
+        off = 0.0
+        total = 0.0
+        for p in range(n):
+            for q in range(n):
+                total += m[p, q] * m[p, q]
+                if p != q:
+                    off += m[p, q] * m[p, q]
+        if off <= 1e-30 * total:
+            break
+        for p in range(n - 1):
+            for q in range(p + 1, n):
+                if m[p, q] == 0.0:
+                    continue
+                theta = (m[q, q] - m[p, p]) / (2.0 * m[p, q])
+                t = 1.0 / (abs(theta) + np.sqrt(theta * theta + 1.0))
+                if theta < 0.0:
+                    t = -t
+                c = 1.0 / np.sqrt(t * t + 1.0)
+                s = t * c
+                for k in range(n):  # m <- m J, with J's (p, p), (p, q), (q, p), (q, q)
+                    mkp = m[k, p]
+                    mkq = m[k, q]
+                    m[k, p] = c * mkp - s * mkq
+                    m[k, q] = s * mkp + c * mkq
+                for k in range(n):  # m <- J^T m
+                    mpk = m[p, k]
+                    mqk = m[q, k]
+                    m[p, k] = c * mpk - s * mqk
+                    m[q, k] = s * mpk + c * mqk
+                for k in range(n):
+                    vkp = vectors[k, p]
+                    vkq = vectors[k, q]
+                    vectors[k, p] = c * vkp - s * vkq
+                    vectors[k, q] = s * vkp + c * vkq
+    values = np.empty(n)
+    for k in range(n):
+        values[k] = m[k, k]
+    return values, vectors
+
+
+@numba.njit(cache=True, nogil=True)
+def _observed_solve(hessian, gradient, scale, dims, degenerate_ratio, covariance_scale):
+    """
+    Solve the first dims rows of H step = -g in the observed directions (refine_passes).
+
+    H and g are scaled by scale (theta in metres); eigen-directions with an eigenvalue below
+    degenerate_ratio of the largest are dropped. Returns (step (3,), dropped any,
+    covariance_scale * H^-1 over the observed directions (3, 3), zero elsewhere).
+    """
+    scaled = np.empty((dims, dims))
+    for p in range(dims):
+        for q in range(dims):
+            scaled[p, q] = hessian[p, q] / (scale[p] * scale[q])
+    values, vectors = symmetric_eigen(scaled)
+    largest = max(values.max(), 0.0)
+    step = np.zeros(3)
+    inverse = np.zeros((3, 3))
+    if largest <= 0.0:
+        return step, True, inverse
+    dropped = False
+    for k in range(dims):
+        if values[k] <= degenerate_ratio * largest:
+            dropped = True
+            continue
+        along = 0.0
+        for p in range(dims):
+            along += vectors[p, k] * gradient[p] / scale[p]
+        for p in range(dims):
+            step[p] -= vectors[p, k] * along / values[k] / scale[p]
+            for q in range(dims):
+                inverse[p, q] += (covariance_scale * vectors[p, k] * vectors[q, k]
+                                  / values[k] / (scale[p] * scale[q]))
+    return step, dropped, inverse
+
+
+@numba.njit(cache=True, nogil=True)
+def refine_passes(hits, slots, moments, origin_x, origin_y, size, nx, ny, start, low, high,
+                  scale, max_gate, min_gate, heading, associations, min_points,
+                  min_neighbours, line_ratio, gate_deviations, degenerate_ratio, slack,
+                  converged):
+    """
+    Run the refinement's pairing and Gauss-Newton passes (core/refine.py, Censi 2008).
+
+    Each pass pairs every point with the line of the reference points around it at the
+    current pose (local_lines), sets the residual gate to gate_deviations robust deviations
+    (1.4826 * the median of |r| within the last gate, never below min_gate nor above the
+    last gate), and takes one Gauss-Newton step on the gated point-to-line residuals,
+    unobserved directions dropped; the offset may roam slack boxes wide. heading False
+    holds start's heading (x and y alone).
+
+    :returns: (ok: enough points were paired on every pass, free: the last pass's offset
+        from start before the box (3,), covariance: the residual variance times H^-1 over
+        the observed directions (3, 3), used: points in the last system, degenerate: some
+        direction was dropped in the last solve).
+    """
+    dims = 3 if heading else 2
+    offset = np.zeros(3)
+    free = np.zeros(3)
+    pose = np.empty(3)
+    queries = np.empty_like(hits)
+    gate = max_gate
+    hessian = np.zeros((3, 3))
+    total = 0.0
+    used = 0
+    dropped = False
+    for _ in range(associations):
+        for d in range(3):
+            pose[d] = start[d] + offset[d]
+        c = np.cos(pose[2])
+        s = np.sin(pose[2])
+        for i in range(hits.shape[0]):
+            queries[i, 0] = pose[0] + c * hits[i, 0] - s * hits[i, 1]
+            queries[i, 1] = pose[1] + s * hits[i, 0] + c * hits[i, 1]
+        centres, normals, found = local_lines(slots, moments, origin_x, origin_y, size, nx, ny,
+                                              queries, min_neighbours, line_ratio)
+        residuals = point_to_line_system(hits, pose[0], pose[1], pose[2], centres, normals,
+                                         found)[0]
+        inside = np.abs(residuals[found])
+        inside = inside[inside <= gate]
+        if inside.shape[0] >= min_points:
+            deviation = 1.4826 * np.median(inside)
+            gate = min(max(gate_deviations * deviation, min_gate), gate)
+        use = found & (np.abs(residuals) <= gate)
+        _, hessian, gradient, total, used = point_to_line_system(
+            hits, pose[0], pose[1], pose[2], centres, normals, use)
+        if used < min_points:
+            return False, free, np.zeros((3, 3)), used, True
+        step, dropped, _ = _observed_solve(hessian, gradient, scale, dims, degenerate_ratio,
+                                           1.0)
+        largest = 0.0
+        for d in range(3):
+            free[d] = offset[d] + step[d]
+            moved = min(max(free[d], slack * low[d]), slack * high[d])
+            largest = max(largest, abs((moved - offset[d]) * scale[d]))
+            offset[d] = moved
+        if largest < converged:
+            break
+    covariance = _observed_solve(hessian, np.zeros(3), scale, dims, degenerate_ratio,
+                                 total / (used - dims))[2]
+    return True, free, covariance, used, dropped

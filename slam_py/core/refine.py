@@ -39,7 +39,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from slam_py.core.kernels import bin_moments, local_lines, point_to_line_system
+from slam_py.core.kernels import bin_moments, local_lines, refine_passes
 from slam_py.core.se2 import transform_points, wrap_angle
 
 BIN_SIZE = 0.1  # m: a line is fitted to the reference points of the 3 x 3 bins around
@@ -146,77 +146,24 @@ def refine_pose(hits: np.ndarray, reference: np.ndarray, start: np.ndarray,
 
 def _passes(hits, lines, start, low, high, scale, max_gate, min_gate,
             heading: bool) -> Refinement | None:
-    """Run the pairing and Gauss-Newton passes; heading False holds start's heading."""
-    offset = np.zeros(3)
-    gate = max_gate
-    for _ in range(ASSOCIATIONS):
-        # Censi 2008: pair every point with a line at the current pose, then one
-        # Gauss-Newton step on the point-to-line distances (the problem is nearly linear).
-        pose = start + offset
-        centres, normals, found = lines.lines(transform_points(pose, hits))
-        residuals = point_to_line_system(hits, *pose, centres, normals, found)[0]
-        gate = _robust_gate(residuals[found], gate, min_gate)
-        use = found & (np.abs(residuals) <= gate)
-        _, hessian, gradient, total, used = point_to_line_system(hits, *pose, centres, normals,
-                                                                 use)
-        if used < MIN_POINTS:
-            return None
-        if heading:
-            step, degenerate = _solve(hessian, gradient, scale)
-        else:  # x and y alone: the heading's row and column left out
-            step, degenerate = _solve(hessian[:2, :2], gradient[:2], scale[:2])
-            step = np.append(step, 0.0)
-        free = offset + step
-        moved = np.clip(free, SLACK * low, SLACK * high)
-        done = np.abs((moved - offset) * scale).max() < CONVERGED
-        offset = moved
-        if done:
-            break
+    """Run the pairing and Gauss-Newton passes (kernels.refine_passes); heading False holds it."""
+    ok, free, fitted, used, degenerate = refine_passes(
+        hits, lines.slots, lines.moments, lines.origin[0], lines.origin[1], BIN_SIZE,
+        *lines.shape, np.asarray(start, dtype=float), np.asarray(low, dtype=float),
+        np.asarray(high, dtype=float), scale, max_gate, min_gate, heading, ASSOCIATIONS,
+        MIN_POINTS, MIN_NEIGHBOURS, LINE_RATIO, GATE_DEVIATIONS, DEGENERATE, SLACK, CONVERGED)
+    if not ok:
+        return None
     # The result is put back in the box; where the box held it, the error is at least the
     # way to the free optimum.
     offset = np.clip(free, low, high)
     held = free - offset
-    if heading:
-        fitted = _covariance(hessian, total / (used - 3), scale)
-    else:
-        fitted = np.zeros((3, 3))
-        fitted[:2, :2] = _covariance(hessian[:2, :2], total / (used - 2), scale[:2])
     covariance = fitted + np.outer(held, held) + np.diag(MIN_VARIANCE)
     pose = start + offset
     pose[2] = wrap_angle(pose[2])
     excess = float(np.max(np.abs(held) / np.maximum(0.5 * (high - low), 1e-12)))
-    return Refinement(pose, covariance, int(used), degenerate, bool(np.any(held != 0.0)),
+    return Refinement(pose, covariance, int(used), bool(degenerate), bool(np.any(held != 0.0)),
                       excess)
-
-
-def _robust_gate(residuals: np.ndarray, gate: float, min_gate: float) -> float:
-    """Return the next gate: three robust deviations (MAD) of the residuals within it."""
-    inside = np.abs(residuals[np.abs(residuals) <= gate])
-    if len(inside) < MIN_POINTS:
-        return gate
-    deviation = 1.4826 * float(np.median(inside))
-    return float(min(max(GATE_DEVIATIONS * deviation, min_gate), gate))
-
-
-def _solve(hessian: np.ndarray, gradient: np.ndarray, scale: np.ndarray):
-    """Return the Gauss-Newton step with unobserved directions dropped, and if any were."""
-    scaled_h = hessian / np.outer(scale, scale)
-    values, vectors = np.linalg.eigh(scaled_h)
-    keep = values > DEGENERATE * max(values[-1], 0.0)
-    if values[-1] <= 0.0:
-        return np.zeros(len(gradient)), True
-    scaled_g = gradient / scale
-    coefficients = (vectors[:, keep].T @ scaled_g) / values[keep]
-    return -(vectors[:, keep] @ coefficients) / scale, not bool(keep.all())
-
-
-def _covariance(hessian: np.ndarray, variance: float, scale: np.ndarray) -> np.ndarray:
-    """Return variance * H^-1, observed directions only (the others are left at zero)."""
-    scaled_h = hessian / np.outer(scale, scale)
-    values, vectors = np.linalg.eigh(scaled_h)
-    keep = values > DEGENERATE * max(values[-1], 0.0)
-    inverse = (vectors[:, keep] / values[keep]) @ vectors[:, keep].T
-    return variance * inverse / np.outer(scale, scale)
 
 
 def bounds_around_coarse(coarse_pose: np.ndarray, start: np.ndarray, resolution: float,
