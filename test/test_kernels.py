@@ -66,6 +66,22 @@ def test_smear_points_matches_twin():
     np.testing.assert_array_equal(grid, smear_twin((40, 30), rows, cols, kernel))
 
 
+def test_smeared_lookup_matches_twin():
+    """The lookup grid of the reference points within the range threshold, smeared."""
+    from slam_py.core.grid import karto_round
+    rng = np.random.default_rng(5)
+    kernel = rng.integers(0, 100, (7, 7)).astype(np.uint8)
+    kernel[3, 3] = kernels.OCCUPIED
+    reference = rng.uniform(-1.0, 1.5, (400, 2))
+    centre, threshold, origin, res = np.array([0.2, 0.1]), 0.9, np.array([-0.6, -0.7]), 0.05
+    near = reference[np.all(np.abs(reference - centre) <= threshold, axis=1)]
+    cells = karto_round((near - origin) / res)
+    want = smear_twin((30, 26), cells[:, 1], cells[:, 0], kernel)
+    got = kernels.smeared_lookup(reference, *centre, threshold, *origin, res, 30, 26, kernel)
+    assert 0 < len(near) < len(reference)
+    np.testing.assert_array_equal(got, want)
+
+
 def correlate_twin(grid, offset_rows, offset_cols, row0, col0, step, ny, nx):
     out = np.zeros((offset_rows.shape[0], ny, nx), dtype=np.int64)
     for a in range(offset_rows.shape[0]):

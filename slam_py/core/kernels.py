@@ -96,6 +96,34 @@ def smear_points(grid, rows, cols, kernel):
             np.maximum(row, kernel[kr + half, k_lo:k_hi], row)
 
 
+@numba.njit(cache=True, nogil=True)
+def smeared_lookup(reference, centre_x, centre_y, range_threshold, origin_x, origin_y,
+                   resolution, height, width, kernel):
+    """
+    Return the matcher's lookup grid: the reference points near the centre, smeared.
+
+    A zeroed uint8 grid with smear_points stamped at the cell of every reference point
+    within range_threshold of the centre (per axis, Karto's grid ROI); a point's cell is
+    Karto's round of (point - origin) / resolution.
+
+    Allocating and zeroing the grid (millions of cells at 1 cm) here, not in numpy, runs
+    without the GIL.
+    """
+    grid = np.zeros((height, width), dtype=np.uint8)
+    rows = np.empty(reference.shape[0], dtype=np.int64)
+    cols = np.empty(reference.shape[0], dtype=np.int64)
+    kept = 0
+    for i in range(reference.shape[0]):
+        x = reference[i, 0]
+        y = reference[i, 1]
+        if abs(x - centre_x) <= range_threshold and abs(y - centre_y) <= range_threshold:
+            cols[kept] = int(np.floor((x - origin_x) / resolution + 0.5))
+            rows[kept] = int(np.floor((y - origin_y) / resolution + 0.5))
+            kept += 1
+    smear_points(grid, rows[:kept], cols[:kept], kernel)
+    return grid
+
+
 @numba.njit(cache=True, nogil=True, inline='always')
 def _window_sums(grid, offset_rows, offset_cols, a, row0, col0, step, ny, nx, acc):
     """Add angle a's window sums into acc (ny, nx): correlate_sliced's loop for one angle."""

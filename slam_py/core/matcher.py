@@ -41,7 +41,7 @@ import numpy as np
 
 from slam_py.core.grid import karto_round
 from slam_py.core.kernels import (
-    branch_and_bound, correlate_sliced, OCCUPIED, smear_points)
+    branch_and_bound, correlate_sliced, OCCUPIED, smeared_lookup)
 from slam_py.core.refine import bounds_around_coarse, DECLINE_EXCESS, refine_pose
 from slam_py.core.se2 import wrap_angle
 
@@ -178,16 +178,16 @@ class LookupGrid:
                  high: tuple[int, int], config: MatcherConfig, kernel: np.ndarray) -> None:
         res = config.resolution
         half_kernel = kernel.shape[0] // 2
-        # Only reference points within the range threshold of the centre (Karto's grid ROI).
-        near = np.all(np.abs(reference - centre_xy) <= config.range_threshold, axis=1)
-        reference = reference[near]
         self.centre_cell = (half_kernel - low[0], half_kernel - low[1])
         self.origin = centre_xy - np.array([self.centre_cell[1], self.centre_cell[0]]) * res
         self.resolution = res
         shape = (high[0] - low[0] + 2 * half_kernel + 1, high[1] - low[1] + 2 * half_kernel + 1)
-        self.grid = np.zeros(shape, dtype=np.uint8)
-        cells = karto_round((reference - self.origin) / res)
-        smear_points(self.grid, cells[:, 1], cells[:, 0], kernel)
+        # Only reference points within the range threshold of the centre (Karto's grid ROI).
+        self.grid = smeared_lookup(np.ascontiguousarray(reference, dtype=float),
+                                   float(centre_xy[0]), float(centre_xy[1]),
+                                   float(config.range_threshold), float(self.origin[0]),
+                                   float(self.origin[1]), float(res), int(shape[0]),
+                                   int(shape[1]), kernel)
 
     def cell_of(self, xy: np.ndarray) -> np.ndarray:
         """Return the (row, col) cell of world positions (..., 2)."""
