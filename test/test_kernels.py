@@ -82,6 +82,28 @@ def test_smeared_lookup_matches_twin():
     np.testing.assert_array_equal(got, want)
 
 
+def test_world_rays_matches_transform_points():
+    """Each scan's origin and ends moved by its own pose; its hits marked, free ends not."""
+    from slam_py.core.se2 import transform_points
+    rng = np.random.default_rng(9)
+    sizes = [(5, 2), (0, 3), (7, 0), (0, 0), (4, 4)]
+    poses = rng.normal(0.0, 2.0, (len(sizes), 3))
+    scan_origins = rng.normal(0.0, 0.2, (len(sizes), 2))
+    hits = [rng.normal(0.0, 5.0, (h, 2)) for h, _ in sizes]
+    free = [rng.normal(0.0, 5.0, (f, 2)) for _, f in sizes]
+    local = np.concatenate([p for pair in zip(hits, free) for p in pair])
+    hit_counts = np.array([h for h, _ in sizes])
+    starts = np.concatenate([[0], np.cumsum([h + f for h, f in sizes])])
+    origins, ends, is_hit = kernels.world_rays(poses, scan_origins, local, starts, hit_counts)
+    for k, pose in enumerate(poses):
+        np.testing.assert_allclose(origins[k], transform_points(pose, scan_origins[k:k + 1])[0],
+                                   atol=1e-12)
+        want = transform_points(pose, np.concatenate([hits[k], free[k]]).reshape(-1, 2))
+        np.testing.assert_allclose(ends[starts[k]:starts[k + 1]], want, atol=1e-12)
+        assert is_hit[starts[k]:starts[k + 1]].tolist() == [True] * sizes[k][0] + [
+            False] * sizes[k][1]
+
+
 def correlate_twin(grid, offset_rows, offset_cols, row0, col0, step, ny, nx):
     out = np.zeros((offset_rows.shape[0], ny, nx), dtype=np.int64)
     for a in range(offset_rows.shape[0]):

@@ -19,9 +19,9 @@ import math
 
 import numpy as np
 
-from slam_py.core.kernels import occupancy_values, trace_rays, trace_rays_parallel
+from slam_py.core.kernels import (occupancy_values, trace_rays, trace_rays_parallel,
+                                  world_rays)
 from slam_py.core.scan import ScanPoints
-from slam_py.core.se2 import transform_points
 
 GROW_MARGIN_M = 5.0  # the grid grows by at least this much on a side that needs it
 PARALLEL_BYTES = 64 * 1024 * 1024  # a parallel rebuild's per-thread grids stay below this
@@ -67,20 +67,18 @@ class OccupancyGrid:
         """
         Return per-scan origins and all ray ends in world coordinates, and is_hit.
 
-        Written into arrays made once (a rebuild of 10,000 scans holds 10 million ends:
-        a list of pieces joined afterwards held them twice).
+        The scans' points are joined once and moved by one kernel (kernels.world_rays),
+        without the GIL: a rebuild of 10,000 scans holds 10 million ends.
         """
-        counts = [len(scan.hits) + len(scan.free_ends) for scan in scans]
+        hit_counts = np.array([len(scan.hits) for scan in scans], dtype=np.int64)
+        counts = hit_counts + np.array([len(scan.free_ends) for scan in scans], dtype=np.int64)
         starts = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
-        origins = np.empty((len(scans), 2))
-        ends = np.empty((int(starts[-1]), 2))
-        is_hit = np.zeros(len(ends), dtype=np.bool_)
-        for k, (pose, scan) in enumerate(zip(poses, scans)):
-            first, middle = int(starts[k]), int(starts[k]) + len(scan.hits)
-            origins[k] = transform_points(pose, scan.origin[None, :])[0]
-            ends[first:middle] = transform_points(pose, scan.hits)
-            ends[middle:int(starts[k + 1])] = transform_points(pose, scan.free_ends)
-            is_hit[first:middle] = True
+        pieces = [piece for scan in scans for piece in (scan.hits, scan.free_ends)]
+        local = np.concatenate(pieces).astype(float, copy=False).reshape(-1, 2)
+        scan_origins = np.array([scan.origin for scan in scans], dtype=float).reshape(-1, 2)
+        origins, ends, is_hit = world_rays(np.asarray(poses, dtype=float).reshape(-1, 3),
+                                           scan_origins, np.ascontiguousarray(local), starts,
+                                           hit_counts)
         return origins, ends, is_hit, starts
 
     def _ensure_covers(self, low_xy: np.ndarray, high_xy: np.ndarray) -> None:

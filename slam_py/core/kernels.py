@@ -727,3 +727,33 @@ def refine_passes(hits, slots, moments, origin_x, origin_y, size, nx, ny, start,
     covariance = _observed_solve(hessian, np.zeros(3), scale, dims, degenerate_ratio,
                                  total / (used - dims))[2]
     return True, free, covariance, used, dropped
+
+
+@numba.njit(cache=True, nogil=True)
+def world_rays(poses, scan_origins, local_ends, starts, hit_counts):
+    """
+    Move every scan's ray origin and ends into the world at its pose (the grid's rays).
+
+    Scan k's ends are local_ends[starts[k]:starts[k + 1]] in its base frame, its first
+    hit_counts[k] of them hits (the rest free ends); scan_origins[k] is its laser's position
+    in that frame.
+
+    :returns: (origins (n, 2), ends (m, 2), is_hit (m,) bool) in the world frame.
+    """
+    n = poses.shape[0]
+    origins = np.empty((n, 2))
+    ends = np.empty_like(local_ends)
+    is_hit = np.zeros(local_ends.shape[0], dtype=np.bool_)
+    for k in range(n):
+        x = poses[k, 0]
+        y = poses[k, 1]
+        c = np.cos(poses[k, 2])
+        s = np.sin(poses[k, 2])
+        origins[k, 0] = x + c * scan_origins[k, 0] - s * scan_origins[k, 1]
+        origins[k, 1] = y + s * scan_origins[k, 0] + c * scan_origins[k, 1]
+        for i in range(starts[k], starts[k + 1]):
+            ends[i, 0] = x + c * local_ends[i, 0] - s * local_ends[i, 1]
+            ends[i, 1] = y + s * local_ends[i, 0] + c * local_ends[i, 1]
+        for i in range(starts[k], starts[k] + hit_counts[k]):
+            is_hit[i] = True
+    return origins, ends, is_hit
