@@ -104,6 +104,64 @@ def test_world_rays_matches_transform_points():
             False] * sizes[k][1]
 
 
+def test_rotated_cells_matches_twin():
+    """The scan rotated by each angle, in cells rounded half up."""
+    rng = np.random.default_rng(13)
+    hits = rng.normal(0.0, 6.0, (300, 2))
+    angles = rng.uniform(-np.pi, np.pi, 9)
+    rows, cols = kernels.rotated_cells(hits, angles, 0.05)
+    c, s = np.cos(angles)[:, None], np.sin(angles)[:, None]
+    x = c * hits[None, :, 0] - s * hits[None, :, 1]
+    y = s * hits[None, :, 0] + c * hits[None, :, 1]
+    np.testing.assert_array_equal(rows, np.floor(y / 0.05 + 0.5).astype(np.int64))
+    np.testing.assert_array_equal(cols, np.floor(x / 0.05 + 0.5).astype(np.int64))
+
+
+@pytest.mark.parametrize('penalize', [True, False])
+def test_window_response_matches_twin(penalize):
+    """Sum over the points' best, times Karto's motion penalties when asked."""
+    rng = np.random.default_rng(14)
+    sums = rng.integers(0, 30000, (5, 7, 7)).astype(np.int32)
+    dxy, dth = np.linspace(-0.3, 0.3, 7), np.linspace(-0.35, 0.35, 5)
+    got = kernels.window_response(sums, 400, dxy, dth, penalize, 0.09, 0.12, 0.5, 0.9)
+    want = sums / (400 * 100.0)
+    if penalize:
+        distance = 1.0 - 0.2 * (dxy[None, None, :] ** 2 + dxy[None, :, None] ** 2) / 0.09
+        angle = 1.0 - 0.2 * dth[:, None, None] ** 2 / 0.12
+        want = want * (np.maximum(distance, 0.5) * np.maximum(angle, 0.9))
+    np.testing.assert_allclose(got, want, rtol=1e-14)
+
+
+def test_mean_of_best_matches_twin():
+    """The mean pose of the poses tied with the best, headings averaged on the circle."""
+    rng = np.random.default_rng(15)
+    response = rng.integers(0, 5, (6, 8, 8)) / 4.0
+    xs, ys = rng.normal(0.0, 1.0, 8), rng.normal(0.0, 1.0, 8)
+    angles = np.linspace(3.0, 3.3, 6)  # across the wrap: a plain mean would be wrong
+    x, y, heading, best = kernels.mean_of_best(response, xs, ys, angles, 1e-6)
+    a_idx, y_idx, x_idx = np.nonzero(response == response.max())
+    assert len(a_idx) > 1 and best == response.max()
+    want = np.arctan2(np.sin(angles[a_idx]).mean(), np.cos(angles[a_idx]).mean())
+    np.testing.assert_allclose([x, y, heading], [xs[x_idx].mean(), ys[y_idx].mean(), want],
+                               atol=1e-12)
+
+
+def test_surface_moments_matches_twin():
+    """Weighted second moments of the best-over-angles surface within the band."""
+    rng = np.random.default_rng(16)
+    response = rng.uniform(0.0, 1.0, (4, 9, 9))
+    dxy = np.linspace(-0.2, 0.2, 9)
+    surface = response.max(axis=0)
+    best = surface.max()
+    weights = np.where(surface >= best - 0.1, surface, 0.0)
+    ox, oy = dxy[None, :] - 0.013, dxy[:, None] + 0.02
+    want = [weights.sum(), (weights * ox * ox).sum(), (weights * oy * oy).sum(),
+            (weights * ox * oy).sum()]
+    got = kernels.surface_moments(response, best, 0.1, 0.013, -0.02, dxy)
+    assert 0 < np.count_nonzero(weights) < weights.size
+    np.testing.assert_allclose(got, want, rtol=1e-12)
+
+
 def correlate_twin(grid, offset_rows, offset_cols, row0, col0, step, ny, nx):
     out = np.zeros((offset_rows.shape[0], ny, nx), dtype=np.int64)
     for a in range(offset_rows.shape[0]):

@@ -757,3 +757,110 @@ def world_rays(poses, scan_origins, local_ends, starts, hit_counts):
         for i in range(starts[k], starts[k] + hit_counts[k]):
             is_hit[i] = True
     return origins, ends, is_hit
+
+
+@numba.njit(cache=True, nogil=True)
+def rotated_cells(hits, angles, resolution):
+    """
+    Return the cell offsets (rows, cols), each (angles, points), of a scan at each angle.
+
+    The scan's points rotated by each angle, divided by the resolution and rounded half up
+    (Karto's math::Round), as the correlation's offset_rows and offset_cols.
+    """
+    n_angles = angles.shape[0]
+    n = hits.shape[0]
+    rows = np.empty((n_angles, n), dtype=np.int64)
+    cols = np.empty((n_angles, n), dtype=np.int64)
+    for a in range(n_angles):
+        c = np.cos(angles[a])
+        s = np.sin(angles[a])
+        for i in range(n):
+            x = c * hits[i, 0] - s * hits[i, 1]
+            y = s * hits[i, 0] + c * hits[i, 1]
+            rows[a, i] = int(np.floor(y / resolution + 0.5))
+            cols[a, i] = int(np.floor(x / resolution + 0.5))
+    return rows, cols
+
+
+@numba.njit(cache=True, nogil=True)
+def window_response(sums, n_points, dxy, dth, penalize, distance_variance, angle_variance,
+                    minimum_distance_penalty, minimum_angle_penalty):
+    """
+    Return the response of every window pose: its sum over the points' best sum.
+
+    Karto's response is sum / (points * OCCUPIED); with penalize, times its motion penalty
+    max(min, 1 - 0.2 d^2 / variance) for the distance and for the angle from the search
+    centre (dxy[x], dxy[y], dth[a] are the pose's offsets).
+    """
+    n_angles, ny, nx = sums.shape
+    out = np.empty((n_angles, ny, nx))
+    norm = n_points * float(OCCUPIED)
+    for a in range(n_angles):
+        angle = 1.0
+        if penalize:
+            angle = max(1.0 - 0.2 * dth[a] * dth[a] / angle_variance, minimum_angle_penalty)
+        for y in range(ny):
+            for x in range(nx):
+                value = sums[a, y, x] / norm
+                if penalize:
+                    distance = 1.0 - 0.2 * (dxy[x] * dxy[x] + dxy[y] * dxy[y]) / distance_variance
+                    value = value * (max(distance, minimum_distance_penalty) * angle)
+                out[a, y, x] = value
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
+def mean_of_best(response, xs, ys, angles, tolerance):
+    """
+    Return (x, y, heading, best): the mean pose of the window's best responses (Karto).
+
+    Every pose within tolerance of the best response counts; the heading is their mean on
+    the circle (atan2 of the mean sine and cosine). The pose of response[a, y, x] is
+    (xs[x], ys[y], angles[a]).
+    """
+    n_angles, ny, nx = response.shape
+    best = response[0, 0, 0]
+    for a in range(n_angles):
+        for y in range(ny):
+            for x in range(nx):
+                best = max(best, response[a, y, x])
+    count = 0
+    sum_x = sum_y = sum_sin = sum_cos = 0.0
+    for a in range(n_angles):
+        sin_a = np.sin(angles[a])
+        cos_a = np.cos(angles[a])
+        for y in range(ny):
+            for x in range(nx):
+                if abs(response[a, y, x] - best) < tolerance:
+                    count += 1
+                    sum_x += xs[x]
+                    sum_y += ys[y]
+                    sum_sin += sin_a
+                    sum_cos += cos_a
+    return (sum_x / count, sum_y / count, np.arctan2(sum_sin / count, sum_cos / count), best)
+
+
+@numba.njit(cache=True, nogil=True)
+def surface_moments(response, best, band, offset_x, offset_y, dxy):
+    """
+    Return Karto's positional covariance sums over the coarse response surface.
+
+    The surface at (y, x) is the best response over the angles there (Karto's search-space
+    probabilities); positions within band of the best weigh by it. With ox = dxy[x] -
+    offset_x and oy = dxy[y] - offset_y: (sum w, sum w ox^2, sum w oy^2, sum w ox oy).
+    """
+    n_angles, ny, nx = response.shape
+    norm = sxx = syy = sxy = 0.0
+    for y in range(ny):
+        oy = dxy[y] - offset_y
+        for x in range(nx):
+            value = response[0, y, x]
+            for a in range(1, n_angles):
+                value = max(value, response[a, y, x])
+            if value >= best - band:
+                ox = dxy[x] - offset_x
+                norm += value
+                sxx += value * ox * ox
+                syy += value * oy * oy
+                sxy += value * ox * oy
+    return norm, sxx, syy, sxy

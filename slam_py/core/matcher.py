@@ -41,7 +41,8 @@ import numpy as np
 
 from slam_py.core.grid import karto_round
 from slam_py.core.kernels import (
-    branch_and_bound, correlate_sliced, OCCUPIED, smeared_lookup)
+    branch_and_bound, correlate_sliced, mean_of_best, OCCUPIED, rotated_cells, smeared_lookup,
+    surface_moments, window_response)
 from slam_py.core.refine import bounds_around_coarse, DECLINE_EXCESS, refine_pose
 from slam_py.core.se2 import wrap_angle
 
@@ -297,11 +298,14 @@ class CorrelativeScanMatcher:
 
     def _offsets(self, hits, angles, resolution):
         """Return (angles, points) row and column cell offsets of the rotated scan."""
-        c = np.cos(angles)[:, None]
-        s = np.sin(angles)[:, None]
-        x = c * hits[None, :, 0] - s * hits[None, :, 1]
-        y = s * hits[None, :, 0] + c * hits[None, :, 1]
-        return karto_round(y / resolution), karto_round(x / resolution)
+        return rotated_cells(hits, np.ascontiguousarray(angles, dtype=float), float(resolution))
+
+    def _response(self, sums, n_points, dxy, dth, penalize):
+        """Return the window's responses (kernels.window_response), penalised if asked."""
+        cfg = self.config
+        return window_response(sums, n_points, dxy, dth, penalize, cfg.distance_variance,
+                               cfg.angle_variance, cfg.minimum_distance_penalty,
+                               cfg.minimum_angle_penalty)
 
     def _coarse(self, lookup, rows, cols, centre, dth, penalize, distinct=None):
         """Coarse pass: the best mean pose, positional covariance, response and runner-up."""
@@ -312,13 +316,9 @@ class CorrelativeScanMatcher:
         first = int(karto_round(dxy[0] / cfg.resolution))
         sums = correlate_sliced(lookup.grid, rows, cols, row0 + first, col0 + first, 2,
                                 len(dxy), len(dxy))
-        response = sums / (rows.shape[1] * float(OCCUPIED))
-        if penalize:
-            response = response * penalties(dxy[None, None, :], dxy[None, :, None],
-                                            dth[:, None, None], cfg)
+        response = self._response(sums, rows.shape[1], dxy, dth, penalize)
         mean, best = _mean_of_best(response, centre[0] + dxy, centre[1] + dxy, centre[2] + dth)
-        covariance = self._positional_covariance(response.max(axis=0), best, mean, centre, dxy,
-                                                 step)
+        covariance = self._positional_covariance(response, best, mean, centre, dxy, step)
         second = (0.0, None)
         if distinct is not None:  # only the loop search asks; the sequential path skips it
             a_idx, y_idx, x_idx = np.nonzero(response >= best - NEAR_BEST)
@@ -362,29 +362,30 @@ class CorrelativeScanMatcher:
         best = float(response.max())
         surface = np.zeros((n_pos, n_pos))
         np.maximum.at(surface, (y_idx, x_idx), response)
-        covariance = self._positional_covariance(surface, best, mean, centre, dxy, step)
+        covariance = self._positional_covariance(surface[None], best, mean, centre, dxy, step)
         second = (0.0, None) if distinct is None else _second_peak(
             centre, dxy, dth, a_idx, y_idx, x_idx, response, mean, distinct)
         return mean, covariance, best, second, None, int(scored)
 
-    def _positional_covariance(self, surface, best, mean, centre, dxy, step):
-        """Karto's ComputePositionalCovariance over the coarse response surface."""
+    def _positional_covariance(self, response, best, mean, centre, dxy, step):
+        """
+        Karto's ComputePositionalCovariance over the coarse response surface.
+
+        :param response: (angles, y, x) responses; the surface is their best over the angles.
+        """
         cfg = self.config
         covariance = np.eye(3)
         covariance[2, 2] = 4.0 * cfg.coarse_angle_resolution ** 2
         if best < TOLERANCE:
             covariance[0, 0] = covariance[1, 1] = MAX_VARIANCE
             return covariance
-        good = surface >= best - 0.1
-        weights = np.where(good, surface, 0.0)
-        norm = weights.sum()
-        ox = dxy[None, :] - (mean[0] - centre[0])
-        oy = dxy[:, None] - (mean[1] - centre[1])
+        norm, sum_xx, sum_yy, sum_xy = surface_moments(
+            response, best, NEAR_BEST, mean[0] - centre[0], mean[1] - centre[1], dxy)
         if norm > TOLERANCE:
             min_variance = 0.1 * step * step
-            var_xx = max((weights * ox * ox).sum() / norm, min_variance)
-            var_yy = max((weights * oy * oy).sum() / norm, min_variance)
-            var_xy = (weights * ox * oy).sum() / norm
+            var_xx = max(sum_xx / norm, min_variance)
+            var_yy = max(sum_yy / norm, min_variance)
+            var_xy = sum_xy / norm
             multiplier = 1.0 / best
             covariance[:2, :2] = np.array([[var_xx, var_xy], [var_xy, var_yy]]) * multiplier
         for i in range(2):
@@ -401,12 +402,8 @@ class CorrelativeScanMatcher:
         angles = centre[2] + dth
         rows, cols = self._offsets(hits, angles, res)
         row0, col0 = lookup.cell_of(centre[:2] + dxy[0])
-        raw = correlate_sliced(lookup.grid, rows, cols, row0, col0, 1, len(dxy),
-                               len(dxy)) / (len(hits) * float(OCCUPIED))
-        response = raw
-        if penalize:
-            response = raw * penalties(dxy[None, None, :], dxy[None, :, None],
-                                       dth[:, None, None], cfg)
+        sums = correlate_sliced(lookup.grid, rows, cols, row0, col0, 1, len(dxy), len(dxy))
+        response = self._response(sums, len(hits), dxy, dth, penalize)
         mean, best = _mean_of_best(response, centre[0] + dxy, centre[1] + dxy, angles)
         # Karto's ComputeAngularCovariance: unpenalised responses at the best cell.
         row, col = lookup.cell_of(mean[:2])
@@ -485,8 +482,5 @@ def _second_peak(centre, dxy, dth, a_idx, y_idx, x_idx, responses, mean, distinc
 
 def _mean_of_best(response: np.ndarray, xs: np.ndarray, ys: np.ndarray, angles: np.ndarray):
     """Average the poses whose response equals the best (Karto), headings on the circle."""
-    best = float(response.max())
-    a_idx, y_idx, x_idx = np.nonzero(np.abs(response - best) < TOLERANCE)
-    heading = math.atan2(np.sin(angles[a_idx]).mean(), np.cos(angles[a_idx]).mean())
-    mean = np.array([xs[x_idx].mean(), ys[y_idx].mean(), heading])
-    return mean, best
+    x, y, heading, best = mean_of_best(response, xs, ys, np.ascontiguousarray(angles), TOLERANCE)
+    return np.array([x, y, heading]), float(best)
