@@ -71,6 +71,7 @@ import time
 import numpy as np
 from slam_py.core.loop_closer import LoopCloser, lower_thread_priority
 from slam_py.core.mapper import Mapper
+from slam_py.core.warmup import warm_up_kernels
 from slam_py.gcpolicy import LongLivedFreezer
 from slam_py.params import make_params, SlamParams
 from slam_py.sim.metrics import ate_rmse
@@ -132,7 +133,7 @@ def map_the_run(seq, params: SlamParams):
 def background(seq, rate: float, niceness: int) -> None:
     """Map the run with the loop closer on a thread of its own, as the node does; print it."""
     params = make_params({'background_thread_niceness': niceness})
-    print(f'# background: kernels warmed up first ({warm_up(seq, params):.1f} s)')
+    print(f'# background: kernels warmed up first ({warm_up_kernels(params):.1f} s)')
     mapper = Mapper(params, background_loops=True, graph_process=True)
     lock = threading.Lock()
     closer = LoopCloser(mapper, lock)
@@ -277,33 +278,10 @@ def main() -> None:
                              niceness, child_feeder)
 
 
-def warm_up(seq, params: SlamParams, scans: int = 40) -> float:
-    """
-    Run every kernel once before the timed run; return the seconds it took.
-
-    numba loads each compiled kernel from its cache on the first call (0.1 to 0.5 s), a
-    start-up cost, not one of the map's size: a throwaway Mapper maps the run's first scans,
-    its loop matcher searches one of them by branch and bound, and it builds its map.
-    """
-    began = time.perf_counter()
-    mapper = Mapper(params)
-    geometry = geometry_of(seq.model)
-    for stamp, odom, ranges in list(zip(seq.stamps, seq.odom_poses, seq.ranges))[:scans]:
-        mapper.process_ranges(ranges, geometry, odom, stamp)
-    node = mapper.nodes[-1]
-    reference = mapper._reference([n.node_id for n in mapper.nodes[:-1]], node.pose[:2])
-    threshold = min(params.max_laser_range, seq.model.range_max)
-    for matcher in (mapper._matcher('loop', threshold), mapper._wide_matcher(threshold)):
-        matcher.match(node.scan.hits, node.pose, reference, penalize=False, refine=False,
-                      branch_and_bound=True, distinct=(0.5, 0.2))
-    mapper.occupancy_map()
-    return time.perf_counter() - began
-
-
 def offline(seq) -> None:
     """Map the run with the Mapper (loops closed inline) and print its table."""
     params = SlamParams()
-    print(f'# kernels warmed up first ({warm_up(seq, params):.1f} s: numba loads each kernel '
+    print(f'# kernels warmed up first ({warm_up_kernels(params):.1f} s: numba loads each kernel '
           'on its first call), then the run is timed')
     began = time.perf_counter()
     mapper, taken, loops_at, stages, map_s, map_at = map_the_run(seq, params)

@@ -39,7 +39,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from slam_py.core.kernels import bin_moments, local_lines, refine_passes
+from slam_py.core.kernels import bin_moments, refine_passes
 from slam_py.core.se2 import transform_points, wrap_angle
 
 BIN_SIZE = 0.1  # m: a line is fitted to the reference points of the 3 x 3 bins around
@@ -90,12 +90,6 @@ class LineReference:
         self.shape = tuple(int(v) for v in np.ceil((high - low) / BIN_SIZE).astype(int) + 1)
         self.slots, self.moments = bin_moments(np.ascontiguousarray(reference, dtype=float),
                                                low[0], low[1], BIN_SIZE, *self.shape)
-
-    def lines(self, queries: np.ndarray):
-        """Return the fitted line (centre, unit normal, found) for each query point."""
-        return local_lines(self.slots, self.moments, self.origin[0], self.origin[1], BIN_SIZE,
-                           *self.shape, np.ascontiguousarray(queries), MIN_NEIGHBOURS,
-                           LINE_RATIO)
 
 
 def refine_pose(hits: np.ndarray, reference: np.ndarray, start: np.ndarray,

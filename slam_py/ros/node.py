@@ -45,6 +45,7 @@ from slam_py.core.mapper import Mapper
 from slam_py.core.scan import LaserMount
 from slam_py.core.se2 import z_down
 from slam_py.core.tf_buffer import TfBuffer
+from slam_py.core.warmup import warm_up_kernels
 from slam_py.errors import debug_requested, run_guarded
 from slam_py.fileio.outputs import write_map
 from slam_py.fileio.posegraph import GraphFileError, read_pose_graph, write_pose_graph
@@ -181,6 +182,7 @@ class SlamToolboxNode(LocalizationSupport, LifecycleNode):
     def on_configure(self, state) -> TransitionCallbackReturn:
         """Make the mapper, TF buffer, publishers, services and worker threads."""
         p = self.params
+        self._warm_up(p)
         self.tf_buffer = TfBuffer(p.odom_frame, p.base_frame, p.tf_buffer_duration)
         self.mapper = None if self._localizing else Mapper(p, **self._mapping(p))
         self._initialpose_sub = None
@@ -223,6 +225,17 @@ class SlamToolboxNode(LocalizationSupport, LifecycleNode):
             f'{p.scan_topic}, frames {p.map_frame} -> {p.odom_frame} -> {p.base_frame}'
             + ('' if p.use_odometry else ' (no odometry: slam_py publishes odom -> base)'))
         return TransitionCallbackReturn.SUCCESS
+
+    def _warm_up(self, params) -> None:
+        """Load the numba kernels now, not on the first scans (core/warmup.py)."""
+        try:
+            seconds = warm_up_kernels(params)
+        except Exception as err:  # the scans load them instead; never fail the configure
+            self.get_logger().warning(f'kernel warm-up failed ({err!r}): the first scans '
+                                      'load the kernels instead')
+            return
+        log = self.get_logger().info if seconds >= 1.0 else self.get_logger().debug
+        log(f'numba kernels loaded in {seconds:.1f} s (compiled where none was cached)')
 
     def on_activate(self, state) -> TransitionCallbackReturn:
         """Start taking scans and publishing map -> odom and the map."""
