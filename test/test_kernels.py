@@ -162,6 +162,39 @@ def test_surface_moments_matches_twin():
     np.testing.assert_allclose(got, want, rtol=1e-12)
 
 
+def classify_twin(ranges, low, range_max):
+    """Return the valid mask and the five counts, with numpy masks (the code before)."""
+    nan, inf = np.isnan(ranges), np.isinf(ranges)
+    finite = ~(nan | inf)
+    with np.errstate(invalid='ignore'):
+        nonpositive = finite & (ranges <= 0.0)
+        short = finite & ~nonpositive & (ranges < low)
+        no_return = finite & (ranges >= range_max)
+    counts = [m.sum() for m in (nan, inf, nonpositive, short, no_return)]
+    return finite & ~nonpositive & ~short & ~no_return, counts
+
+
+@pytest.mark.parametrize('low, range_max, use_range', [(0.1, 10.0, 6.0), (3.0, 2.0, 2.0)])
+def test_scan_points_matches_twin(low, range_max, use_range):
+    """Counts by reason; hits within use_range and free ends beyond it, in beam order."""
+    rng = np.random.default_rng(17)
+    ranges = rng.uniform(-1.0, 12.0, 400)
+    ranges[rng.choice(400, 30, replace=False)] = np.nan
+    ranges[rng.choice(400, 20, replace=False)] = np.inf
+    ranges[rng.choice(400, 10, replace=False)] = -np.inf
+    angles = np.linspace(-2.0, 2.0, 400) + 0.3
+    counts, hits, free = kernels.scan_points(ranges, np.cos(angles), np.sin(angles), low,
+                                             range_max, use_range, 0.2, -0.1)
+    valid, want_counts = classify_twin(ranges, low, range_max)
+    assert counts.tolist() == want_counts
+    reach = np.minimum(ranges, use_range)
+    points = np.stack([0.2 + reach * np.cos(angles), -0.1 + reach * np.sin(angles)], axis=1)
+    beyond = valid & (ranges > use_range)
+    np.testing.assert_array_equal(hits, points[valid & ~beyond])
+    np.testing.assert_array_equal(free, points[beyond])
+    assert len(hits) + len(free) == (valid.sum() if low < range_max else 0)
+
+
 def correlate_twin(grid, offset_rows, offset_cols, row0, col0, step, ny, nx):
     out = np.zeros((offset_rows.shape[0], ny, nx), dtype=np.int64)
     for a in range(offset_rows.shape[0]):

@@ -864,3 +864,66 @@ def surface_moments(response, best, band, offset_x, offset_y, dxy):
                 syy += value * oy * oy
                 sxy += value * ox * oy
     return norm, sxx, syy, sxy
+
+
+@numba.njit(cache=True, nogil=True)
+def scan_points(ranges, cosines, sines, low, range_max, use_range, mount_x, mount_y):
+    """
+    Classify a scan's beams and return their points in the base frame (scan.scan_to_points).
+
+    A beam is NaN, infinite, non-positive, shorter than low, or at or beyond range_max
+    (invalid, counted by reason in that order; a finite positive beam may count as both
+    short and beyond), or valid. A valid beam's point is mount + min(range, use_range) times
+    its direction (cosines, sines): a hit within use_range, a free end beyond it.
+
+    :returns: (counts (5,): nan, inf, non-positive, short, at or beyond range_max;
+        hits (k, 2); free ends (m, 2)), both in beam order.
+    """
+    n = ranges.shape[0]
+    counts = np.zeros(5, dtype=np.int64)
+    kind = np.zeros(n, dtype=np.int8)  # 0 invalid, 1 hit, 2 free end
+    n_hits = n_free = 0
+    for i in range(n):
+        r = ranges[i]
+        if np.isnan(r):
+            counts[0] += 1
+            continue
+        if np.isinf(r):
+            counts[1] += 1
+            continue
+        if r <= 0.0:
+            counts[2] += 1
+            continue
+        bad = False
+        if r < low:
+            counts[3] += 1
+            bad = True
+        if r >= range_max:
+            counts[4] += 1
+            bad = True
+        if bad:
+            continue
+        if r > use_range:
+            kind[i] = 2
+            n_free += 1
+        else:
+            kind[i] = 1
+            n_hits += 1
+    hits = np.empty((n_hits, 2))
+    free = np.empty((n_free, 2))
+    h = f = 0
+    for i in range(n):
+        if kind[i] == 0:
+            continue
+        reach = min(ranges[i], use_range)
+        x = mount_x + reach * cosines[i]
+        y = mount_y + reach * sines[i]
+        if kind[i] == 1:
+            hits[h, 0] = x
+            hits[h, 1] = y
+            h += 1
+        else:
+            free[f, 0] = x
+            free[f, 1] = y
+            f += 1
+    return counts, hits, free

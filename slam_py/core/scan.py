@@ -16,6 +16,8 @@ import math
 
 import numpy as np
 
+from slam_py.core.kernels import scan_points
+
 # Reasons a whole scan is rejected (ScanRejected.reason), as counted in reports.
 REJECT_BAD_INCREMENT = 'bad_angle_increment'
 REJECT_BEAM_COUNT = 'beam_count_mismatch'
@@ -28,6 +30,8 @@ BEAM_INF = 'inf'
 BEAM_NONPOSITIVE = 'nonpositive'
 BEAM_TOO_SHORT = 'below_range_min'
 BEAM_NO_RETURN = 'at_or_beyond_range_max'
+# in the order of kernels.scan_points' counts
+BEAM_REASONS = (BEAM_NAN, BEAM_INF, BEAM_NONPOSITIVE, BEAM_TOO_SHORT, BEAM_NO_RETURN)
 
 
 class ScanRejected(ValueError):
@@ -107,23 +111,6 @@ class ScanPoints:
         return sum(self.invalid.values())
 
 
-def _classify(ranges: np.ndarray, low: float, range_max: float) -> tuple[np.ndarray, Counter]:
-    """Return the mask of valid ranges and the invalid ones counted by reason."""
-    nan = np.isnan(ranges)
-    inf = np.isinf(ranges)
-    finite = ~(nan | inf)
-    with np.errstate(invalid='ignore'):
-        nonpositive = finite & (ranges <= 0.0)
-        short = finite & ~nonpositive & (ranges < low)
-        no_return = finite & (ranges >= range_max)
-    invalid = Counter({BEAM_NAN: int(nan.sum()), BEAM_INF: int(inf.sum()),
-                       BEAM_NONPOSITIVE: int(nonpositive.sum()), BEAM_TOO_SHORT: int(short.sum()),
-                       BEAM_NO_RETURN: int(no_return.sum())})
-    invalid = +invalid  # drop zero counts
-    valid = finite & ~nonpositive & ~short & ~no_return
-    return valid, invalid
-
-
 def scan_to_points(ranges, geometry: ScanGeometry, *, mount: LaserMount = LaserMount(),
                    min_laser_range: float = 0.0, max_laser_range: float = 20.0) -> ScanPoints:
     """
@@ -137,25 +124,20 @@ def scan_to_points(ranges, geometry: ScanGeometry, *, mount: LaserMount = LaserM
     """
     ranges = np.asarray(ranges, dtype=np.float64).ravel()
     geometry.check(ranges.size)
-    valid, invalid = _classify(ranges, max(geometry.range_min, min_laser_range),
-                               geometry.range_max)
-    if not valid.any():
-        raise ScanRejected(REJECT_NO_VALID_BEAM,
-                           f'none of {ranges.size} beams is valid ({dict(invalid)})')
     use_range = min(max_laser_range, geometry.range_max)
     angles = geometry.beam_angles(ranges.size)
     if mount.upside_down:
         angles = -angles  # rolled by pi: the beam sweep is mirrored in the base frame
     angles = angles + mount.yaw
-    reach = np.minimum(ranges, use_range)
-    x = mount.x + reach * np.cos(angles)
-    y = mount.y + reach * np.sin(angles)
-    points = np.stack([x, y], axis=1)
-    beyond = valid & (ranges > use_range)
-    hits = points[valid & ~beyond]
-    return ScanPoints(hits=np.ascontiguousarray(hits), free_ends=points[beyond],
-                      origin=np.array([mount.x, mount.y]), invalid=invalid,
-                      n_beams=int(ranges.size))
+    counts, hits, free_ends = scan_points(
+        ranges, np.cos(angles), np.sin(angles), float(max(geometry.range_min, min_laser_range)),
+        float(geometry.range_max), float(use_range), float(mount.x), float(mount.y))
+    invalid = +Counter(dict(zip(BEAM_REASONS, counts.tolist())))  # zero counts dropped
+    if len(hits) + len(free_ends) == 0:
+        raise ScanRejected(REJECT_NO_VALID_BEAM,
+                           f'none of {ranges.size} beams is valid ({dict(invalid)})')
+    return ScanPoints(hits=hits, free_ends=free_ends, origin=np.array([mount.x, mount.y]),
+                      invalid=invalid, n_beams=int(ranges.size))
 
 
 SKIP_NOT_FINITE = 'stamp_or_odometry_not_finite'  # NaN or inf would poison the filter
