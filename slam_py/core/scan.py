@@ -16,8 +16,6 @@ import math
 
 import numpy as np
 
-from slam_py.core.kernels import scan_points
-
 # Reasons a whole scan is rejected (ScanRejected.reason), as counted in reports.
 REJECT_BAD_INCREMENT = 'bad_angle_increment'
 REJECT_BEAM_COUNT = 'beam_count_mismatch'
@@ -122,6 +120,9 @@ def scan_to_points(ranges, geometry: ScanGeometry, *, mount: LaserMount = LaserM
     :param min_laser_range: beams shorter than this are invalid (slam_toolbox parameter).
     :param max_laser_range: beams beyond this only clear free space (slam_toolbox parameter).
     """
+    # Imported here: the ROS helpers (play, sim_publisher) use this module's types without
+    # loading numba (test_imports).
+    from slam_py.core.kernels import scan_points
     ranges = np.asarray(ranges, dtype=np.float64).ravel()
     geometry.check(ranges.size)
     use_range = min(max_laser_range, geometry.range_max)
