@@ -428,8 +428,9 @@ def refine_passes_twin(hits, slots, moments, origin, size, nx, ny, start, low, h
         pose = start + offset
         c, s = np.cos(pose[2]), np.sin(pose[2])
         queries = hits @ np.array([[c, s], [-s, c]]) + pose[:2]
-        centres, normals, found = lines_twin_from_bins(slots, moments, origin, size, nx, ny,
-                                                       queries, min_neighbours, line_ratio)
+        centres, normals, found = kernels.local_lines(  # its own twin: lines_twin above
+            slots, moments, origin[0], origin[1], size, nx, ny, np.ascontiguousarray(queries),
+            min_neighbours, line_ratio)
         residuals = kernels.point_to_line_system(hits, *pose, centres, normals, found)[0]
         inside = np.abs(residuals[found])
         inside = inside[inside <= gate]
@@ -457,12 +458,6 @@ def refine_passes_twin(hits, slots, moments, origin, size, nx, ny, start, low, h
     else:
         fitted[:2, :2] = covariance(hessian[:2, :2], total / (used - 2), scale[:2])
     return True, free, fitted, used, degenerate
-
-
-def lines_twin_from_bins(slots, moments, origin, size, nx, ny, queries, min_count, max_ratio):
-    """Return local_lines' result (its own twin is test_local_lines_matches_twin)."""
-    return kernels.local_lines(slots, moments, origin[0], origin[1], size, nx, ny,
-                               np.ascontiguousarray(queries), min_count, max_ratio)
 
 
 @pytest.mark.parametrize('heading', [True, False])

@@ -628,13 +628,13 @@ def symmetric_eigen(matrix):
 
 
 @numba.njit(cache=True, nogil=True)
-def _observed_solve(hessian, gradient, scale, dims, degenerate_ratio, covariance_scale):
+def _observed_solve(hessian, gradient, scale, dims, degenerate_ratio):
     """
     Solve the first dims rows of H step = -g in the observed directions (refine_passes).
 
     H and g are scaled by scale (theta in metres); eigen-directions with an eigenvalue below
     degenerate_ratio of the largest are dropped. Returns (step (3,), dropped any,
-    covariance_scale * H^-1 over the observed directions (3, 3), zero elsewhere).
+    H^-1 over the observed directions (3, 3), zero elsewhere).
     """
     scaled = np.empty((dims, dims))
     for p in range(dims):
@@ -657,8 +657,8 @@ def _observed_solve(hessian, gradient, scale, dims, degenerate_ratio, covariance
         for p in range(dims):
             step[p] -= vectors[p, k] * along / values[k] / scale[p]
             for q in range(dims):
-                inverse[p, q] += (covariance_scale * vectors[p, k] * vectors[q, k]
-                                  / values[k] / (scale[p] * scale[q]))
+                inverse[p, q] += (vectors[p, k] * vectors[q, k] / values[k]
+                                  / (scale[p] * scale[q]))
     return step, dropped, inverse
 
 
@@ -688,7 +688,7 @@ def refine_passes(hits, slots, moments, origin_x, origin_y, size, nx, ny, start,
     pose = np.empty(3)
     queries = np.empty_like(hits)
     gate = max_gate
-    hessian = np.zeros((3, 3))
+    inverse = np.zeros((3, 3))
     total = 0.0
     used = 0
     dropped = False
@@ -714,8 +714,8 @@ def refine_passes(hits, slots, moments, origin_x, origin_y, size, nx, ny, start,
             hits, pose[0], pose[1], pose[2], centres, normals, use)
         if used < min_points:
             return False, free, np.zeros((3, 3)), used, True
-        step, dropped, _ = _observed_solve(hessian, gradient, scale, dims, degenerate_ratio,
-                                           1.0)
+        step, dropped, inverse = _observed_solve(hessian, gradient, scale, dims,
+                                                 degenerate_ratio)
         largest = 0.0
         for d in range(3):
             free[d] = offset[d] + step[d]
@@ -724,9 +724,8 @@ def refine_passes(hits, slots, moments, origin_x, origin_y, size, nx, ny, start,
             offset[d] = moved
         if largest < converged:
             break
-    covariance = _observed_solve(hessian, np.zeros(3), scale, dims, degenerate_ratio,
-                                 total / (used - dims))[2]
-    return True, free, covariance, used, dropped
+    # the last pass's system: its residual variance times its inverse
+    return True, free, inverse * (total / (used - dims)), used, dropped
 
 
 @numba.njit(cache=True, nogil=True)

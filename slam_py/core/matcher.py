@@ -159,7 +159,12 @@ def symmetric_steps(offset: float, resolution: float) -> np.ndarray:
 
 
 def penalties(dx, dy, dtheta, config: MatcherConfig):
-    """Return Karto's motion penalty factor for offsets from the search centre."""
+    """
+    Return Karto's motion penalty factor for offsets from the search centre.
+
+    The matcher applies it in kernels.window_response; this is its plain statement, which
+    the tests' brute-force twin of the matcher uses.
+    """
     distance = 1.0 - DISTANCE_PENALTY_GAIN * (dx * dx + dy * dy) / config.distance_variance
     angle = 1.0 - ANGLE_PENALTY_GAIN * dtheta * dtheta / config.angle_variance
     return (np.maximum(distance, config.minimum_distance_penalty)
