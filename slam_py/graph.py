@@ -38,7 +38,7 @@ import weakref
 import gtsam
 import numpy as np
 
-from slam_py.core.se2 import pose_difference, relative
+from slam_py.core.se2 import compose, inverse, pose_difference, relative, wrap_angle
 
 EDGE_SEQUENTIAL = 'sequential'
 EDGE_LINK = 'link'
@@ -143,10 +143,23 @@ class _Fold:
 
 
 class LocalIsam:
-    """iSAM2 in this process (GTSAM holds the GIL while it works)."""
+    """
+    iSAM2 in this process (GTSAM holds the GIL while it works).
+
+    The estimate is read as numbers, not as gtsam Values: iSAM2's estimate is its
+    linearisation point retracted by its delta, and calculateEstimate builds a Values of
+    every pose to say so (with its conversion to an array, about 6 ms at 5,000 nodes and
+    most of a small loop solve there). Here the linearisation point is kept as an array
+    and only the delta (one vector) is read per estimate: the point changes only for the
+    keys an update marks (new, in new factors, relinearised), and those rows are read
+    again, one key each, before the next estimate (_refresh). test_graph checks the
+    result against calculateEstimate.
+    """
 
     def __init__(self) -> None:
         self.isam = _new_isam()
+        self._theta: np.ndarray | None = None  # linearisation point, keys 0..N-1; None: unread
+        self._marked: set[int] = set()  # keys whose row of _theta may be out of date
 
     def update(self, fold: _Fold | None = None, remove: tuple[int, ...] = (),
                relinearize: bool = False) -> tuple[list[int], int]:
@@ -155,13 +168,37 @@ class LocalIsam:
         values = gtsam.Values()
         for key, pose in ({} if fold is None else fold.poses).items():
             values.insert(key, _pose(pose))
+            self._marked.add(int(key))
         result = self.isam.update(graph, values, list(remove), force_relinearize=relinearize)
+        if self._theta is not None:
+            self._marked.update(result.getMarkedKeys())
         return [int(k) for k in result.getNewFactorsIndices()], \
             int(result.getVariablesRelinearized())
 
     def estimate(self) -> np.ndarray:
         """Return every folded node's pose, (N, 3) in key order (keys 0..N-1)."""
-        return _values_array(self.isam.calculateEstimate())
+        delta = np.asarray(self.isam.getDelta().vector(), dtype=float).reshape(-1, 3)
+        self._refresh(delta)
+        return _retract(self._theta, delta)
+
+    def _refresh(self, delta: np.ndarray) -> None:
+        """Bring the linearisation point's array up to date with iSAM2's."""
+        n = len(delta)
+        marked = [k for k in self._marked if k < n]
+        if self._theta is None or len(marked) > n // 4:  # read whole: fewer calls
+            self._theta = _values_array(self.isam.getLinearizationPoint())
+        else:
+            if len(self._theta) < n:
+                self._theta = np.concatenate([self._theta, np.zeros((n - len(self._theta), 3))])
+            if marked:
+                keys = np.array(sorted(marked), dtype=np.int64)
+                # the point is the estimate with the key's delta taken back off
+                self._theta[keys] = compose(self.estimate_of(keys),
+                                            inverse(_expmap(delta[keys])))
+        self._marked = {k for k in self._marked if k >= n}
+        if len(self._theta) != n:
+            msg = f'iSAM2 holds {n} keys, its linearisation point {len(self._theta)}'
+            raise RuntimeError(msg)
 
     def estimate_of(self, keys: np.ndarray) -> np.ndarray:
         """Return the current estimate of the given nodes, (K, 3)."""
@@ -170,6 +207,23 @@ class LocalIsam:
 
     def close(self) -> None:
         """Nothing to let go of in this process."""
+
+
+def _expmap(xi: np.ndarray) -> np.ndarray:
+    """Return gtsam's Pose2::Expmap of tangent vectors (K, 3) as poses (K, 3)."""
+    vx, vy, w = xi[:, 0], xi[:, 1], xi[:, 2]
+    small = np.abs(w) < 1e-10  # gtsam's own cut-off: the pose is the vector itself
+    c, s = np.cos(w), np.sin(w)
+    safe = np.where(small, 1.0, w)
+    # (v_ortho - R v_ortho) / w with v_ortho = (-vy, vx), R the rotation by w
+    x = (-vy + c * vy + s * vx) / safe
+    y = (vx + s * vy - c * vx) / safe
+    return np.column_stack([np.where(small, vx, x), np.where(small, vy, y), wrap_angle(w)])
+
+
+def _retract(theta: np.ndarray, delta: np.ndarray) -> np.ndarray:
+    """Return Pose2::retract of each linearisation point by its delta (gtsam: Expmap)."""
+    return compose(theta, _expmap(delta))
 
 
 def _values_array(values: gtsam.Values) -> np.ndarray:

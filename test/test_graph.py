@@ -166,6 +166,53 @@ def test_adaptive_loop_solve_reaches_the_full_solve(monkeypatch, offset):
     np.testing.assert_allclose(wrap_angle(second[:, 2] - want[:, 2]), 0.0, atol=1e-4)
 
 
+def test_the_estimate_read_as_numbers_is_isam2s_own():
+    """
+    The estimate read as numbers equals calculateEstimate after every kind of update.
+
+    LocalIsam keeps the linearisation point as an array and retracts it by the delta;
+    checked after new nodes, plain and relinearising updates, loop edges that move the
+    whole walk, a factor removed, and headings past pi.
+    """
+    import gtsam
+    from slam_py.graph import _between, _pose, _values_array, LocalIsam
+
+    rng = np.random.default_rng(3)
+    isam = LocalIsam()
+    graph = gtsam.NonlinearFactorGraph()
+    graph.add(gtsam.PriorFactorPose2(0, _pose(np.zeros(3)),
+                                     gtsam.noiseModel.Diagonal.Sigmas(np.full(3, 1e-3))))
+    values = gtsam.Values()
+    values.insert(0, _pose(np.zeros(3)))
+    isam.isam.update(graph, values)
+    truth, guess, loop_slots, checked = [np.zeros(3)], [np.zeros(3)], [], 0
+    for i in range(1, 160):
+        step = np.array([0.5, 0.0, 0.35 if (i // 20) % 2 else -0.3])  # turns past pi
+        truth.append(compose(truth[-1], step))
+        noisy = step + rng.normal(0.0, [0.03, 0.03, 0.02])
+        guess.append(compose(guess[-1], noisy))
+        graph = gtsam.NonlinearFactorGraph()
+        graph.add(_between(i - 1, i, noisy, COV, None))
+        if i % 25 == 0:  # a loop edge to the truth's relative pose from far back
+            graph.add(_between(i - 20, i, relative(truth[i - 20], truth[i]), COV, None))
+        values = gtsam.Values()
+        values.insert(i, _pose(guess[-1]))
+        fold = type('Fold', (), {'graph': graph, 'poses': {i: guess[-1]}})()
+        remove = tuple(loop_slots[:1]) if i == 120 else ()
+        slots, _ = isam.update(fold, remove=remove, relinearize=i % 7 == 0)
+        if i % 25 == 0:
+            loop_slots.append(slots[-1])
+        if i % 3 == 0 or i % 25 == 0:
+            for _ in range(2 if i % 25 == 0 else 0):
+                isam.update(relinearize=True)
+            want = _values_array(isam.isam.calculateEstimate())
+            got = isam.estimate()
+            np.testing.assert_allclose(got[:, :2], want[:, :2], atol=1e-9)
+            np.testing.assert_allclose(wrap_angle(got[:, 2] - want[:, 2]), 0.0, atol=1e-9)
+            checked += 1
+    assert checked > 50 and np.abs(want[:, 2]).max() > 3.0  # headings near pi were read
+
+
 # -- iSAM2 in a process of its own ---------------------------------------------------------
 
 def test_isam2_in_its_own_process_solves_bit_for_bit_as_here():
