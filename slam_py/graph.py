@@ -223,7 +223,10 @@ def _expmap(xi: np.ndarray) -> np.ndarray:
 
 def _retract(theta: np.ndarray, delta: np.ndarray) -> np.ndarray:
     """Return Pose2::retract of each linearisation point by its delta (gtsam: Expmap)."""
-    return compose(theta, _expmap(delta))
+    poses = compose(theta, _expmap(delta))
+    # headings in (-pi, pi], as gtsam's Rot2::theta() gives them (compose wraps to [-pi, pi))
+    poses[:, 2] = np.arctan2(np.sin(poses[:, 2]), np.cos(poses[:, 2]))
+    return poses
 
 
 def _values_array(values: gtsam.Values) -> np.ndarray:
@@ -610,6 +613,17 @@ class PoseGraph:
             fold's turn (RELINEARIZE_SKIP); the large loop solves do.
         """
         self.fold(self.take_pending(), relinearize=relinearize)
+
+    def fold_due(self) -> bool:
+        """
+        Return whether the pending nodes bring the count past a multiple of RELINEARIZE_SKIP.
+
+        The Mapper and the loop closer fold new nodes into iSAM2 on that fold (it
+        relinearises) and before a solve (which takes what is pending), not one node at a
+        time: each update re-eliminates the top of the Bayes tree, whose cliques grow with
+        the loops of a map, however few nodes it brings.
+        """
+        return self._n_nodes // RELINEARIZE_SKIP > self._folded // RELINEARIZE_SKIP
 
     def take_pending(self) -> tuple:
         """

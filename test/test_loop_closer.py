@@ -13,7 +13,7 @@ from slam_py.core import kernels, loop_closer
 from slam_py.core.loop_closer import (LoopCloser, lower_thread_priority,
                                       thread_priority_unsupported)
 from slam_py.core.mapper import LoopJob, Mapper
-from slam_py.core.se2 import compose, inverse, relative
+from slam_py.core.se2 import compose, inverse, relative, wrap_angle
 from slam_py.graph import EDGE_LOOP
 from slam_py.params import make_params, SlamParams
 from slam_py.sim.faults import force_false_loop
@@ -123,7 +123,9 @@ def test_background_pruning_solves_outside_the_lock_as_inline(drive, graph_proce
             assert mapper.stats['loop_pruned'] == 1
             assert (mapper.pruned_loops[0]['from'], mapper.pruned_loops[0]['to']) == (10, 40)
             assert 40 not in mapper.adjacency[10]
-            assert np.abs(mapper.poses() - before).max() < 0.02  # unbent
+            unbent = mapper.poses() - before
+            unbent[:, 2] = wrap_angle(unbent[:, 2])  # headings near pi may change sign
+            assert np.abs(unbent).max() < 0.02
         np.testing.assert_array_equal(background.poses(), inline.poses())
         assert consistent(background) == []
     finally:

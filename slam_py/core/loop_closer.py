@@ -134,11 +134,13 @@ class LoopCloser:
             if not m.loop_queue:
                 return None
             node_id, threshold = m.loop_queue.popleft()
-            taken = m.graph.take_pending()
+            # the nodes added since the last fold join iSAM2 when a fold is due (as inline)
+            taken = m.graph.take_pending() if m.graph.fold_due() else None
             records, pruned = len(m.loop_records), len(m.pruned_loops)
         started = time.perf_counter()
         solving = 0.0
-        m.graph.fold(taken)  # the nodes added since the last search join iSAM2
+        if taken is not None:
+            m.graph.fold(taken)
         job = LoopJob(node_id, threshold)
         while True:
             with lock:

@@ -45,7 +45,10 @@ SKIP_NOT_TRACKED = 'too_soon_to_track'
 LINK_TOLERANCE = 1e-6
 # A solve moves a node only if its pose changed by more than this (m, rad): a loop's iSAM2
 # update nudges thousands of nodes by less, and each moved node costs (its Node, the index).
-MOVE_TOLERANCE = (1e-4, 1e-4)
+# iSAM2 itself stops propagating a change below 1e-3 (its wildfire threshold), so poses
+# finer than that are not its answer anyway; at 5,000 nodes of bench/scale.py's walk a
+# median loop solve moved 890 nodes by more than 0.1 mm, 400 by more than 1 mm, 3 by 3 mm.
+MOVE_TOLERANCE = (1e-3, 2e-4)
 WIDE_VIEW_POINTS = 3000  # at most this many points in a wide view's query (Mapper._wide_match)
 
 
@@ -352,7 +355,12 @@ class Mapper:
             self.graph.set_initial(node_id, self.nodes[node_id].pose)
             self._store_position(node_id)
         started = time.perf_counter()
-        if not self._deferred:  # in the background the loop closer folds the graph
+        if not self._deferred and self.graph.fold_due():
+            # New nodes join iSAM2 ten at a time, on the fold that relinearises, and with
+            # any solve (it takes what is pending): each update re-eliminates the top of the
+            # Bayes tree, whose cliques grow with a map's loops (one node a fold took 0.6 to
+            # 2.2 ms median from the first quarter of bench/scale.py's walk to the last).
+            # In the background the loop closer folds, on the same schedule.
             self.graph.update()
         self.timing['graph_update'].append(time.perf_counter() - started)
         self.chain.add(self._chain_scan(node_id))
