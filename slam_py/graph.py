@@ -185,7 +185,8 @@ class LocalIsam:
         """Bring the linearisation point's array up to date with iSAM2's."""
         n = len(delta)
         marked = [k for k in self._marked if k < n]
-        if self._theta is None or len(marked) > n // 4:  # read whole: fewer calls
+        # read whole when that is cheaper: a key alone costs about 8 times a key of the whole
+        if self._theta is None or len(marked) > n // 8:
             self._theta = _values_array(self.isam.getLinearizationPoint())
         else:
             if len(self._theta) < n:
