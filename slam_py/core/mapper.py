@@ -45,10 +45,11 @@ SKIP_NOT_TRACKED = 'too_soon_to_track'
 LINK_TOLERANCE = 1e-6
 # A solve moves a node only if its pose changed by more than this (m, rad): a loop's iSAM2
 # update nudges thousands of nodes by less, and each moved node costs (its Node, the index).
-# iSAM2 itself stops propagating a change below 1e-3 (its wildfire threshold), so poses
-# finer than that are not its answer anyway; at 5,000 nodes of bench/scale.py's walk a
-# median loop solve moved 890 nodes by more than 0.1 mm, 400 by more than 1 mm, 3 by 3 mm.
-MOVE_TOLERANCE = (1e-3, 2e-4)
+# 1 mm / 0.2 mrad (iSAM2's wildfire threshold leaves smaller changes unpropagated anyway)
+# cost a fifth as much per solve at 10,000 nodes, but on bench/loops.py's MIT infinite
+# corridor it changed which loops closed: one seed of four accepted a 7 m false edge along
+# the corridor that the other settings did not. Kept at 0.1 mm until that is understood.
+MOVE_TOLERANCE = (1e-4, 1e-4)
 WIDE_VIEW_POINTS = 3000  # at most this many points in a wide view's query (Mapper._wide_match)
 
 
