@@ -615,17 +615,6 @@ class PoseGraph:
         """
         self.fold(self.take_pending(), relinearize=relinearize)
 
-    def fold_due(self) -> bool:
-        """
-        Return whether the pending nodes bring the count past a multiple of RELINEARIZE_SKIP.
-
-        The Mapper and the loop closer fold new nodes into iSAM2 on that fold (it
-        relinearises) and before a solve (which takes what is pending), not one node at a
-        time: each update re-eliminates the top of the Bayes tree, whose cliques grow with
-        the loops of a map, however few nodes it brings.
-        """
-        return self._n_nodes // RELINEARIZE_SKIP > self._folded // RELINEARIZE_SKIP
-
     def take_pending(self) -> tuple:
         """
         Hand over the pending nodes and edges, for a fold outside the caller's lock.

@@ -134,13 +134,11 @@ class LoopCloser:
             if not m.loop_queue:
                 return None
             node_id, threshold = m.loop_queue.popleft()
-            # the nodes added since the last fold join iSAM2 when a fold is due (as inline)
-            taken = m.graph.take_pending() if m.graph.fold_due() else None
+            taken = m.graph.take_pending()
             records, pruned = len(m.loop_records), len(m.pruned_loops)
         started = time.perf_counter()
         solving = 0.0
-        if taken is not None:
-            m.graph.fold(taken)
+        m.graph.fold(taken)  # the nodes added since the last search join iSAM2
         job = LoopJob(node_id, threshold)
         while True:
             with lock:

@@ -356,12 +356,7 @@ class Mapper:
             self.graph.set_initial(node_id, self.nodes[node_id].pose)
             self._store_position(node_id)
         started = time.perf_counter()
-        if not self._deferred and self.graph.fold_due():
-            # New nodes join iSAM2 ten at a time, on the fold that relinearises, and with
-            # any solve (it takes what is pending): each update re-eliminates the top of the
-            # Bayes tree, whose cliques grow with a map's loops (one node a fold took 0.6 to
-            # 2.2 ms median from the first quarter of bench/scale.py's walk to the last).
-            # In the background the loop closer folds, on the same schedule.
+        if not self._deferred:  # in the background the loop closer folds the graph
             self.graph.update()
         self.timing['graph_update'].append(time.perf_counter() - started)
         self.chain.add(self._chain_scan(node_id))
