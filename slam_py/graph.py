@@ -160,6 +160,9 @@ class LocalIsam:
         self.isam = _new_isam()
         self._theta: np.ndarray | None = None  # linearisation point, keys 0..N-1; None: unread
         self._marked: set[int] = set()  # keys whose row of _theta may be out of date
+        # None until the first estimate checks the numbers against calculateEstimate: they
+        # rest on this gtsam's retraction (Expmap) and on its delta vector in key order
+        self._as_numbers: bool | None = None
 
     def update(self, fold: _Fold | None = None, remove: tuple[int, ...] = (),
                relinearize: bool = False) -> tuple[list[int], int]:
@@ -169,7 +172,12 @@ class LocalIsam:
         for key, pose in ({} if fold is None else fold.poses).items():
             values.insert(key, _pose(pose))
             self._marked.add(int(key))
-        result = self.isam.update(graph, values, list(remove), force_relinearize=relinearize)
+        try:
+            result = self.isam.update(graph, values, list(remove),
+                                      force_relinearize=relinearize)
+        except Exception:
+            self._theta = None  # what the update changed is unknown: read it all next time
+            raise
         if self._theta is not None:
             self._marked.update(result.getMarkedKeys())
         return [int(k) for k in result.getNewFactorsIndices()], \
@@ -177,9 +185,20 @@ class LocalIsam:
 
     def estimate(self) -> np.ndarray:
         """Return every folded node's pose, (N, 3) in key order (keys 0..N-1)."""
+        if self._as_numbers is False:
+            return _values_array(self.isam.calculateEstimate())
         delta = np.asarray(self.isam.getDelta().vector(), dtype=float).reshape(-1, 3)
         self._refresh(delta)
-        return _retract(self._theta, delta)
+        poses = _retract(self._theta, delta)
+        if self._as_numbers is None:
+            want = _values_array(self.isam.calculateEstimate())
+            turn = np.abs(np.arctan2(np.sin(poses[:, 2] - want[:, 2]),
+                                     np.cos(poses[:, 2] - want[:, 2])))
+            self._as_numbers = bool(np.abs(poses[:, :2] - want[:, :2]).max(initial=0.0) < 1e-9
+                                    and turn.max(initial=0.0) < 1e-9)
+            if not self._as_numbers:  # another gtsam build: its own estimate from now on
+                return want
+        return poses
 
     def _refresh(self, delta: np.ndarray) -> None:
         """Bring the linearisation point's array up to date with iSAM2's."""

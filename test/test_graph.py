@@ -213,6 +213,21 @@ def test_the_estimate_read_as_numbers_is_isam2s_own():
     assert checked > 50 and np.abs(want[:, 2]).max() > 3.0  # headings near pi were read
 
 
+def test_a_gtsam_whose_numbers_differ_gets_its_own_estimate(monkeypatch):
+    """Where the kept point and delta do not give calculateEstimate, LocalIsam uses it."""
+    import slam_py.graph as module
+
+    monkeypatch.setattr(module, '_retract', lambda theta, delta: theta + delta)  # not Expmap
+    graph, truth = square_graph('isam2')
+    poses = graph.optimize()
+    assert graph._isam._as_numbers is False
+    np.testing.assert_allclose(poses[:, :2], truth[:, :2], atol=2e-3)
+    good, _ = square_graph('isam2')
+    monkeypatch.undo()
+    np.testing.assert_allclose(good.optimize(), poses, atol=1e-9)
+    assert good._isam._as_numbers is True
+
+
 # -- iSAM2 in a process of its own ---------------------------------------------------------
 
 def test_isam2_in_its_own_process_solves_bit_for_bit_as_here():
