@@ -192,10 +192,7 @@ class LocalIsam:
         poses = _retract(self._theta, delta)
         if self._as_numbers is None:
             want = _values_array(self.isam.calculateEstimate())
-            turn = np.abs(np.arctan2(np.sin(poses[:, 2] - want[:, 2]),
-                                     np.cos(poses[:, 2] - want[:, 2])))
-            self._as_numbers = bool(np.abs(poses[:, :2] - want[:, :2]).max(initial=0.0) < 1e-9
-                                    and turn.max(initial=0.0) < 1e-9)
+            self._as_numbers = bool((pose_difference(poses, want) < 1e-9).all())
             if not self._as_numbers:  # another gtsam build: its own estimate from now on
                 return want
         return poses

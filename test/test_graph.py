@@ -175,7 +175,7 @@ def test_the_estimate_read_as_numbers_is_isam2s_own():
     whole walk, a factor removed, and headings past pi.
     """
     import gtsam
-    from slam_py.graph import _between, _pose, _values_array, LocalIsam
+    from slam_py.graph import _between, _Fold, _pose, _values_array, LocalIsam
 
     rng = np.random.default_rng(3)
     isam = LocalIsam()
@@ -195,9 +195,7 @@ def test_the_estimate_read_as_numbers_is_isam2s_own():
         graph.add(_between(i - 1, i, noisy, COV, None))
         if i % 25 == 0:  # a loop edge to the truth's relative pose from far back
             graph.add(_between(i - 20, i, relative(truth[i - 20], truth[i]), COV, None))
-        values = gtsam.Values()
-        values.insert(i, _pose(guess[-1]))
-        fold = type('Fold', (), {'graph': graph, 'poses': {i: guess[-1]}})()
+        fold = _Fold(graph, {i: guess[-1]}, (), None, None)  # update inserts the new pose
         remove = tuple(loop_slots[:1]) if i == 120 else ()
         slots, _ = isam.update(fold, remove=remove, relinearize=i % 7 == 0)
         if i % 25 == 0:
