@@ -383,6 +383,13 @@ class SlamParams:
         'response', EXTENSION, 'Edge covariance of a refined match: hessian (residual variance '
         "times the inverse Gauss-Newton Hessian) or response (Karto's response surface)",
         choices=('hessian', 'response'))
+    # A sequential match's directions the scan cannot observe (a featureless corridor's
+    # axis; refine.py, Zhang et al. 2016) take the odometry prediction's value instead of
+    # the lattice's, whose correlation with the chain behind the scan peaks behind the truth.
+    scan_refinement_unobserved_from_odometry: bool = _param(
+        True, EXTENSION, 'With use_scan_refinement: a sequential match takes the odometry '
+        "prediction along directions its scan cannot observe (a corridor's axis); false "
+        "keeps the lattice's value there")
 
     # Localization (core/localizer.py): when matches stay poor the localizer declares itself
     # lost and searches the whole map (slam_toolbox waits for initialpose).

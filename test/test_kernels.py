@@ -412,9 +412,12 @@ def refine_passes_twin(hits, slots, moments, origin, size, nx, ny, start, low, h
         values, vectors = np.linalg.eigh(scaled_h)
         keep = values > degenerate_ratio * max(values[-1], 0.0)
         if values[-1] <= 0.0:
-            return np.zeros(len(gradient)), True
+            return np.zeros(len(gradient)), True, np.eye(len(gradient))
         coefficients = (vectors[:, keep].T @ (gradient / scale)) / values[keep]
-        return -(vectors[:, keep] @ coefficients) / scale, not bool(keep.all())
+        # the dropped directions' projection, in unscaled coordinates: S^-1 V V^T S
+        dropped = vectors[:, ~keep]
+        unobserved = (dropped @ dropped.T) * np.outer(1.0 / scale, scale)
+        return -(vectors[:, keep] @ coefficients) / scale, not bool(keep.all()), unobserved
 
     def covariance(hessian, variance, scale):
         values, vectors = np.linalg.eigh(hessian / np.outer(scale, scale))
@@ -440,11 +443,13 @@ def refine_passes_twin(hits, slots, moments, origin, size, nx, ny, start, low, h
         _, hessian, gradient, total, used = kernels.point_to_line_system(
             hits, *pose, centres, normals, use)
         if used < min_points:
-            return False, None, None, used, True
+            return False, None, None, used, True, None
+        unobserved = np.zeros((3, 3))
         if heading:
-            step, degenerate = solve(hessian, gradient, scale)
+            step, degenerate, unobserved = solve(hessian, gradient, scale)
         else:
-            step, degenerate = solve(hessian[:2, :2], gradient[:2], scale[:2])
+            step, degenerate, unobserved[:2, :2] = solve(hessian[:2, :2], gradient[:2],
+                                                         scale[:2])
             step = np.append(step, 0.0)
         free = offset + step
         moved = np.clip(free, slack * low, slack * high)
@@ -457,7 +462,7 @@ def refine_passes_twin(hits, slots, moments, origin, size, nx, ny, start, low, h
         fitted = covariance(hessian, total / (used - 3), scale)
     else:
         fitted[:2, :2] = covariance(hessian[:2, :2], total / (used - 2), scale[:2])
-    return True, free, fitted, used, degenerate
+    return True, free, fitted, used, degenerate, unobserved
 
 
 @pytest.mark.parametrize('heading', [True, False])
@@ -494,6 +499,12 @@ def test_refine_passes_matches_twin(heading):
             assert got[4] == degenerate  # a corridor's axis is dropped, with or without heading
             np.testing.assert_allclose(got[1], want[1], atol=1e-9)
             np.testing.assert_allclose(got[2], want[2], rtol=1e-6, atol=1e-15)
+            np.testing.assert_allclose(got[5], want[5], atol=1e-9)
+            if degenerate:  # the corridor's axis, x here, is what the scan does not observe
+                assert got[5][0, 0] == pytest.approx(1.0, abs=1e-2)
+                assert np.abs(got[5][1]).max() < 1e-2
+            else:
+                assert not got[5].any()
             checked += 1
     assert checked == 20
 

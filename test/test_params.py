@@ -54,6 +54,7 @@ SLAM_PY_EXTENSIONS = {'use_odometry': True, 'map_save_path': 'map',
                       'localization_minimum_response': 0.7, 'localization_lost_scans': 3,
                       'localization_search_angle_offset': 0.1745,
                       'use_scan_refinement': True, 'scan_refinement_covariance': 'response',
+                      'scan_refinement_unobserved_from_odometry': True,
                       'solver_process': True, 'transform_publish_on_scan': True,
                       'background_thread_niceness': 10}
 

@@ -10,8 +10,9 @@ from slam_py.core.se2 import transform_points, wrap_angle
 from slam_py.params import SlamParams
 from slam_py.sim.lidar import cast, SCAN_270, SCAN_360
 from slam_py.sim.metrics import ate_rmse, relative_error
-from slam_py.sim.scenarios import geometry_of, office_loop
-from slam_py.sim.world import office_floor
+from slam_py.sim.scenarios import geometry_of, office_loop, STRONG_DRIFT
+from slam_py.sim.trajectory import simulate
+from slam_py.sim.world import featureless_corridor, office_floor
 
 WORLD = office_floor()
 
@@ -114,6 +115,45 @@ def test_unobserved_direction_keeps_the_lattice_value():
     with_pillar = refine_pose(corridor_points()[::2], corridor_points(), start,
                               low, high, max_gate=0.1, min_gate=0.01)
     assert not with_pillar.degenerate and np.abs(with_pillar.pose).max() < 1e-3
+
+
+def test_unobserved_direction_takes_the_prediction():
+    """Given a prediction, the corridor's axis takes its x; y and theta stay the fit's."""
+    walls = corridor_points(features=False)
+    hits = walls[np.abs(walls[:, 0]) < 3.0]
+    start = np.array([0.013, 0.004, 0.002])
+    prediction = np.array([0.081, 0.03, 0.02])  # off in every direction
+    low, high = -np.full(3, 0.02), np.full(3, 0.02)
+    result = refine_pose(hits, walls, start, low, high, max_gate=0.1, min_gate=0.01,
+                         prediction=prediction)
+    assert result.degenerate and result.predicted
+    assert result.pose[0] == pytest.approx(prediction[0], abs=1e-6)  # outside the box too
+    assert abs(result.pose[1]) < 1e-3 and abs(result.pose[2]) < 1e-4
+    with_pillar = refine_pose(corridor_points()[::2], corridor_points(), start, low, high,
+                              max_gate=0.1, min_gate=0.01, prediction=prediction)
+    assert not with_pillar.predicted and np.abs(with_pillar.pose).max() < 1e-3
+
+
+def featureless_corridor_ate(params, seed):
+    """Map a drive up and down a bare 36 m corridor (bench/loops.py's row); return the ATE."""
+    seq = simulate(featureless_corridor(), [(1.0, 1.0), (35.0, 1.0), (1.0, 1.0), (18.0, 1.0)],
+                   SCAN_360, error=STRONG_DRIFT, seed=seed)
+    return mapped(params, seq)[0]
+
+
+@pytest.mark.parametrize('seed', [0, 1])
+def test_a_featureless_corridor_takes_its_axis_from_odometry(seed):
+    """
+    Where no scan observes the corridor's axis, the odometry's value beats the lattice's.
+
+    The lattice's correlation with the chain behind the scan peaks behind the truth there
+    (docs/results.md, "The corridors"); bench/loops.py's four seeds: ATE 0.305 -> 0.167 m.
+    """
+    params = SlamParams()
+    on = featureless_corridor_ate(params, seed)
+    off = featureless_corridor_ate(
+        params.replace(scan_refinement_unobserved_from_odometry=False), seed)
+    assert on <= 0.75 * off
 
 
 def test_the_heading_is_weighed_against_the_lattice_step():

@@ -634,7 +634,9 @@ def _observed_solve(hessian, gradient, scale, dims, degenerate_ratio):
 
     H and g are scaled by scale (theta in metres); eigen-directions with an eigenvalue below
     degenerate_ratio of the largest are dropped. Returns (step (3,), dropped any,
-    H^-1 over the observed directions (3, 3), zero elsewhere).
+    H^-1 over the observed directions (3, 3), zero elsewhere, and the projection onto the
+    dropped directions along the observed ones (3, 3): P @ d is the part of an offset d that
+    the scan cannot observe).
     """
     scaled = np.empty((dims, dims))
     for p in range(dims):
@@ -644,12 +646,19 @@ def _observed_solve(hessian, gradient, scale, dims, degenerate_ratio):
     largest = max(values.max(), 0.0)
     step = np.zeros(3)
     inverse = np.zeros((3, 3))
+    unobserved = np.zeros((3, 3))
     if largest <= 0.0:
-        return step, True, inverse
+        for p in range(dims):
+            unobserved[p, p] = 1.0
+        return step, True, inverse, unobserved
     dropped = False
     for k in range(dims):
         if values[k] <= degenerate_ratio * largest:
             dropped = True
+            # in the scaled coordinates the projection is v v^T; unscaled, S^-1 v v^T S
+            for p in range(dims):
+                for q in range(dims):
+                    unobserved[p, q] += vectors[p, k] * vectors[q, k] * scale[q] / scale[p]
             continue
         along = 0.0
         for p in range(dims):
@@ -659,7 +668,7 @@ def _observed_solve(hessian, gradient, scale, dims, degenerate_ratio):
             for q in range(dims):
                 inverse[p, q] += (vectors[p, k] * vectors[q, k] / values[k]
                                   / (scale[p] * scale[q]))
-    return step, dropped, inverse
+    return step, dropped, inverse, unobserved
 
 
 @numba.njit(cache=True, nogil=True)
@@ -680,7 +689,8 @@ def refine_passes(hits, slots, moments, origin_x, origin_y, size, nx, ny, start,
     :returns: (ok: enough points were paired on every pass, free: the last pass's offset
         from start before the box (3,), covariance: the residual variance times H^-1 over
         the observed directions (3, 3), used: points in the last system, degenerate: some
-        direction was dropped in the last solve).
+        direction was dropped in the last solve, unobserved: the projection onto the
+        directions the last solve dropped (3, 3; _observed_solve)).
     """
     dims = 3 if heading else 2
     offset = np.zeros(3)
@@ -689,6 +699,7 @@ def refine_passes(hits, slots, moments, origin_x, origin_y, size, nx, ny, start,
     queries = np.empty_like(hits)
     gate = max_gate
     inverse = np.zeros((3, 3))
+    unobserved = np.zeros((3, 3))
     total = 0.0
     used = 0
     dropped = False
@@ -713,9 +724,9 @@ def refine_passes(hits, slots, moments, origin_x, origin_y, size, nx, ny, start,
         _, hessian, gradient, total, used = point_to_line_system(
             hits, pose[0], pose[1], pose[2], centres, normals, use)
         if used < min_points:
-            return False, free, np.zeros((3, 3)), used, True
-        step, dropped, inverse = _observed_solve(hessian, gradient, scale, dims,
-                                                 degenerate_ratio)
+            return False, free, np.zeros((3, 3)), used, True, unobserved
+        step, dropped, inverse, unobserved = _observed_solve(hessian, gradient, scale, dims,
+                                                             degenerate_ratio)
         largest = 0.0
         for d in range(3):
             free[d] = offset[d] + step[d]
@@ -725,7 +736,7 @@ def refine_passes(hits, slots, moments, origin_x, origin_y, size, nx, ny, start,
         if largest < converged:
             break
     # the last pass's system: its residual variance times its inverse
-    return True, free, inverse * (total / (used - dims)), used, dropped
+    return True, free, inverse * (total / (used - dims)), used, dropped, unobserved
 
 
 @numba.njit(cache=True, nogil=True)

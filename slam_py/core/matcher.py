@@ -82,6 +82,9 @@ class MatcherConfig:
     # off here so that a bare config is Karto's matcher; SlamParams turns it on by default.
     scan_refinement: bool = False
     refinement_covariance: str = 'response'  # Karto's response covariance, or 'hessian'
+    # A penalised match's centre is a motion prediction: the directions the refinement
+    # cannot observe take its value (refine.py, prediction).
+    unobserved_from_prediction: bool = False
     # Fill MatchResult.on_angle_border (exhaustive coarse pass only); off by default.
     report_angle_border: bool = False
 
@@ -113,7 +116,8 @@ class MatcherConfig:
             fine_search_angle_resolution=params.fine_search_angle_offset,
             use_response_expansion=params.use_response_expansion,
             scan_refinement=params.use_scan_refinement,
-            refinement_covariance=params.scan_refinement_covariance)
+            refinement_covariance=params.scan_refinement_covariance,
+            unobserved_from_prediction=params.scan_refinement_unobserved_from_odometry)
 
 
 @dataclass(frozen=True)
@@ -261,8 +265,11 @@ class CorrelativeScanMatcher:
             mean, angular_variance, response = self._fine(lookup, hits, mean, penalize)
             covariance[2, 2] = angular_variance
             if cfg.scan_refinement:
+                # only a penalised match's centre is a prediction (Karto penalises the
+                # sequential match alone; a loop's or near chain's centre is the graph's)
+                prediction = centre if penalize and cfg.unobserved_from_prediction else None
                 pose, refined_covariance, weight = self._refined(hits, reference, coarse_pose,
-                                                                 mean, covariance)
+                                                                 mean, covariance, prediction)
                 return MatchResult(pose, refined_covariance, min(response, 1.0),
                                    min(coarse_response, 1.0), min(second, 1.0),
                                    runner_up_pose=second_pose, lattice_pose=mean,
@@ -273,7 +280,7 @@ class CorrelativeScanMatcher:
                            min(second, 1.0), runner_up_pose=second_pose,
                            on_angle_border=on_angle_border, scored_poses=scored)
 
-    def _refined(self, hits, reference, coarse_pose, fine_pose, covariance):
+    def _refined(self, hits, reference, coarse_pose, fine_pose, covariance, prediction=None):
         """
         Refine the fine optimum around the coarse one (refine.py).
 
@@ -285,7 +292,8 @@ class CorrelativeScanMatcher:
                                          cfg.coarse_angle_resolution)
         refined = refine_pose(hits, reference, fine_pose, low, high,
                               max_gate=cfg.smear_deviation, min_gate=cfg.resolution,
-                              heading_limit=cfg.fine_search_angle_resolution / math.sqrt(12.0))
+                              heading_limit=cfg.fine_search_angle_resolution / math.sqrt(12.0),
+                              prediction=prediction)
         if refined is None or refined.excess > DECLINE_EXCESS:
             # the fit's optimum lies well outside the box: the two disagree, keep Karto's
             return fine_pose, covariance, 0.0

@@ -12,9 +12,15 @@ from their line (a robust gate at three deviations of the residuals) are left ou
 The refinement starts at the lattice optimum and is bounded to the coarse optimum's cell and
 its neighbours (+-1 coarse step in x, y and theta around it, bounds_around_coarse), so it
 settles what the lattice could not resolve and never moves to another basin of the response
-(as wide as the 10 cm smear). Directions the scan cannot tell apart (a corridor's axis) keep
-the lattice's value: their steps are dropped (the degeneracy-aware solution of Zhang et al.
-2016).
+(as wide as the 10 cm smear). Directions the scan cannot tell apart (a corridor's axis) are
+not fitted: their steps are dropped (the degeneracy-aware solution of Zhang et al. 2016,
+"On degeneracy of optimization-based state estimation problems"). Given a prediction (the
+sequential matcher's odometry prediction), those directions then take the prediction's value,
+as Zhang et al.'s solution remapping does: along an axis the scan does not observe, the
+correlation with a chain behind the scan peaks behind the truth (14 cm on average in a
+featureless corridor, in Karto's matcher as in ours; docs/results.md, "The corridors"), and
+the odometry is the only measurement there. Without one (loop and near-chain matches, whose
+start is the graph's estimate, not a measurement) they keep the lattice's value.
 
 The heading is the variance-weighted mean of the lattice's and the fit's: the lattice's
 deviation is its step's quantisation error (step / sqrt(12), the caller's heading_limit), the
@@ -35,7 +41,7 @@ keeps the lattice result (DECLINE_EXCESS).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -78,6 +84,9 @@ class Refinement:
     bounded: bool  # the bound held the pose back in some dimension
     excess: float = 0.0  # how far beyond the box the free optimum lay, in box half-widths
     heading_weight: float = 1.0  # the fit's share of the heading (the rest is start's)
+    # the projection onto the directions the fit dropped (x, y, theta; zero when none)
+    unobserved: np.ndarray = field(default_factory=lambda: np.zeros((3, 3)))
+    predicted: bool = False  # the unobserved directions took the prediction's value
 
 
 class LineReference:
@@ -94,7 +103,8 @@ class LineReference:
 
 def refine_pose(hits: np.ndarray, reference: np.ndarray, start: np.ndarray,
                 low: np.ndarray, high: np.ndarray, *, max_gate: float,
-                min_gate: float, heading_limit: float | None = None) -> Refinement | None:
+                min_gate: float, heading_limit: float | None = None,
+                prediction: np.ndarray | None = None) -> Refinement | None:
     """
     Refine a matched pose by point-to-line Gauss-Newton within a box; None if it cannot.
 
@@ -108,6 +118,8 @@ def refine_pose(hits: np.ndarray, reference: np.ndarray, start: np.ndarray,
     :param heading_limit: rad, the deviation of start's heading (the lattice step's
         quantisation error): the heading is the variance-weighted mean of start's and the
         fit's (None: the fit's).
+    :param prediction: [x, y, theta], a pose measured otherwise (odometry): the directions
+        the scan does not observe take its value (None: start's, the lattice's).
     """
     hits = np.ascontiguousarray(hits, dtype=float)
     if len(hits) < MIN_POINTS or len(reference) < MIN_NEIGHBOURS:
@@ -119,12 +131,12 @@ def refine_pose(hits: np.ndarray, reference: np.ndarray, start: np.ndarray,
     lines = LineReference(reference, transform_points(start, hits), reach)
     refined = _passes(hits, lines, start, low, high, scale, max_gate, min_gate, True)
     if refined is None or heading_limit is None:
-        return refined
+        return _unobserved_from(refined, prediction)
     # The two headings weighed by their variances: the lattice's is its step's quantisation
     # (heading_limit squared), the fit's its Gauss-Newton variance.
     weight = float(heading_limit ** 2 / (heading_limit ** 2 + refined.covariance[2, 2]))
     if weight >= FIT_HEADING_WEIGHT:
-        return refined
+        return _unobserved_from(refined, prediction)
     # x and y solved again with the heading held at the weighted one; the heading's
     # variance stays the fit's.
     weighted = start.copy()
@@ -134,14 +146,28 @@ def refine_pose(hits: np.ndarray, reference: np.ndarray, start: np.ndarray,
         return None
     covariance = held.covariance.copy()
     covariance[2, 2] = refined.covariance[2, 2]
-    return Refinement(held.pose, covariance, held.used, held.degenerate, held.bounded,
-                      held.excess, heading_weight=weight)
+    return _unobserved_from(
+        Refinement(held.pose, covariance, held.used, held.degenerate, held.bounded,
+                   held.excess, heading_weight=weight, unobserved=held.unobserved),
+        prediction)
+
+
+def _unobserved_from(refined: Refinement | None,
+                     prediction: np.ndarray | None) -> Refinement | None:
+    """Give the directions the fit dropped the prediction's value (Zhang et al.'s remapping)."""
+    if refined is None or prediction is None or not refined.degenerate:
+        return refined
+    difference = np.asarray(prediction, dtype=float) - refined.pose
+    difference[2] = wrap_angle(difference[2])
+    pose = refined.pose + refined.unobserved @ difference
+    pose[2] = wrap_angle(pose[2])
+    return replace(refined, pose=pose, predicted=True)
 
 
 def _passes(hits, lines, start, low, high, scale, max_gate, min_gate,
             heading: bool) -> Refinement | None:
     """Run the pairing and Gauss-Newton passes (kernels.refine_passes); heading False holds it."""
-    ok, free, fitted, used, degenerate = refine_passes(
+    ok, free, fitted, used, degenerate, unobserved = refine_passes(
         hits, lines.slots, lines.moments, lines.origin[0], lines.origin[1], BIN_SIZE,
         *lines.shape, np.asarray(start, dtype=float), np.asarray(low, dtype=float),
         np.asarray(high, dtype=float), scale, max_gate, min_gate, heading, ASSOCIATIONS,
@@ -157,7 +183,7 @@ def _passes(hits, lines, start, low, high, scale, max_gate, min_gate,
     pose[2] = wrap_angle(pose[2])
     excess = float(np.max(np.abs(held) / np.maximum(0.5 * (high - low), 1e-12)))
     return Refinement(pose, covariance, int(used), bool(degenerate), bool(np.any(held != 0.0)),
-                      excess)
+                      excess, unobserved=unobserved)
 
 
 def bounds_around_coarse(coarse_pose: np.ndarray, start: np.ndarray, resolution: float,
