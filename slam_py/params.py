@@ -383,13 +383,14 @@ class SlamParams:
         'response', EXTENSION, 'Edge covariance of a refined match: hessian (residual variance '
         "times the inverse Gauss-Newton Hessian) or response (Karto's response surface)",
         choices=('hessian', 'response'))
-    # A sequential match's directions the scan cannot observe (a featureless corridor's
-    # axis; refine.py, Zhang et al. 2016) take the odometry prediction's value instead of
-    # the lattice's, whose correlation with the chain behind the scan peaks behind the truth.
+    # A match centred on the odometry prediction (sequential matching, localization with
+    # odometry) takes its value along the directions the scan cannot observe (a featureless
+    # corridor's axis; refine.py, Zhang et al. 2016) instead of the lattice's, whose
+    # correlation with the chain behind the scan peaks behind the truth.
     scan_refinement_unobserved_from_odometry: bool = _param(
-        True, EXTENSION, 'With use_scan_refinement: a sequential match takes the odometry '
-        "prediction along directions its scan cannot observe (a corridor's axis); false "
-        "keeps the lattice's value there")
+        True, EXTENSION, 'With use_scan_refinement: a match centred on the odometry '
+        'prediction (sequential, localization) takes its value along directions the scan '
+        "cannot observe (a corridor's axis); false keeps the lattice's value there")
 
     # Localization (core/localizer.py): when matches stay poor the localizer declares itself
     # lost and searches the whole map (slam_toolbox waits for initialpose).

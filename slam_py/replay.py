@@ -126,6 +126,8 @@ def replay(records: Iterable[LaserRecord], out_dir: str | os.PathLike[str], *,
             'scans_accepted': int(mapper.stats['accepted']),
             'scans_skipped': skipped,
             'invalid_beams': int(mapper.stats['invalid_beams']),
+            # sequential matches whose unobserved directions took the odometry's value
+            'scans_unobserved_from_odometry': int(mapper.stats['unobserved_from_odometry']),
             'loop_closures': {
                 'accepted': sum(r['accepted'] for r in records_loop),
                 'rejected': sum(not r['accepted'] for r in records_loop),

@@ -465,6 +465,32 @@ def refine_passes_twin(hits, slots, moments, origin, size, nx, ny, start, low, h
     return True, free, fitted, used, degenerate, unobserved
 
 
+def test_observed_solve_projects_onto_the_dropped_direction():
+    """
+    A null direction that mixes x and theta, theta scaled by an extent of 3.
+
+    The projection keeps that direction, removes the step's, and H sees nothing of it.
+    """
+    rng = np.random.default_rng(13)
+    null = np.array([1.0, 0.0, 0.5])
+    rows = rng.normal(size=(40, 3))
+    rows -= np.outer(rows @ null / (null @ null), null)  # every row blind to null
+    hessian = rows.T @ rows
+    gradient = rows.T @ rng.normal(size=40)  # J^T r, as a least-squares gradient is
+    scale = np.array([1.0, 1.0, 3.0])
+    step, dropped, inverse, unobserved = kernels._observed_solve(hessian, gradient, scale, 3,
+                                                                 1e-3)
+    assert dropped
+    np.testing.assert_allclose(unobserved @ null, null, atol=1e-9)
+    np.testing.assert_allclose(unobserved @ unobserved, unobserved, atol=1e-9)
+    np.testing.assert_allclose(unobserved @ step, 0.0, atol=1e-9)
+    np.testing.assert_allclose(hessian @ unobserved, 0.0, atol=1e-9 * np.abs(hessian).max())
+    np.testing.assert_allclose(hessian @ step, -gradient, atol=1e-9)  # solved where H sees
+    full = kernels._observed_solve(rows.T @ rows + np.outer(null, null), gradient, scale, 3,
+                                   1e-3)
+    assert not full[1] and not full[3].any()
+
+
 @pytest.mark.parametrize('heading', [True, False])
 def test_refine_passes_matches_twin(heading):
     """Pose offset, covariance, points used and degeneracy as the numpy passes give them."""

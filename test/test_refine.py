@@ -134,6 +134,29 @@ def test_unobserved_direction_takes_the_prediction():
     assert not with_pillar.predicted and np.abs(with_pillar.pose).max() < 1e-3
 
 
+@pytest.mark.parametrize('flag', [True, False])
+def test_only_an_odometry_centre_is_taken_along_the_axis(flag):
+    """The matcher remaps to its centre only when told it is odometry, and the flag allows."""
+    rng = np.random.default_rng(8)
+    walls = corridor_points(length=16.0, features=False)
+    hits = walls[np.abs(walls[:, 0]) < 5.0][::3]
+    hits = hits + rng.normal(0.0, 0.003, hits.shape)
+    params = SlamParams().replace(scan_refinement_unobserved_from_odometry=flag)
+    matcher = CorrelativeScanMatcher(MatcherConfig.sequential(params))
+    centre = np.array([0.07, 0.02, 0.01])  # the truth is the origin
+    odometry = matcher.match(hits, centre, walls, from_odometry=True)
+    graph = matcher.match(hits, centre, walls, from_odometry=False)
+    loop_like = matcher.match(hits, centre, walls, penalize=False, from_odometry=False)
+    assert odometry.unobserved_from_odometry is flag
+    assert not graph.unobserved_from_odometry and not loop_like.unobserved_from_odometry
+    for result in (odometry, graph, loop_like):  # across the axis every one is the scan's
+        assert abs(result.pose[1]) < 3e-3 and abs(result.pose[2]) < 2e-3
+    if flag:
+        assert odometry.pose[0] == pytest.approx(centre[0], abs=1e-6)
+    else:
+        assert odometry.pose[0] == pytest.approx(graph.pose[0], abs=1e-9)
+
+
 def featureless_corridor_ate(params, seed):
     """Map a drive up and down a bare 36 m corridor (bench/loops.py's row); return the ATE."""
     seq = simulate(featureless_corridor(), [(1.0, 1.0), (35.0, 1.0), (1.0, 1.0), (18.0, 1.0)],

@@ -258,9 +258,11 @@ class Localizer:
             matched = self._recover(scan, predicted, stamp, threshold)
             if matched is None:  # not found: go on matching locally, as slam_toolbox would
                 matched = self._matcher('sequential', threshold).match(
-                    scan.hits, predicted, self._reference(predicted))
+                    scan.hits, predicted, self._reference(predicted),
+                    from_odometry=not odometry_free)
         else:
-            matched = self._track(scan, predicted, stamp, threshold)
+            matched = self._track(scan, predicted, stamp, threshold, not odometry_free)
+        self.stats['unobserved_from_odometry'] += matched.unobserved_from_odometry
         pose, response, covariance = matched.pose, matched.response, matched.covariance
         if odometry_free:
             self.map_to_odom = np.zeros(3)
@@ -284,11 +286,12 @@ class Localizer:
     def _poor(self, response: float) -> bool:
         return response < self.params.localization_minimum_response
 
-    def _track(self, scan, predicted, stamp, threshold) -> MatchResult:
+    def _track(self, scan, predicted, stamp, threshold, from_odometry: bool) -> MatchResult:
         """Match near the prediction; count poor matches and declare the loss."""
         p = self.params
         reference = self._reference(predicted)
-        matched = self._tracking_match(scan.hits, predicted, reference, threshold)
+        matched = self._tracking_match(scan.hits, predicted, reference, threshold,
+                                       from_odometry)
         if self._poor(matched.response):
             self.poor += 1
             self.stats['poor_matches'] += 1
@@ -308,7 +311,8 @@ class Localizer:
             self.poor = 0
         return matched
 
-    def _tracking_match(self, hits, predicted, reference, threshold) -> MatchResult:
+    def _tracking_match(self, hits, predicted, reference, threshold,
+                        from_odometry: bool) -> MatchResult:
         """
         Match near the prediction: a narrow angle range first, slam_toolbox's when needed.
 
@@ -324,11 +328,12 @@ class Localizer:
         """
         narrow = self._matcher('narrow', threshold)
         if narrow is not None:
-            matched = narrow.match(hits, predicted, reference)
+            matched = narrow.match(hits, predicted, reference, from_odometry=from_odometry)
             if not self._poor(matched.response) and not matched.on_angle_border:
                 return matched
             self.stats['wide_searches'] += 1
-        return self._matcher('sequential', threshold).match(hits, predicted, reference)
+        return self._matcher('sequential', threshold).match(hits, predicted, reference,
+                                                            from_odometry=from_odometry)
 
     def _reference(self, pose: np.ndarray) -> np.ndarray:
         """

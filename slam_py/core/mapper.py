@@ -328,7 +328,9 @@ class Mapper:
         started = time.perf_counter()
         if matched is None and self.params.use_scan_matching and len(self.chain):
             matched = self._matcher('sequential', threshold).match(
-                scan.hits, predicted, self._chain_reference(predicted[:2]))
+                scan.hits, predicted, self._chain_reference(predicted[:2]), from_odometry=True)
+            # directions the scan did not observe took the odometry's value (refine.py)
+            self.stats['unobserved_from_odometry'] += matched.unobserved_from_odometry
         self.timing['matching'].append(time.perf_counter() - started)
         if matched is not None:
             pose, response, covariance = matched.pose, matched.response, matched.covariance

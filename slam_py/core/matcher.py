@@ -82,8 +82,8 @@ class MatcherConfig:
     # off here so that a bare config is Karto's matcher; SlamParams turns it on by default.
     scan_refinement: bool = False
     refinement_covariance: str = 'response'  # Karto's response covariance, or 'hessian'
-    # A penalised match's centre is a motion prediction: the directions the refinement
-    # cannot observe take its value (refine.py, prediction).
+    # A match whose centre is an odometry prediction (match's from_odometry) takes its value
+    # along the directions the refinement cannot observe (refine.py, prediction).
     unobserved_from_prediction: bool = False
     # Fill MatchResult.on_angle_border (exhaustive coarse pass only); off by default.
     report_angle_border: bool = False
@@ -145,6 +145,9 @@ class MatchResult:
     # Coarse poses scored, summed over the response expansion's tries: the exhaustive pass
     # scores every lattice pose; branch and bound counts each node sum at any level.
     scored_poses: int = 0
+    # With the refinement: directions the scan does not observe took the odometry
+    # prediction's value (match's from_odometry; refine.py).
+    unobserved_from_odometry: bool = False
 
 
 def smear_kernel(smear_deviation: float, resolution: float) -> np.ndarray:
@@ -217,7 +220,8 @@ class CorrelativeScanMatcher:
     def match(self, hits: np.ndarray, predicted_pose: np.ndarray, reference: np.ndarray, *,
               penalize: bool = True, refine: bool = True,
               branch_and_bound: bool = False, exhaustive_fallback: bool = True,
-              distinct: tuple[float, float] | None = None) -> MatchResult:
+              distinct: tuple[float, float] | None = None,
+              from_odometry: bool = False) -> MatchResult:
         """
         Find the pose of a scan against reference points.
 
@@ -232,6 +236,10 @@ class CorrelativeScanMatcher:
             when the band is wide (False: it never does; for windows too large to hold).
         :param distinct: (metres, radians): report as runner_up the best coarse response of
             a pose further than this from the optimum (the second peak; see runner_up).
+        :param from_odometry: predicted_pose is the odometry's prediction, a measurement:
+            with the refinement and unobserved_from_prediction, the directions the scan
+            does not observe take its value (a loop's, a near chain's or a constant-velocity
+            guess's centre is not one).
         """
         if branch_and_bound and penalize:
             msg = 'branch_and_bound searches without motion penalties only'
@@ -265,17 +273,16 @@ class CorrelativeScanMatcher:
             mean, angular_variance, response = self._fine(lookup, hits, mean, penalize)
             covariance[2, 2] = angular_variance
             if cfg.scan_refinement:
-                # only a penalised match's centre is a prediction (Karto penalises the
-                # sequential match alone; a loop's or near chain's centre is the graph's)
-                prediction = centre if penalize and cfg.unobserved_from_prediction else None
-                pose, refined_covariance, weight = self._refined(hits, reference, coarse_pose,
-                                                                 mean, covariance, prediction)
+                prediction = centre if from_odometry and cfg.unobserved_from_prediction \
+                    else None
+                pose, refined_covariance, weight, predicted = self._refined(
+                    hits, reference, coarse_pose, mean, covariance, prediction)
                 return MatchResult(pose, refined_covariance, min(response, 1.0),
                                    min(coarse_response, 1.0), min(second, 1.0),
                                    runner_up_pose=second_pose, lattice_pose=mean,
                                    lattice_covariance=covariance,
                                    on_angle_border=on_angle_border, heading_weight=weight,
-                                   scored_poses=scored)
+                                   scored_poses=scored, unobserved_from_odometry=predicted)
         return MatchResult(mean, covariance, min(response, 1.0), min(coarse_response, 1.0),
                            min(second, 1.0), runner_up_pose=second_pose,
                            on_angle_border=on_angle_border, scored_poses=scored)
@@ -284,8 +291,9 @@ class CorrelativeScanMatcher:
         """
         Refine the fine optimum around the coarse one (refine.py).
 
-        :returns: pose, covariance, and the fit's share of the heading against the lattice's
-            (whose deviation is the step's quantisation error, step / sqrt(12)).
+        :returns: pose, covariance, the fit's share of the heading against the lattice's
+            (whose deviation is the step's quantisation error, step / sqrt(12)), and whether
+            unobserved directions took the prediction's value.
         """
         cfg = self.config
         low, high = bounds_around_coarse(coarse_pose, fine_pose, cfg.resolution,
@@ -296,10 +304,11 @@ class CorrelativeScanMatcher:
                               prediction=prediction)
         if refined is None or refined.excess > DECLINE_EXCESS:
             # the fit's optimum lies well outside the box: the two disagree, keep Karto's
-            return fine_pose, covariance, 0.0
+            # (all of it: the fit's unobserved directions are as suspect as its optimum)
+            return fine_pose, covariance, 0.0, False
         if cfg.refinement_covariance == 'hessian' and not refined.degenerate:
-            return refined.pose, refined.covariance, refined.heading_weight
-        return refined.pose, covariance, refined.heading_weight
+            return refined.pose, refined.covariance, refined.heading_weight, refined.predicted
+        return refined.pose, covariance, refined.heading_weight, refined.predicted
 
     def _lookup(self, reference, centre, rows, cols) -> LookupGrid:
         """Build the grid over every cell the rotated scan can reach from the window."""

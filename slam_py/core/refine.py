@@ -12,15 +12,18 @@ from their line (a robust gate at three deviations of the residuals) are left ou
 The refinement starts at the lattice optimum and is bounded to the coarse optimum's cell and
 its neighbours (+-1 coarse step in x, y and theta around it, bounds_around_coarse), so it
 settles what the lattice could not resolve and never moves to another basin of the response
-(as wide as the 10 cm smear). Directions the scan cannot tell apart (a corridor's axis) are
-not fitted: their steps are dropped (the degeneracy-aware solution of Zhang et al. 2016,
-"On degeneracy of optimization-based state estimation problems"). Given a prediction (the
-sequential matcher's odometry prediction), those directions then take the prediction's value,
-as Zhang et al.'s solution remapping does: along an axis the scan does not observe, the
-correlation with a chain behind the scan peaks behind the truth (14 cm on average in a
-featureless corridor, in Karto's matcher as in ours; docs/results.md, "The corridors"), and
-the odometry is the only measurement there. Without one (loop and near-chain matches, whose
-start is the graph's estimate, not a measurement) they keep the lattice's value.
+(as wide as the 10 cm smear) along any direction the scan observes. Directions the scan
+cannot tell apart (a corridor's axis) have no basin and are not fitted: their steps are
+dropped (the degeneracy-aware solution of Zhang et al. 2016, "On degeneracy of
+optimization-based state estimation problems"). Given a prediction measured otherwise (the
+odometry's, passed by the sequential matcher and the localizer when they have odometry),
+those directions then take the prediction's value, box or not, as Zhang et al.'s solution
+remapping does: along an axis the scan does not observe, the correlation with a chain
+behind the scan peaks behind the truth (14 cm on average in a featureless corridor, in
+Karto's matcher as in ours; docs/results.md, "The corridors"), and the odometry is the only
+measurement there. Without one (loop, near-chain and pair matches start at the graph's
+estimate, mapping without odometry at a constant-velocity guess) they keep the lattice's
+value; so does a fit that fails or that the matcher declines (DECLINE_EXCESS).
 
 The heading is the variance-weighted mean of the lattice's and the fit's: the lattice's
 deviation is its step's quantisation error (step / sqrt(12), the caller's heading_limit), the
