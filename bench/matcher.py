@@ -1,8 +1,9 @@
 """
 Sequential scan matching: slam_py against karto-scanmatcher, the matcher slam_toolbox runs.
 
-Both match the same synthetic sequences (a drive around a ring corridor with drifting
-odometry) at slam_toolbox's default parameters, the same scans selected by the same scan
+Both match the same synthetic sequences (sim.scenarios.SEQUENCES: drives around a ring
+corridor and an office floor, and along a featureless corridor, with drifting odometry) at
+slam_toolbox's default parameters, the same scans selected by the same scan
 filter, each against its own running chain, with sequential matching only (no loop
 closure). slam_py runs twice: with its scan refinement (core/refine.py, the default) and
 with the lattice result alone (use_scan_refinement false, Karto's exact result). Printed per

@@ -13,7 +13,7 @@ from slam_py.fileio.posegraph import read_pose_graph, write_pose_graph
 from slam_py.params import SlamParams
 from slam_py.sim.lidar import SCAN_360
 from slam_py.sim.scenarios import (
-    building_loop, geometry_of, kidnapped_run, second_run)
+    building_loop, featureless_drive, geometry_of, kidnapped_run, second_run)
 from slam_py.sim.trajectory import simulate
 from slam_py.sim.world import box, World
 
@@ -208,3 +208,26 @@ def test_the_narrow_angle_search_gives_the_whole_ranges_matches(saved_map):
     searched = narrow_localizer.stats['wide_searches']
     assert 1 <= searched < len(narrow) / 4  # the jump's scan, and few others
     assert whole_localizer.stats['wide_searches'] == 0  # the whole range only
+
+
+def test_a_bare_corridor_takes_its_axis_from_odometry_only_with_odometry():
+    """
+    Localizing along a bare corridor: with odometry, the axis takes the odometry's value.
+
+    Without odometry the prediction is the last pose, not a measurement, and the lattice's
+    value stays (refine.py; the localizer passes from_odometry accordingly).
+    """
+    mapper = map_run(featureless_drive(seed=0))
+    drive = featureless_drive(seed=1)
+    with_odometry = Localizer(mapper.pose_graph_file(), LOCALIZATION, start=drive.true_poses[0])
+    localize(with_odometry, drive)
+    assert with_odometry.stats['unobserved_from_odometry'] >= 10
+    # without odometry nothing moves the pose along the axis: take every scan
+    every_scan = LOCALIZATION.replace(use_odometry=False, minimum_travel_distance=0.0,
+                                      minimum_travel_heading=0.0)
+    without = Localizer(mapper.pose_graph_file(), every_scan, start=drive.true_poses[0])
+    geometry = geometry_of(drive.model)
+    for i in range(len(drive.stamps)):
+        without.process_ranges(drive.ranges[i], geometry, None, drive.stamps[i])
+    assert without.stats['accepted'] >= 10
+    assert without.stats['unobserved_from_odometry'] == 0

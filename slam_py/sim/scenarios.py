@@ -26,6 +26,13 @@ def building_loop(model: LidarModel = SCAN_360, *, error: OdometryError = DRIFT,
 OFFICE_WAYPOINTS = [(3.0, 3.0), (17.0, 3.0), (17.0, 9.0), (3.0, 9.0), (3.0, 3.0), (9.0, 3.0)]
 
 
+def featureless_drive(model: LidarModel = SCAN_360, *, error: OdometryError = DRIFT,
+                      seed: int = 0, step: float = 0.1) -> SimSequence:
+    """Drive to the far end of a bare 36 m corridor and back to its middle."""
+    return simulate(featureless_corridor(), [(1.0, 1.0), (35.0, 1.0), (18.0, 1.0)], model,
+                    error=error, step=step, seed=seed)
+
+
 def office_loop(model: LidarModel = SCAN_270, *, error: OdometryError = DRIFT,
                 seed: int = 0, step: float = 0.1) -> SimSequence:
     """Drive once around the corridor of office_floor(), past every office door."""
@@ -36,6 +43,8 @@ SEQUENCES = {
     '360 beams, 12 m': lambda seed=0: building_loop(SCAN_360, seed=seed),
     '1081 beams 270 deg, 30 m': lambda seed=0: building_loop(SCAN_270, seed=seed),
     'office floor, 1081 beams': lambda seed=0: office_loop(SCAN_270, seed=seed),
+    # a bare corridor three laser ranges long: nothing but the odometry fixes its axis
+    'featureless corridor, 360': lambda seed=0: featureless_drive(SCAN_360, seed=seed),
 }
 
 
