@@ -6,7 +6,8 @@ corridor and an office floor, and along a featureless corridor, with drifting od
 slam_toolbox's default parameters, the same scans selected by the same scan
 filter, each against its own running chain, with sequential matching only (no loop
 closure). slam_py runs twice: with its scan refinement (core/refine.py, the default) and
-with the lattice result alone (use_scan_refinement false, Karto's exact result). Printed per
+with the lattice result alone (use_scan_refinement false: Karto's result, though along the
+featureless corridor the two average different ties of a flat response). Printed per
 sequence and matcher: per-scan time (median, p95), the trajectory error (RMSE after rigid
 alignment) against the ground truth, and the relative error over 1 m of path (RMS
 translation and rotation of the estimated motion against the true one).

@@ -10,7 +10,7 @@ from slam_py.core.se2 import transform_points, wrap_angle
 from slam_py.params import SlamParams
 from slam_py.sim.lidar import cast, SCAN_270, SCAN_360
 from slam_py.sim.metrics import ate_rmse, relative_error
-from slam_py.sim.scenarios import geometry_of, office_loop, STRONG_DRIFT
+from slam_py.sim.scenarios import CORRIDOR_WAYPOINTS, geometry_of, office_loop, STRONG_DRIFT
 from slam_py.sim.trajectory import simulate
 from slam_py.sim.world import featureless_corridor, office_floor
 
@@ -159,8 +159,8 @@ def test_only_an_odometry_centre_is_taken_along_the_axis(flag):
 
 def featureless_corridor_ate(params, seed):
     """Map a drive up and down a bare 36 m corridor (bench/loops.py's row); return the ATE."""
-    seq = simulate(featureless_corridor(), [(1.0, 1.0), (35.0, 1.0), (1.0, 1.0), (18.0, 1.0)],
-                   SCAN_360, error=STRONG_DRIFT, seed=seed)
+    seq = simulate(featureless_corridor(), CORRIDOR_WAYPOINTS, SCAN_360, error=STRONG_DRIFT,
+                   seed=seed)
     return mapped(params, seq)[0]
 
 

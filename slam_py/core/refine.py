@@ -149,10 +149,8 @@ def refine_pose(hits: np.ndarray, reference: np.ndarray, start: np.ndarray,
         return None
     covariance = held.covariance.copy()
     covariance[2, 2] = refined.covariance[2, 2]
-    return _unobserved_from(
-        Refinement(held.pose, covariance, held.used, held.degenerate, held.bounded,
-                   held.excess, heading_weight=weight, unobserved=held.unobserved),
-        prediction)
+    return _unobserved_from(replace(held, covariance=covariance, heading_weight=weight),
+                            prediction)
 
 
 def _unobserved_from(refined: Refinement | None,

@@ -93,6 +93,10 @@ def warehouse_waypoints(rows: int = 4, length: float = 16.0, aisle: float = 2.4,
     return points + points[::-1][1:]
 
 
+# the corridor worlds' drive: to the far end, back to the start, then to the middle
+CORRIDOR_WAYPOINTS = [(1.0, 1.0), (35.0, 1.0), (1.0, 1.0), (18.0, 1.0)]
+
+
 def aliasing_runs(model: LidarModel = SCAN_360, *, error: OdometryError = STRONG_DRIFT,
                   seed: int = 0) -> dict[str, SimSequence]:
     """Return the synthetic aliasing runs of bench/loops.py and the loop tests, by name."""
@@ -100,11 +104,9 @@ def aliasing_runs(model: LidarModel = SCAN_360, *, error: OdometryError = STRONG
         'identical rooms off a corridor': simulate(
             rooms_off_corridor(), rooms_waypoints(), model, error=error, seed=seed),
         'corridor with periodic doors': simulate(
-            periodic_corridor(), [(1.0, 1.0), (35.0, 1.0), (1.0, 1.0), (18.0, 1.0)], model,
-            error=error, seed=seed),
+            periodic_corridor(), CORRIDOR_WAYPOINTS, model, error=error, seed=seed),
         'featureless 36 m corridor': simulate(
-            featureless_corridor(), [(1.0, 1.0), (35.0, 1.0), (1.0, 1.0), (18.0, 1.0)], model,
-            error=error, seed=seed),
+            featureless_corridor(), CORRIDOR_WAYPOINTS, model, error=error, seed=seed),
         'warehouse of identical shelf rows': simulate(
             shelf_warehouse(), warehouse_waypoints(), model, error=error, seed=seed),
     }
