@@ -1,6 +1,8 @@
 """The occupancy grid: Karto's pass/hit semantics, growth, incremental equals rebuild."""
 
 import numpy as np
+import pytest
+from slam_py.core import grid as grid_module
 from slam_py.core.grid import MapBuilder, OccupancyGrid
 from slam_py.core.scan import scan_to_points, ScanGeometry
 from slam_py.sim.lidar import cast, LidarModel
@@ -71,6 +73,24 @@ def test_grid_grows_and_incremental_equals_rebuild():
     np.testing.assert_array_equal(window_a, window_b)
     assert ((a.data != -1).sum()) == ((b.data != -1).sum())
     assert (b.data == 100).sum() > 100 and b.data.shape[1] * 0.05 > 38.0
+
+
+@pytest.mark.parametrize('parallel_bytes', [0, grid_module.PARALLEL_BYTES])
+def test_a_rebuild_in_batches_equals_one_of_every_scan(monkeypatch, parallel_bytes):
+    """Batches of scans (the last one short), serial or parallel: the same grid and counts."""
+    poses = np.array([[2.0, 2.0, 0.0], [4.0, 3.0, 1.0], [6.0, 4.0, -2.0], [3.0, 5.0, 2.5],
+                      [5.0, 1.5, 0.3]])
+    scans = _room_scans(poses)
+    whole = OccupancyGrid(0.05, min_pass_through=0)
+    whole.rebuild(poses, scans)
+    monkeypatch.setattr(grid_module, 'REBUILD_BATCH', 2)
+    monkeypatch.setattr(grid_module, 'PARALLEL_BYTES', parallel_bytes)
+    batched = OccupancyGrid(0.05, min_pass_through=0)
+    batched.rebuild(poses, scans)
+    np.testing.assert_array_equal(batched.origin, whole.origin)
+    np.testing.assert_array_equal(batched.pass_count, whole.pass_count)
+    np.testing.assert_array_equal(batched.hit_count, whole.hit_count)
+    assert whole.hit_count.sum() > 100
 
 
 def test_walls_are_occupied_where_the_world_has_them():

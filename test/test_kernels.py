@@ -102,6 +102,11 @@ def test_world_rays_matches_transform_points():
         np.testing.assert_allclose(ends[starts[k]:starts[k + 1]], want, atol=1e-12)
         assert is_hit[starts[k]:starts[k + 1]].tolist() == [True] * sizes[k][0] + [
             False] * sizes[k][1]
+    # world_extent: the corners of those origins and ends, exactly
+    low, high = kernels.world_extent(poses, scan_origins, local, starts)
+    every = np.vstack([origins, ends])
+    np.testing.assert_array_equal(low, every.min(axis=0))
+    np.testing.assert_array_equal(high, every.max(axis=0))
 
 
 def test_rotated_cells_matches_twin():
@@ -271,11 +276,15 @@ def test_trace_rays_matches_twin():
                     want_p[r, c] += 1
     np.testing.assert_array_equal(passes, want_p)
     np.testing.assert_array_equal(hits, want_h)
-    par_p, par_h = kernels.trace_rays_parallel(shape[0], shape[1], 2, origins[:, 0],
-                                               origins[:, 1], starts, ends[:, 0], ends[:, 1],
-                                               is_hit)
-    np.testing.assert_array_equal(par_p, want_p)
-    np.testing.assert_array_equal(par_h, want_h)
+    # in parallel, added to counts already there: the first group's, then the spares'
+    par_p = np.ones(shape, np.int32)
+    par_h = np.full(shape, 2, np.int32)
+    spare = np.zeros((2, 2) + shape, np.int32)
+    kernels.trace_rays_parallel(par_p, par_h, spare[0], spare[1], origins[:, 0],
+                                origins[:, 1], starts, ends[:, 0], ends[:, 1], is_hit)
+    assert spare[0, 0].sum() > 0 and spare[0, 1].sum() > 0
+    np.testing.assert_array_equal(par_p + spare[0].sum(axis=0), want_p + 1)
+    np.testing.assert_array_equal(par_h + spare[1].sum(axis=0), want_h + 2)
 
 
 def test_occupancy_values_matches_twin():

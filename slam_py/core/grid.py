@@ -20,11 +20,14 @@ import math
 import numpy as np
 
 from slam_py.core.kernels import (occupancy_values, trace_rays, trace_rays_parallel,
-                                  world_rays)
+                                  world_extent, world_rays)
 from slam_py.core.scan import ScanPoints
 
 GROW_MARGIN_M = 5.0  # the grid grows by at least this much on a side that needs it
 PARALLEL_BYTES = 64 * 1024 * 1024  # a parallel rebuild's per-thread grids stay below this
+# A rebuild traces this many scans at a time: their rays in world coordinates and as cells
+# take about 50 bytes a ray, 300 MB for 10,000 541-beam scans held at once.
+REBUILD_BATCH = 1000
 REBUILD_SHARE = 0.5  # when more than this share of the scans moved, rebuild the grid whole
 
 
@@ -68,17 +71,11 @@ class OccupancyGrid:
         Return per-scan origins and all ray ends in world coordinates, and is_hit.
 
         The scans' points are joined once and moved by one kernel (kernels.world_rays),
-        without the GIL: a rebuild of 10,000 scans holds 10 million ends.
+        without the GIL.
         """
-        hit_counts = np.array([len(scan.hits) for scan in scans], dtype=np.int64)
-        counts = hit_counts + np.array([len(scan.free_ends) for scan in scans], dtype=np.int64)
-        starts = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
-        pieces = [piece for scan in scans for piece in (scan.hits, scan.free_ends)]
-        local = np.concatenate(pieces).astype(float, copy=False).reshape(-1, 2)
-        scan_origins = np.array([scan.origin for scan in scans], dtype=float).reshape(-1, 2)
+        local, scan_origins, starts, hit_counts = _joined(scans)
         origins, ends, is_hit = world_rays(np.asarray(poses, dtype=float).reshape(-1, 3),
-                                           scan_origins, np.ascontiguousarray(local), starts,
-                                           hit_counts)
+                                           scan_origins, local, starts, hit_counts)
         return origins, ends, is_hit, starts
 
     def _ensure_covers(self, low_xy: np.ndarray, high_xy: np.ndarray) -> None:
@@ -117,10 +114,7 @@ class OccupancyGrid:
     def _prepared_rays(self, poses, scans):
         """Grow the grid over the scans' rays; return them as cells for trace_rays."""
         origins, ends, is_hit, starts = self._rays(poses, scans)
-        low, high = origins.min(axis=0), origins.max(axis=0)
-        if len(ends):
-            low, high = np.minimum(low, ends.min(axis=0)), np.maximum(high, ends.max(axis=0))
-        self._ensure_covers(low, high)
+        self._ensure_covers(*_extent(origins, ends))
         origin_cells = self._cells(origins)
         end_cells = self._cells(ends)
         return (*origin_cells, starts, *end_cells, is_hit)
@@ -131,19 +125,38 @@ class OccupancyGrid:
         trace_rays(self.pass_count, self.hit_count, *rays, step)
 
     def rebuild(self, poses, scans, *, threads: int = 2) -> None:
-        """Clear and add all scans at (corrected) poses, in parallel over scan groups."""
+        """
+        Clear and add all scans at (corrected) poses, in parallel over scan groups.
+
+        The scans go REBUILD_BATCH at a time, so that only one batch's rays are held (all
+        of them at once were the peak of a 10,000-node map's memory); the grid's extent is
+        found first, from every batch, and allocated once, as one batch of all the scans
+        would make it.
+        """
         self.clear()
         if len(scans) == 0:
             return
-        rays = self._prepared_rays(poses, scans)
+        poses = np.asarray(poses, dtype=float).reshape(-1, 3)
+        batches = [slice(lo, lo + REBUILD_BATCH) for lo in range(0, len(scans), REBUILD_BATCH)]
+        extents = []
+        for batch in batches:
+            local, scan_origins, starts, _ = _joined(scans[batch])
+            extents.append(world_extent(poses[batch], scan_origins, local, starts))
+        self._ensure_covers(np.min([low for low, _ in extents], axis=0),
+                            np.max([high for _, high in extents], axis=0))
         height, width = self.pass_count.shape
-        # each thread counts into grids of its own: only while they stay small
+        # each thread but the first counts into grids of its own: only while they stay small
         chunks = max(1, min(threads, len(scans), PARALLEL_BYTES // max(8 * height * width, 1)))
-        if chunks == 1:
-            trace_rays(self.pass_count, self.hit_count, *rays, 1)
-        else:
-            self.pass_count, self.hit_count = trace_rays_parallel(height, width, chunks,
-                                                                  *rays)
+        spare = np.zeros((2, chunks - 1, height, width), dtype=np.int32)
+        for batch in batches:
+            rays = self._prepared_rays(poses[batch], scans[batch])  # covered: no growth
+            if chunks == 1:
+                trace_rays(self.pass_count, self.hit_count, *rays, 1)
+            else:
+                trace_rays_parallel(self.pass_count, self.hit_count, spare[0], spare[1], *rays)
+        for k in range(chunks - 1):
+            self.pass_count += spare[0, k]
+            self.hit_count += spare[1, k]
 
     def to_map(self) -> GridMap:
         """Return the map as int8 cells (-1 unknown, 0 free, 100 occupied)."""
@@ -151,6 +164,25 @@ class OccupancyGrid:
                                 self.occupancy_threshold)
         corner = self.origin - 0.5 * self.resolution
         return GridMap(data, self.resolution, corner)
+
+
+def _joined(scans) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Return scans' ray ends joined (hits then free ends, scan by scan), base frame."""
+    hit_counts = np.array([len(scan.hits) for scan in scans], dtype=np.int64)
+    counts = hit_counts + np.array([len(scan.free_ends) for scan in scans], dtype=np.int64)
+    starts = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+    pieces = [piece for scan in scans for piece in (scan.hits, scan.free_ends)]
+    local = np.concatenate(pieces).astype(float, copy=False).reshape(-1, 2)
+    scan_origins = np.array([scan.origin for scan in scans], dtype=float).reshape(-1, 2)
+    return np.ascontiguousarray(local), scan_origins, starts, hit_counts
+
+
+def _extent(origins: np.ndarray, ends: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Return the lower and upper world corner of rays' origins and ends."""
+    low, high = origins.min(axis=0), origins.max(axis=0)
+    if len(ends):
+        low, high = np.minimum(low, ends.min(axis=0)), np.maximum(high, ends.max(axis=0))
+    return low, high
 
 
 class MapBuilder:

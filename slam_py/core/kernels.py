@@ -239,27 +239,26 @@ def trace_rays(pass_count, hit_count, origin_rows, origin_cols, starts, end_rows
 
 
 @numba.njit(cache=True, nogil=True, parallel=True)
-def trace_rays_parallel(height, width, n_chunks, origin_rows, origin_cols, starts, end_rows,
-                        end_cols, is_hit):
+def trace_rays_parallel(pass_count, hit_count, spare_passes, spare_hits, origin_rows,
+                        origin_cols, starts, end_rows, end_cols, is_hit):
     """
-    Run trace_rays over n_chunks groups of scans in parallel and add up their counts.
+    Run trace_rays over groups of scans in parallel, one group more than spare grids.
 
-    :returns: (pass_count, hit_count) int32 grids of the given shape.
+    The first group traces into pass_count and hit_count, group k > 0 into spare_passes[k -
+    1] and spare_hits[k - 1] (int32, shaped as the counts); the caller adds the spares in
+    once its last batch of scans is traced.
     """
     n_scans = origin_rows.shape[0]
-    passes = np.zeros((n_chunks, height, width), dtype=np.int32)
-    hits = np.zeros((n_chunks, height, width), dtype=np.int32)
+    n_chunks = spare_passes.shape[0] + 1
     for chunk in numba.prange(n_chunks):
         lo = chunk * n_scans // n_chunks
         hi = (chunk + 1) * n_scans // n_chunks
-        trace_rays(passes[chunk], hits[chunk], origin_rows[lo:hi], origin_cols[lo:hi],
-                   starts[lo:hi + 1], end_rows, end_cols, is_hit)
-    pass_count = passes[0].copy()
-    hit_count = hits[0].copy()
-    for chunk in range(1, n_chunks):
-        pass_count += passes[chunk]
-        hit_count += hits[chunk]
-    return pass_count, hit_count
+        if chunk == 0:
+            trace_rays(pass_count, hit_count, origin_rows[lo:hi], origin_cols[lo:hi],
+                       starts[lo:hi + 1], end_rows, end_cols, is_hit)
+        else:
+            trace_rays(spare_passes[chunk - 1], spare_hits[chunk - 1], origin_rows[lo:hi],
+                       origin_cols[lo:hi], starts[lo:hi + 1], end_rows, end_cols, is_hit)
 
 
 @numba.njit(cache=True, nogil=True, parallel=True)
@@ -767,6 +766,36 @@ def world_rays(poses, scan_origins, local_ends, starts, hit_counts):
         for i in range(starts[k], starts[k] + hit_counts[k]):
             is_hit[i] = True
     return origins, ends, is_hit
+
+
+@numba.njit(cache=True, nogil=True)
+def world_extent(poses, scan_origins, local_ends, starts):
+    """
+    Return the lower and upper world corner (x, y) of the rays world_rays would give.
+
+    The same arithmetic as world_rays, without holding the rays.
+    """
+    low = np.full(2, np.inf)
+    high = np.full(2, -np.inf)
+    for k in range(poses.shape[0]):
+        x = poses[k, 0]
+        y = poses[k, 1]
+        c = np.cos(poses[k, 2])
+        s = np.sin(poses[k, 2])
+        ox = x + c * scan_origins[k, 0] - s * scan_origins[k, 1]
+        oy = y + s * scan_origins[k, 0] + c * scan_origins[k, 1]
+        low[0] = min(low[0], ox)
+        low[1] = min(low[1], oy)
+        high[0] = max(high[0], ox)
+        high[1] = max(high[1], oy)
+        for i in range(starts[k], starts[k + 1]):
+            ex = x + c * local_ends[i, 0] - s * local_ends[i, 1]
+            ey = y + s * local_ends[i, 0] + c * local_ends[i, 1]
+            low[0] = min(low[0], ex)
+            low[1] = min(low[1], ey)
+            high[0] = max(high[0], ex)
+            high[1] = max(high[1], ey)
+    return low, high
 
 
 @numba.njit(cache=True, nogil=True)
