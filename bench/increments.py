@@ -11,9 +11,10 @@ the previous node, so their difference is the refinement's alone.
 
 Columns: matches; RMS increment error x / y mm and heading mrad, refined and lattice; how
 far the refinement moved the pose (median / p95 mm); and the paired difference of the
-errors' sizes, refined minus lattice, mean with its 95% interval (negative: the refinement
-is closer to the reference), for position (mm) and heading (mrad). Where the interval
-spans 0, the reference cannot tell the two apart.
+errors' sizes, refined minus lattice, mean with its 95% interval from the means of blocks of
+20 consecutive matches (negative: the refinement is closer to the reference), for position
+(mm) and heading (mrad). Where the interval spans 0, the reference cannot tell the two
+apart; with 2 columns of 16 runs at 95%, one or two intervals may miss 0 by chance.
 
 Run: .venv/bin/python bench/increments.py [--only NAME[,NAME]] [--datasets DIR]
 (the real rows need ../shared/datasets; the synthetic ones run without it)
@@ -33,6 +34,13 @@ from slam_py.core.mapper import Mapper
 from slam_py.core.matcher import CorrelativeScanMatcher, MatcherConfig
 from slam_py.core.se2 import compose, inverse, wrap_angle
 from slam_py.params import SlamParams
+
+
+BLOCK = 20  # matches per block for the intervals (batch means)
+# Student's t, 97.5% quantile, for 1, 2, ... degrees of freedom (the last for 30 and more)
+T_975 = (float('nan'), 12.71, 4.30, 3.18, 2.78, 2.57, 2.45, 2.36, 2.31, 2.26, 2.23, 2.20,
+         2.18, 2.16, 2.14, 2.13, 2.12, 2.11, 2.10, 2.09, 2.09, 2.08, 2.07, 2.07, 2.06, 2.06,
+         2.06, 2.05, 2.05, 2.05, 2.04)
 
 
 class RecordingMatcher(CorrelativeScanMatcher):
@@ -78,9 +86,9 @@ def increment_errors(records, truth_all, params: SlamParams):
             taken.append(i)
     truth = truth_all[taken]
     refined, lattice, shift = [], [], []
+    # every such match is followed by its node (Mapper._add_node): record k made node k + 1
+    assert len(mapper.records) == len(taken) - 1
     for node_id, previous, pose, lattice_pose in mapper.records:
-        if node_id >= len(taken):
-            continue  # the scan was matched, then not kept
         true_step = compose(inverse(truth[node_id - 1]), truth[node_id])
         for out, p in ((refined, pose), (lattice, lattice_pose)):
             error = compose(inverse(previous), p) - true_step
@@ -91,9 +99,19 @@ def increment_errors(records, truth_all, params: SlamParams):
 
 
 def _paired(a: np.ndarray, b: np.ndarray, scale: float) -> str:
-    """Mean of a - b with its 95% interval (normal approximation), scaled."""
+    """
+    Mean of a - b with its 95% interval, scaled.
+
+    Consecutive matches share their chain and previous node, so they are not independent:
+    the interval comes from the means of blocks of BLOCK consecutive matches (batch means),
+    a t interval over the blocks.
+    """
     d = (a - b) * scale
-    half = 1.96 * d.std(ddof=1) / np.sqrt(len(d)) if len(d) > 1 else float('nan')
+    blocks = len(d) // BLOCK
+    if blocks < 3:
+        return f'{d.mean():+.2f} [-, -]'
+    means = d[:blocks * BLOCK].reshape(blocks, BLOCK).mean(axis=1)
+    half = T_975[min(blocks - 1, len(T_975) - 1)] * means.std(ddof=1) / np.sqrt(blocks)
     return f'{d.mean():+.2f} [{d.mean() - half:+.2f}, {d.mean() + half:+.2f}]'
 
 

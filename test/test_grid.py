@@ -78,19 +78,36 @@ def test_grid_grows_and_incremental_equals_rebuild():
 @pytest.mark.parametrize('parallel_bytes', [0, grid_module.PARALLEL_BYTES])
 def test_a_rebuild_in_batches_equals_one_of_every_scan(monkeypatch, parallel_bytes):
     """Batches of scans (the last one short), serial or parallel: the same grid and counts."""
-    poses = np.array([[2.0, 2.0, 0.0], [4.0, 3.0, 1.0], [6.0, 4.0, -2.0], [3.0, 5.0, 2.5],
+    model = LidarModel(180, 2 * np.pi, 0.1, 12.0, 0.0)
+    near = room(8.0, 6.0)
+    far = room(8.0, 6.0).segments + np.array([20.0, -9.0, 20.0, -9.0])
+    world = type(near)(np.vstack([near.segments, far]))
+    # the second batch lies away from the first, below and to the right of it; beams
+    # beyond 3 m end as free ends
+    poses = np.array([[2.0, 2.0, 0.0], [4.0, 3.0, 1.0], [22.0, -7.0, -2.0], [26.0, -5.0, 2.5],
                       [5.0, 1.5, 0.3]])
-    scans = _room_scans(poses)
+    scans = [scan_to_points(cast(world, p, model), geometry_of(model), max_laser_range=3.0)
+             for p in poses]
+    assert all(len(scan.free_ends) > 0 for scan in scans)
     whole = OccupancyGrid(0.05, min_pass_through=0)
     whole.rebuild(poses, scans)
     monkeypatch.setattr(grid_module, 'REBUILD_BATCH', 2)
     monkeypatch.setattr(grid_module, 'PARALLEL_BYTES', parallel_bytes)
     batched = OccupancyGrid(0.05, min_pass_through=0)
-    batched.rebuild(poses, scans)
+    batched.rebuild(list(poses), scans)
+    assert batched.pass_count.shape == whole.pass_count.shape
     np.testing.assert_array_equal(batched.origin, whole.origin)
     np.testing.assert_array_equal(batched.pass_count, whole.pass_count)
     np.testing.assert_array_equal(batched.hit_count, whole.hit_count)
-    assert whole.hit_count.sum() > 100
+    assert whole.hit_count.sum() > 100 and whole.pass_count.shape[1] * 0.05 > 25.0
+    # the same as tracing them one by one, where the grid grows as it goes
+    incremental = OccupancyGrid(0.05, min_pass_through=0)
+    for pose, scan in zip(poses, scans):
+        incremental.add_scan(pose, scan)
+    low = np.maximum(incremental.origin, whole.origin)
+    high = low + 20.0
+    for got, want in zip(_world_counts(whole, low, high), _world_counts(incremental, low, high)):
+        np.testing.assert_array_equal(got, want)
 
 
 def test_walls_are_occupied_where_the_world_has_them():

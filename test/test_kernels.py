@@ -102,8 +102,12 @@ def test_world_rays_matches_transform_points():
         np.testing.assert_allclose(ends[starts[k]:starts[k + 1]], want, atol=1e-12)
         assert is_hit[starts[k]:starts[k + 1]].tolist() == [True] * sizes[k][0] + [
             False] * sizes[k][1]
-    # world_extent: the corners of those origins and ends, exactly
+    # world_extent: the corners of those origins and ends, exactly; the scan without rays
+    # lies far away, so its origin alone sets the upper corner
+    poses[3] = [40.0, 30.0, 0.5]
+    origins, ends, is_hit = kernels.world_rays(poses, scan_origins, local, starts, hit_counts)
     low, high = kernels.world_extent(poses, scan_origins, local, starts)
+    np.testing.assert_array_equal(high, origins[3])
     every = np.vstack([origins, ends])
     np.testing.assert_array_equal(low, every.min(axis=0))
     np.testing.assert_array_equal(high, every.max(axis=0))

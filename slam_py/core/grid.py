@@ -142,6 +142,7 @@ class OccupancyGrid:
         for batch in batches:
             local, scan_origins, starts, _ = _joined(scans[batch])
             extents.append(world_extent(poses[batch], scan_origins, local, starts))
+            del local  # one batch's points at a time
         self._ensure_covers(np.min([low for low, _ in extents], axis=0),
                             np.max([high for _, high in extents], axis=0))
         height, width = self.pass_count.shape
@@ -149,11 +150,15 @@ class OccupancyGrid:
         chunks = max(1, min(threads, len(scans), PARALLEL_BYTES // max(8 * height * width, 1)))
         spare = np.zeros((2, chunks - 1, height, width), dtype=np.int32)
         for batch in batches:
-            rays = self._prepared_rays(poses[batch], scans[batch])  # covered: no growth
+            rays = self._prepared_rays(poses[batch], scans[batch])
+            if self.pass_count.shape != (height, width):  # the spares would be misplaced
+                msg = 'the grid grew during a rebuild: world_extent missed some rays'
+                raise RuntimeError(msg)
             if chunks == 1:
                 trace_rays(self.pass_count, self.hit_count, *rays, 1)
             else:
                 trace_rays_parallel(self.pass_count, self.hit_count, spare[0], spare[1], *rays)
+            del rays  # one batch's rays at a time
         for k in range(chunks - 1):
             self.pass_count += spare[0, k]
             self.hit_count += spare[1, k]
