@@ -235,6 +235,26 @@ def test_too_few_points_decline():
                        max_gate=0.1, min_gate=0.01) is None
 
 
+@pytest.mark.parametrize('bad', [np.nan, np.inf, 1e200])
+def test_a_non_finite_point_gives_no_refinement_and_a_bad_reference_point_is_ignored(bad):
+    """A scan point that is not finite: no fit; such a reference point: the same fit."""
+    hits = corridor_points()[::2].copy()
+    box = (-np.full(3, 0.02), np.full(3, 0.02))
+    clean = refine_pose(hits, corridor_points(), np.zeros(3), *box, max_gate=0.1,
+                        min_gate=0.01)
+    broken = hits.copy()
+    broken[5] = [bad, 0.3]
+    with np.errstate(all='ignore'):
+        assert refine_pose(broken, corridor_points(), np.zeros(3), *box, max_gate=0.1,
+                           min_gate=0.01) is None
+        reference = corridor_points().copy()
+        reference[7] = [bad, 0.5]
+        result = refine_pose(hits, reference, np.zeros(3), *box, max_gate=0.1,
+                             min_gate=0.01)
+    assert np.isfinite(result.pose).all() and np.isfinite(result.covariance).all()
+    np.testing.assert_allclose(result.pose, clean.pose, atol=1e-9)
+
+
 def mapped(params, seq):
     """Map a whole run; return the ATE against the truth, rotation per metre and mapper."""
     mapper = Mapper(params)

@@ -127,6 +127,8 @@ def refine_pose(hits: np.ndarray, reference: np.ndarray, start: np.ndarray,
     hits = np.ascontiguousarray(hits, dtype=float)
     if len(hits) < MIN_POINTS or len(reference) < MIN_NEIGHBOURS:
         return None
+    if not np.isfinite(hits).all():
+        return None  # the scan's conversion drops such points; no fit on them regardless
     extent = float(np.sqrt((hits ** 2).sum(axis=1).mean()))  # metres per radian
     scale = np.array([1.0, 1.0, extent])  # theta in metres at the scan's extent
     reach = float(max(np.abs(low[:2]).max(), high[:2].max())
