@@ -8,9 +8,11 @@ filter, each against its own running chain, with sequential matching only (no lo
 closure). slam_py runs twice: with its scan refinement (core/refine.py, the default) and
 with the lattice result alone (use_scan_refinement false: Karto's result, though along the
 featureless corridor the two average different ties of a flat response). Printed per
-sequence and matcher: per-scan time (median, p95), the trajectory error (RMSE after rigid
-alignment) against the ground truth, and the relative error over 1 m of path (RMS
-translation and rotation of the estimated motion against the true one).
+sequence and matcher: per-scan time (median, p95; slam_py's runs --repeats times, refined
+and lattice in turn, their times pooled, and the refined median over the lattice one with
+each repeat's ratio), the trajectory error (RMSE after rigid alignment) against the ground
+truth, and the relative error over 1 m of path (RMS translation and rotation of the
+estimated motion against the true one).
 
 Run: make bench   (or .venv/bin/python bench/matcher.py after pip install -r
 bench/requirements.txt)
@@ -30,6 +32,7 @@ import numpy as np
 from slam_py.core.filter import ScanFilter
 from slam_py.core.mapper import Mapper
 from slam_py.core.se2 import compose, inverse
+from slam_py.core.warmup import warm_up_kernels
 from slam_py.params import SlamParams
 from slam_py.sim.metrics import ate_rmse, relative_error
 from slam_py.sim.scenarios import geometry_of, SEQUENCES
@@ -117,31 +120,56 @@ def main() -> None:
     """Run every sequence with both matchers and print the table."""
     parser = argparse.ArgumentParser(description=__doc__.split('\n')[1])
     parser.add_argument('--seeds', type=int, default=1, help='runs per sequence (noise seeds)')
+    parser.add_argument('--repeats', type=int, default=3,
+                        help="slam_py's runs per sequence, refined and lattice in turn (the "
+                             'times pool them; the poses are the same every time)')
     args = parser.parse_args()
     params = SlamParams().replace(do_loop_closing=False)
+    warmed = warm_up_kernels(params)  # numba loads each kernel once, on its first call
     print(f'# bench/matcher.py  {datetime.date.today()}  {platform.node()}  '
           f'{platform.processor() or platform.machine()}  {os.cpu_count()} cores')
     print('# slam_toolbox default parameters; sequential matching only; per-scan time covers '
-          'scan conversion and matching')
+          f'scan conversion and matching; slam_py run {args.repeats} times, refined and '
+          'lattice in turn; x lattice: the refined median per-scan time over the lattice '
+          "one, pooled (each repeat's ratio, lowest to highest); kernels warmed up first "
+          f'({warmed:.1f} s)')
     header = (f"| {'sequence':26s} | {'matcher':18s} | {'scans':>5s} | {'median ms':>9s} | "
-              f"{'p95 ms':>7s} | {'ATE m':>7s} | {'1 m err m':>9s} | {'1 m err deg':>11s} | "
-              f"{'odom ATE m':>10s} |")
+              f"{'p95 ms':>7s} | {'x lattice':>20s} | {'ATE m':>7s} | {'1 m err m':>9s} | "
+              f"{'1 m err deg':>11s} | {'odom ATE m':>10s} |")
     print(header)
     print('|' + '|'.join('-' * (len(c)) for c in header.split('|')[1:-1]) + '|')
+    lattice = params.replace(use_scan_refinement=False)
     for name, make in SEQUENCES.items():
         for seed in range(args.seeds):
             seq = make(seed)
             indices = selected_scans(seq, params)
             truth = seq.true_poses[indices]
             odom_error = ate_rmse(seq.odom_poses[indices], truth)
-            lattice = params.replace(use_scan_refinement=False)
-            for label, run, run_params in (('slam_py refined', run_slam_py, params),
-                                           ('slam_py lattice', run_slam_py, lattice),
-                                           ('karto-scanmatcher', run_karto, lattice)):
-                seconds, poses = run(seq, run_params, indices)
+            times = {'slam_py refined': [], 'slam_py lattice': []}
+            poses_of = {}
+            for _ in range(max(args.repeats, 1)):
+                for label, run_params in (('slam_py refined', params),
+                                          ('slam_py lattice', lattice)):
+                    seconds, poses = run_slam_py(seq, run_params, indices)
+                    if label in poses_of:
+                        assert np.array_equal(poses, poses_of[label]), 'a repeat mapped apart'
+                    times[label].append(seconds)
+                    poses_of[label] = poses
+            seconds, poses = run_karto(seq, lattice, indices)
+            times['karto-scanmatcher'] = [seconds]
+            poses_of['karto-scanmatcher'] = poses
+            ratios = [np.median(r) / np.median(q)
+                      for r, q in zip(times['slam_py refined'], times['slam_py lattice'])]
+            pooled = {label: np.concatenate(t) for label, t in times.items()}
+            for label, poses in poses_of.items():
                 moved, turned = relative_error(poses, truth)
+                against = '-'
+                if label == 'slam_py refined':
+                    ratio = np.median(pooled[label]) / np.median(pooled['slam_py lattice'])
+                    against = f'{ratio:.2f} ({min(ratios):.2f}-{max(ratios):.2f})'
                 print(f'| {name:26s} | {label:18s} | {len(indices):5d} | '
-                      f'{np.median(seconds) * 1e3:9.2f} | {np.percentile(seconds, 95) * 1e3:7.2f} '
+                      f'{np.median(pooled[label]) * 1e3:9.2f} | '
+                      f'{np.percentile(pooled[label], 95) * 1e3:7.2f} | {against:>20s} '
                       f'| {ate_rmse(poses, truth):7.4f} | {moved:9.4f} | '
                       f'{np.degrees(turned):11.4f} | {odom_error:10.3f} |')
 
