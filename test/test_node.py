@@ -69,8 +69,16 @@ class Session:
         self.listener.create_subscription(
             String, '/slam_toolbox/loop_closure_diagnostics',
             lambda msg: self.loop_records.append(json.loads(msg.data)), 50)
-        self._thread = threading.Thread(target=self.executor.spin, daemon=True)
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._spin, daemon=True)
         self._thread.start()
+
+    def _spin(self):
+        # spun in steps, so that close() stops the spinning before it shuts the executor
+        # down: executor.shutdown() under a running spin() can destroy a guard condition
+        # the spin is triggering (InvalidHandle in this thread)
+        while not self._stop.is_set() and self.context.ok():
+            self.executor.spin_once(timeout_sec=0.05)
 
     def add(self, node):
         self.nodes.append(node)
@@ -88,6 +96,8 @@ class Session:
         return future.result()
 
     def close(self):
+        self._stop.set()
+        self._thread.join(timeout=10.0)
         self.executor.shutdown(timeout_sec=2.0)
         for node in self.nodes:
             node.destroy_node()
