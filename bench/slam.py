@@ -27,9 +27,9 @@ import time
 
 import numpy as np
 from slam_py.core.mapper import Mapper
-from slam_py.core.matcher import CorrelativeScanMatcher, MatcherConfig
 from slam_py.core.scan import LaserMount
 from slam_py.core.se2 import compose
+from slam_py.core.warmup import warm_up_kernels
 from slam_py.fileio.logs import LaserRecord, read_log
 from slam_py.params import SlamParams
 from slam_py.sim.metrics import ate_rmse
@@ -167,8 +167,8 @@ def main() -> None:
     print('# slam_toolbox default parameters; both systems get the scans the filter takes; '
           'per-scan time of accepted scans; speed = recording duration / wall time')
     print('\n'.join(skipped) if skipped else '# every real-recording row is present')
-    print(f'# kernels warmed up first ({warm_up(params):.2f} s: numba loads each loop-search '
-          'kernel once per process, so the first search of a run would time that instead)')
+    print(f'# kernels warmed up first ({warm_up_kernels(params):.2f} s: numba loads each kernel '
+          'once per process, so the first scans and search of a run would time that instead)')
     header = (f"| {'run':34s} | {'system':9s} | {'scans':>5s} | {'median ms':>9s} | "
               f"{'p95 ms':>7s} | {'loops':>5s} | {'ATE m':>7s} | {'speed':>7s} |")
     print(header)
@@ -238,18 +238,6 @@ def _quarters(mapper) -> str:
     t = np.array(mapper.timing['process']) * 1e3
     q = max(len(t) // 4, 1)
     return ' / '.join(f'{np.median(t[k * q:(k + 1) * q]):.2f}' for k in range(4))
-
-
-def warm_up(params) -> float:
-    """Run one loop search each way on a made-up scan, so numba loads the kernels; seconds."""
-    started = time.perf_counter()
-    angles = np.linspace(-np.pi, np.pi, 180, endpoint=False)
-    hits = np.stack([3.0 * np.cos(angles), 2.0 * np.sin(angles)], axis=1)
-    matcher = CorrelativeScanMatcher(MatcherConfig.loop(params, 12.0))
-    for branch_and_bound in (True, False):
-        matcher.match(hits, np.zeros(3), hits + 0.05, penalize=False, refine=False,
-                      branch_and_bound=branch_and_bound, distinct=(0.3, 0.1))
-    return time.perf_counter() - started
 
 
 def _spread(values) -> str:
