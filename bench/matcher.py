@@ -10,9 +10,9 @@ with the lattice result alone (use_scan_refinement false: Karto's result, though
 featureless corridor the two average different ties of a flat response). Printed per
 sequence and matcher: per-scan time (median, p95; slam_py's runs --repeats times, refined
 and lattice in turn, their times pooled, and the refined median over the lattice one with
-each repeat's ratio), the trajectory error (RMSE after rigid alignment) against the ground
-truth, and the relative error over 1 m of path (RMS translation and rotation of the
-estimated motion against the true one).
+the lowest and highest repeat's ratio), the trajectory error (RMSE after rigid alignment)
+against the ground truth, and the relative error over 1 m of path (RMS translation and
+rotation of the estimated motion against the true one).
 
 Run: make bench   (or .venv/bin/python bench/matcher.py after pip install -r
 bench/requirements.txt)
@@ -131,7 +131,7 @@ def main() -> None:
     print('# slam_toolbox default parameters; sequential matching only; per-scan time covers '
           f'scan conversion and matching; slam_py run {args.repeats} times, refined and '
           'lattice in turn; x lattice: the refined median per-scan time over the lattice '
-          "one, pooled (each repeat's ratio, lowest to highest); kernels warmed up first "
+          "one, pooled (the lowest and highest repeat's ratio); kernels warmed up first "
           f'({warmed:.1f} s)')
     header = (f"| {'sequence':26s} | {'matcher':18s} | {'scans':>5s} | {'median ms':>9s} | "
               f"{'p95 ms':>7s} | {'x lattice':>20s} | {'ATE m':>7s} | {'1 m err m':>9s} | "

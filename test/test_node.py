@@ -97,7 +97,9 @@ class Session:
 
     def close(self):
         self._stop.set()
+        self.executor.wake()
         self._thread.join(timeout=10.0)
+        assert not self._thread.is_alive(), 'the spin thread did not stop'
         self.executor.shutdown(timeout_sec=2.0)
         for node in self.nodes:
             node.destroy_node()

@@ -235,7 +235,7 @@ def test_too_few_points_decline():
                        max_gate=0.1, min_gate=0.01) is None
 
 
-@pytest.mark.parametrize('bad', [np.nan, np.inf, 1e200])
+@pytest.mark.parametrize('bad', [np.nan, np.inf, -np.inf])
 def test_a_non_finite_point_gives_no_refinement_and_a_bad_reference_point_is_ignored(bad):
     """A scan point that is not finite: no fit; such a reference point: the same fit."""
     hits = corridor_points()[::2].copy()
