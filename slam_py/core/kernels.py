@@ -782,20 +782,21 @@ def world_extent(poses, scan_origins, local_ends, starts):
         y = poses[k, 1]
         c = np.cos(poses[k, 2])
         s = np.sin(poses[k, 2])
-        ox = x + c * scan_origins[k, 0] - s * scan_origins[k, 1]
-        oy = y + s * scan_origins[k, 0] + c * scan_origins[k, 1]
-        low[0] = min(low[0], ox)
-        low[1] = min(low[1], oy)
-        high[0] = max(high[0], ox)
-        high[1] = max(high[1], oy)
+        _take_in(low, high, x + c * scan_origins[k, 0] - s * scan_origins[k, 1],
+                 y + s * scan_origins[k, 0] + c * scan_origins[k, 1])
         for i in range(starts[k], starts[k + 1]):
-            ex = x + c * local_ends[i, 0] - s * local_ends[i, 1]
-            ey = y + s * local_ends[i, 0] + c * local_ends[i, 1]
-            low[0] = min(low[0], ex)
-            low[1] = min(low[1], ey)
-            high[0] = max(high[0], ex)
-            high[1] = max(high[1], ey)
+            _take_in(low, high, x + c * local_ends[i, 0] - s * local_ends[i, 1],
+                     y + s * local_ends[i, 0] + c * local_ends[i, 1])
     return low, high
+
+
+@numba.njit(cache=True, nogil=True, inline='always')
+def _take_in(low, high, x, y):
+    """Widen the corners low and high (x, y) to take in the point (x, y)."""
+    low[0] = min(low[0], x)
+    low[1] = min(low[1], y)
+    high[0] = max(high[0], x)
+    high[1] = max(high[1], y)
 
 
 @numba.njit(cache=True, nogil=True)
