@@ -758,11 +758,10 @@ def world_rays(poses, scan_origins, local_ends, starts, hit_counts):
         y = poses[k, 1]
         c = np.cos(poses[k, 2])
         s = np.sin(poses[k, 2])
-        origins[k, 0] = x + c * scan_origins[k, 0] - s * scan_origins[k, 1]
-        origins[k, 1] = y + s * scan_origins[k, 0] + c * scan_origins[k, 1]
+        origins[k, 0], origins[k, 1] = _to_world(x, y, c, s, scan_origins[k, 0],
+                                                 scan_origins[k, 1])
         for i in range(starts[k], starts[k + 1]):
-            ends[i, 0] = x + c * local_ends[i, 0] - s * local_ends[i, 1]
-            ends[i, 1] = y + s * local_ends[i, 0] + c * local_ends[i, 1]
+            ends[i, 0], ends[i, 1] = _to_world(x, y, c, s, local_ends[i, 0], local_ends[i, 1])
         for i in range(starts[k], starts[k] + hit_counts[k]):
             is_hit[i] = True
     return origins, ends, is_hit
@@ -773,7 +772,7 @@ def world_extent(poses, scan_origins, local_ends, starts):
     """
     Return the lower and upper world corner (x, y) of the rays world_rays would give.
 
-    The same arithmetic as world_rays, without holding the rays.
+    The same arithmetic as world_rays (_to_world), without holding the rays.
     """
     low = np.full(2, np.inf)
     high = np.full(2, -np.inf)
@@ -782,12 +781,18 @@ def world_extent(poses, scan_origins, local_ends, starts):
         y = poses[k, 1]
         c = np.cos(poses[k, 2])
         s = np.sin(poses[k, 2])
-        _take_in(low, high, x + c * scan_origins[k, 0] - s * scan_origins[k, 1],
-                 y + s * scan_origins[k, 0] + c * scan_origins[k, 1])
+        wx, wy = _to_world(x, y, c, s, scan_origins[k, 0], scan_origins[k, 1])
+        _take_in(low, high, wx, wy)
         for i in range(starts[k], starts[k + 1]):
-            _take_in(low, high, x + c * local_ends[i, 0] - s * local_ends[i, 1],
-                     y + s * local_ends[i, 0] + c * local_ends[i, 1])
+            wx, wy = _to_world(x, y, c, s, local_ends[i, 0], local_ends[i, 1])
+            _take_in(low, high, wx, wy)
     return low, high
+
+
+@numba.njit(cache=True, nogil=True, inline='always')
+def _to_world(x, y, c, s, px, py):
+    """Return the point (px, py) of a frame at (x, y), heading cos c and sin s, in the world."""
+    return x + c * px - s * py, y + s * px + c * py
 
 
 @numba.njit(cache=True, nogil=True, inline='always')
