@@ -43,6 +43,11 @@ NEIGHBOURS = 3
 WITHIN = 0.05
 
 
+def _height(value) -> str:
+    """Return a peak's height (loop_match_peak_response) as the table prints it."""
+    return '-' if value is None else f'{value:.3f}'
+
+
 def _record(name: str, seed_offset: int):
     """Return (records, truth) of the bench/loops.py run whose name contains name."""
     for label, records, truth in runs(name, seed_offset):
@@ -187,17 +192,19 @@ def main() -> None:
               f"{e['own_offset'][0]:.3f}, {np.degrees(e['own_offset'][1]):.1f} "
               f"({e['own_fit'][0]:.2f} -> {e['own_fit'][1]:.2f}) | "
               f"{e['turn_a']:.0f} / {e['turn_b']:.0f} | {e['graph_fit']:.2f} |")
-    print('| edge | coarse response | coarse variance x, y | runner-up | fine response | '
-          'correction m, rad | allowed | wide response / runner-up |')
+    print('| edge | coarse response (peak) | coarse variance x, y | runner-up (peak) | '
+          'fine response | correction m, rad | allowed | wide response / runner-up (peaks) |')
     print('|---|---|---|---|---|---|---|---|')
     for e in edges:
         for r in mapper.loop_records:
             if r.accepted and r.node_id == e['b'] and e['a'] in r.chain:
                 wide = ('-' if r.wide_response is None
                         else f'{r.wide_response:.3f} / {r.wide_runner_up:.3f}')
-                print(f"| {e['a']} -> {e['b']} | {r.coarse_response:.3f} | "
+                print(f"| {e['a']} -> {e['b']} | {r.coarse_response:.3f} "
+                      f'({_height(r.coarse_peak)}) | '
                       f'{r.coarse_variance[0]:.5f}, {r.coarse_variance[1]:.5f} | '
-                      f'{r.runner_up:.3f} | {r.fine_response:.3f} | '
+                      f'{r.runner_up:.3f} ({_height(r.runner_up_peak)}) | '
+                      f'{r.fine_response:.3f} | '
                       f'{r.correction[0]:.3f}, {r.correction[1]:.3f} | '
                       f'{r.allowed_correction[0]:.3f}, {r.allowed_correction[1]:.3f} | {wide} |')
     if args.figure is not None:

@@ -33,11 +33,13 @@ SHOWN_PER_GATE = 8
 # Each gate's parameter, and what it tests.
 GATE_PARAMETERS = {
     REJECT_COARSE_RESPONSE: ('loop_match_minimum_response_coarse',
-                             'coarse response must exceed it'),
+                             'coarse response (its peak, with loop_match_peak_response) '
+                             'must exceed it'),
     REJECT_COARSE_VARIANCE: ('loop_match_maximum_variance_coarse',
                              'coarse variance (m^2) must stay below its square'),
     REJECT_AMBIGUOUS: ('loop_match_ambiguity_ratio',
-                       'runner-up / best coarse response must stay below it'),
+                       'runner-up / best coarse response (their peaks, with '
+                       'loop_match_peak_response) must stay below it'),
     REJECT_FINE_RESPONSE: ('loop_match_minimum_response_fine',
                            'fine response must reach it'),
     REJECT_INCONSISTENT: ('loop_consistency_distance',
@@ -116,20 +118,25 @@ def _number(value) -> float | None:
 
 def _needed(gate: str, cand: dict, link: float | None) -> tuple[str, float | None, str]:
     """Return (measured in words, the value of the gate's parameter that passes, how)."""
+    # with loop_match_peak_response the gates read the peaks' heights (core/loop.py)
+    peaks = _number(cand.get('coarse_peak')) is not None
     if gate == REJECT_COARSE_RESPONSE:
-        value = _number(cand.get('coarse_response'))
+        value = _number(cand.get('coarse_peak' if peaks else 'coarse_response'))
         threshold = _number(cand.get('min_coarse_response'))
-        return (f'coarse response {value:.3f} <= {threshold:.3f}', value, 'below')
+        word = 'coarse peak response' if peaks else 'coarse response'
+        return (f'{word} {value:.3f} <= {threshold:.3f}', value, 'below')
     if gate == REJECT_COARSE_VARIANCE:
         variance = max(cand.get('coarse_variance') or [math.nan])
         threshold = _number(cand.get('max_coarse_variance'))
         return (f'coarse variance {variance:.4f} m^2 >= {threshold:.4f} m^2',
                 math.sqrt(variance) if variance >= 0 else None, 'above')
     if gate == REJECT_AMBIGUOUS:
-        best = _number(cand.get('coarse_response')) or 0.0
-        ratio = (_number(cand.get('runner_up')) or 0.0) / best if best > 0 else 1.0
+        best = _number(cand.get('coarse_peak' if peaks else 'coarse_response')) or 0.0
+        second = _number(cand.get('runner_up_peak' if peaks else 'runner_up')) or 0.0
+        ratio = second / best if best > 0 else 1.0
         threshold = _number(cand.get('max_ambiguity_ratio'))
-        return (f'runner-up / best {ratio:.3f} >= {threshold:.3f}',
+        word = 'runner-up / best peak' if peaks else 'runner-up / best'
+        return (f'{word} {ratio:.3f} >= {threshold:.3f}',
                 ratio if ratio < 1.0 else None, 'above')
     if gate == REJECT_FINE_RESPONSE:
         value = _number(cand.get('fine_response'))

@@ -322,6 +322,12 @@ class SlamParams:
     loop_match_ambiguity_ratio: float = _param(
         0.85, EXTENSION, 'A loop match is ambiguous when a distinct pose scores at least this '
         'fraction of the best coarse response', 0.5, 1.0)
+    # Karto's coarse lattice steps wider than the loop grid's smear, so the best coarse
+    # response depends on where the lattice happens to fall on the peak (matcher._peak).
+    loop_match_peak_response: bool = _param(
+        True, EXTENSION, 'With loop_verification: the coarse response gate and the ambiguity '
+        "ratio read each peak's height (a fine pass on the loop grid around it) instead of "
+        "the coarse lattice's sample of it; false: the lattice's values, as Karto")
     loop_match_wide_view: bool = _param(
         True, EXTENSION, 'An ambiguous loop match is tried again with the scan and its '
         'own recent past matched together; unique then, it goes on through the other gates')

@@ -9,7 +9,7 @@ from slam_py.core.loop import (
     consistency_limit, graph_path_at_least, path_needed, REJECT_AMBIGUOUS,
     REJECT_INCONSISTENT, REJECT_PAIR)
 from slam_py.core.mapper import Mapper, thin_points
-from slam_py.core.matcher import CorrelativeScanMatcher, MatcherConfig, runner_up
+from slam_py.core.matcher import CorrelativeScanMatcher, MatcherConfig, MatchResult, runner_up
 from slam_py.core.scan import scan_to_points
 from slam_py.core.se2 import compose, pose_difference, relative, transform_points
 from slam_py.graph import EDGE_LOOP, EDGE_SEQUENTIAL, PoseGraph
@@ -345,11 +345,37 @@ def test_records_carry_the_verification_values():
     for record in mapper.loop_records:
         values = record.as_dict()
         assert values['max_ambiguity_ratio'] == 0.85 and values['runner_up'] is not None
+        # the gates read the peaks' heights, at least the lattice's samples of them
+        assert values['coarse_peak'] >= values['coarse_response']
+        assert (values['runner_up_peak'] is None) == (values['runner_up'] == 0.0)
         if record.accepted:
             assert values['path_length'] > 0 and len(values['allowed_correction']) == 2
     off = Mapper(SlamParams().replace(loop_verification=False))
     run(off, seq)
-    assert all(r.runner_up is None and r.path_length is None for r in off.loop_records)
+    assert all(r.runner_up is None and r.path_length is None and r.coarse_peak is None
+               for r in off.loop_records)
+
+
+@pytest.mark.parametrize('peaks', [True, False])
+def test_the_ambiguity_test_compares_peaks_or_the_lattice_samples(peaks):
+    """With loop_match_peak_response the peaks' heights decide; without, Karto's samples."""
+    mapper = Mapper(SlamParams().replace(loop_match_peak_response=peaks))
+    pose, cov = np.zeros(3), np.eye(3)
+    # the lattice sampled the best on its slope: its runner-up looks nearly as good
+    sampled_low = MatchResult(pose, cov, 0.5, 0.5, 0.45, runner_up_pose=pose,
+                              peak_response=0.8, runner_up_peak=0.5)
+    # the lattice sampled the runner-up on its slope: it hides a second peak as high
+    sampled_high = MatchResult(pose, cov, 0.6, 0.6, 0.5, runner_up_pose=pose,
+                               peak_response=0.7, runner_up_peak=0.68)
+    assert mapper._ambiguous(sampled_low) is not peaks
+    assert mapper._ambiguous(sampled_high) is peaks
+    alone = MatchResult(pose, cov, 0.6, 0.6, 0.0, peak_response=0.7)
+    assert not mapper._ambiguous(alone)
+    # a chain whose points all face away leaves an empty reference: refused, not a crash
+    hits = scan_at(np.zeros(3))
+    coarse, fine, rejected, *_ = mapper.loop_match(hits, np.zeros(3), np.zeros((0, 2)), 12.0,
+                                                   0, [0])
+    assert rejected == 'coarse_response' and fine is None
 
 
 def test_after_a_loop_the_candidates_are_found_again_past_the_closed_chain():

@@ -216,3 +216,55 @@ def test_on_angle_border_tells_when_the_near_best_poses_reach_the_angle_range_en
     assert inside.on_angle_border is False and edge.on_angle_border is True
     assert abs(edge.pose[2] - truth[2]) < 0.01  # found, at the range's end
     assert CorrelativeScanMatcher(CONFIG).match(hits, truth, reference).on_angle_border is None
+
+
+LOOP = replace(MatcherConfig.loop(SlamParams().replace(use_scan_refinement=False)),
+               search_size=1.0)
+
+
+def test_peaks_are_the_brute_force_tops_of_the_best_and_the_runner_up():
+    """peak_response and runner_up_peak: the best of Karto's fine pass around each pose."""
+    truth = np.array([2.0, 1.0, 0.4])
+    rng = np.random.default_rng(5)
+    hits = scan_at(truth)[::2]
+    hits = hits + rng.normal(0, 0.01, hits.shape)
+    reference = reference_at(truth + [-0.4, 0.02, -0.1], truth + [0.3, -0.04, 0.08])
+    predicted = truth + np.array([0.07, -0.11, 0.12])
+    matcher = CorrelativeScanMatcher(LOOP)
+    result = matcher.match(hits, predicted, reference, penalize=False, refine=False,
+                           distinct=(0.1, 0.05), peaks=True)
+    assert result.runner_up_pose is not None
+    grid, origin = twin_grid(reference, predicted, LOOP, 14.0)
+    fine_xy = steps(LOOP.resolution, LOOP.resolution)
+    fine_th = steps(LOOP.coarse_angle_resolution / 2, LOOP.fine_search_angle_resolution)
+    for pose, peak in ((result.pose, result.peak_response),
+                       (result.runner_up_pose, result.runner_up_peak)):
+        _, top = twin_search(grid, origin, hits, pose, LOOP, fine_xy, fine_th, False)
+        assert peak == pytest.approx(top, abs=1e-9)
+    assert result.peak_response > result.coarse_response
+    plain = matcher.match(hits, predicted, reference, penalize=False, refine=False)
+    assert plain.peak_response is None and plain.runner_up_peak is None
+    with pytest.raises(ValueError, match='without motion penalties'):
+        matcher.match(hits, predicted, reference, peaks=True)
+    empty = matcher.match(hits, predicted, np.zeros((0, 2)), penalize=False, peaks=True)
+    assert empty.peak_response == 0.0 and empty.runner_up_peak is None
+
+
+def test_the_peak_response_does_not_depend_on_where_the_lattice_falls():
+    """Moving the coarse lattice by half a step moves its best response, not the peak's."""
+    truth = np.array([2.0, 1.0, 0.4])
+    hits = scan_at(truth)
+    reference = reference_at(truth + [-0.3, 0.02, -0.05], truth + [0.25, -0.03, 0.04])
+    step = 2 * LOOP.resolution
+    lattice, peak = [], []
+    turn = LOOP.coarse_angle_resolution
+    # (not half a step off in x and y at once: every lattice point is then two cells or
+    # more from the noise-free top, and the best of them lies at another heading)
+    for shift in ((0.0, 0.0, 0.0), (step / 2, 0.0, 0.0), (0.0, step / 2, 0.0),
+                  (0.0, 0.0, turn / 2), (step / 4, step / 4, turn / 4)):
+        result = CorrelativeScanMatcher(LOOP).match(hits, truth + np.array(shift), reference,
+                                                    penalize=False, refine=False, peaks=True)
+        lattice.append(result.coarse_response)
+        peak.append(result.peak_response)
+    assert max(lattice) / min(lattice) > 1.5
+    assert max(peak) / min(peak) < 1.05

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 from slam_py.batch import Job, RowRecords, run_batch, STATUS_TIMEOUT
 from slam_py.cli import main
+from slam_py.explain import explain
 from slam_py.sim.scenarios import (
     corridor_revisit, write_offset_revisits, write_sim_recording)
 from slam_py.tune import parse_vary, summarize, tune
@@ -198,7 +199,7 @@ def test_explain_names_the_gate_and_the_parameter(tmp_path, capsys):
     out = capsys.readouterr().out
     assert re.search(r'^ambiguous: refused \d+; parameter loop_match_ambiguity_ratio', out,
                      re.MULTILINE), out
-    assert 'runner-up / best 0.9' in out and '>= 0.850' in out
+    assert 'runner-up / best peak 0.9' in out and '>= 0.850' in out
     best = float(re.search(r'loop_match_ambiguity_ratio above ([\d.]+) lets one through',
                            out).group(1))
     # The value explain names does let a loop through.
@@ -209,6 +210,18 @@ def test_explain_names_the_gate_and_the_parameter(tmp_path, capsys):
                  '--params', str(params), '--no-progress']) == 0
     again = json.loads((tmp_path / 'b' / 'report.json').read_text())
     assert again['loop_closures']['accepted'] > accepted
+
+
+def test_explain_reads_the_values_the_gates_read():
+    """With the peaks recorded (loop_match_peak_response) the coarse gate read them."""
+    gate = {'accepted': False, 'rejected_by': 'coarse_response', 'node_id': 9, 'chain': [1, 4],
+            'coarse_response': 0.21, 'min_coarse_response': 0.35}
+    report = {'loop_closures': {'candidates': [dict(gate, coarse_peak=0.3), gate]}}
+    lines = explain(report)
+    assert any('coarse peak response 0.300 <= 0.350' in line for line in lines), lines
+    assert any('coarse response 0.210 <= 0.350' in line for line in lines), lines
+    assert any('below 0.3 lets the best through, below 0.21 all 2' in line
+               for line in lines), lines
 
 
 def test_explain_refuses_what_is_not_a_report(tmp_path, capsys):

@@ -19,6 +19,9 @@ on by default) two more gates follow, and a back-end check in the Mapper:
   (matcher.runner_up), scoring at least loop_match_ambiguity_ratio of the best means the
   match is not unique (the second peak of a periodic structure, the ridge of a corridor);
   this is the uniqueness test of place recognition, applied to the correlation surface;
+  with loop_match_peak_response it compares the two peaks' heights, each found by a fine
+  pass on the loop grid, as Karto's coarse response gate then reads the best's height
+  (matcher._peak: the lattice's sample of a peak depends on its phase);
 - graph consistency: the correction the loop applies to its scan must be one that drift
   could have built up along the graph between the two scans (a chi-like bound that grows
   with the shortest graph path, graph_path_at_least): odometry and scan matching cannot
@@ -80,7 +83,13 @@ class LoopRecord:
     correction: tuple[float, float] | None = None  # (m, rad) the loop would move its scan
     allowed_correction: tuple[float, float] | None = None  # at the path length found
     path_length: float | None = None  # graph path between the scans, m (a lower bound)
-    # the wide view (an ambiguous scan matched with its recent past), None when not tried
+    # with loop_match_peak_response: the heights of the best's and the runner-up's peaks
+    # (matcher._peak), which the coarse response gate and the ambiguity test read instead of
+    # coarse_response and runner_up; None when off (runner_up_peak: or no runner-up)
+    coarse_peak: float | None = None
+    runner_up_peak: float | None = None
+    # the wide view (an ambiguous scan matched with its recent past), None when not tried;
+    # with loop_match_peak_response, its peaks' heights
     wide_response: float | None = None
     wide_runner_up: float | None = None
     # coarse poses the loop search scored (MatchResult.scored_poses), as search_ms times it

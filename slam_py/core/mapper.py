@@ -102,6 +102,8 @@ class WideMatch:
     """The coarse loop match of a scan with its own recent past (Mapper._wide_match)."""
 
     pose: np.ndarray
+    # the best and runner-up responses the uniqueness test compared: with
+    # loop_match_peak_response their peaks' heights, else the lattice's (0: no runner-up)
     response: float
     runner_up: float
     unique: bool  # no distinct pose scores near the best
@@ -512,16 +514,17 @@ class Mapper:
         verify = p.loop_verification
         started = time.perf_counter()
         distinct = (p.loop_match_ambiguity_distance, p.loop_match_ambiguity_angle)
+        peaks = self._peaks
         coarse = self._matcher('loop', threshold).match(
             hits, pose, reference, penalize=False, refine=False,
-            branch_and_bound=self.branch_and_bound, distinct=distinct if verify else None)
+            branch_and_bound=self.branch_and_bound, distinct=distinct if verify else None,
+            peaks=peaks)
         search_ms = (time.perf_counter() - started) * 1e3
-        rejected = gate_coarse(coarse.response, coarse.covariance,
-                               p.loop_match_minimum_response_coarse,
+        rejected = gate_coarse(coarse.peak_response if peaks else coarse.response,
+                               coarse.covariance, p.loop_match_minimum_response_coarse,
                                p.loop_maximum_variance_coarse)
         wide = None
-        if (rejected is None and verify
-                and coarse.runner_up >= p.loop_match_ambiguity_ratio * coarse.response):
+        if rejected is None and verify and self._ambiguous(coarse):
             rejected = REJECT_AMBIGUOUS
             if p.loop_match_wide_view:
                 wide = self._wide_match(node_id, chain, threshold, distinct)
@@ -537,6 +540,29 @@ class Mapper:
             elif wide is not None and not _within(fine.pose, wide.pose, distinct):
                 rejected = REJECT_AMBIGUOUS  # the scan alone slid away from the wide match
         return coarse, fine, rejected, search_ms, wide
+
+    @property
+    def _peaks(self) -> bool:
+        """Whether the loop gates read each peak's height (loop_match_peak_response)."""
+        return self.params.loop_verification and self.params.loop_match_peak_response
+
+    def _ambiguous(self, coarse: MatchResult) -> bool:
+        """
+        Return whether a loop search's runner-up scores too close to its best.
+
+        With loop_match_peak_response the two peaks' heights are compared (matcher._peak:
+        the runner-up's climbed among poses distinct from the best's top), not the coarse
+        lattice's samples of them: the best sampled on the slope of its peak and the
+        runner-up on the top of its own read as ambiguous when they are not, and the other
+        way round. The runner-up is still the distinct pose of the best lattice sample, and
+        only ever one within Karto's band of the best (matcher.runner_up): a distinct peak
+        whose lattice samples all fall below those is not climbed.
+        """
+        ratio = self.params.loop_match_ambiguity_ratio
+        if self._peaks:
+            return coarse.runner_up_peak is not None and \
+                coarse.runner_up_peak >= ratio * coarse.peak_response
+        return coarse.runner_up >= ratio * coarse.response
 
     def loop_finish(self, job: LoopJob, match: tuple) -> LoopRecord | None:
         """
@@ -670,6 +696,8 @@ class Mapper:
             pose=None if fine is None else tuple(float(v) for v in fine.pose),
             search_ms=search_ms, scored_poses=int(coarse.scored_poses),
             runner_up=float(coarse.runner_up) if verify else None,
+            coarse_peak=coarse.peak_response,
+            runner_up_peak=coarse.runner_up_peak,
             max_ambiguity_ratio=p.loop_match_ambiguity_ratio if verify else None,
             correction=consistency.get('correction'),
             allowed_correction=consistency.get('allowed'),
@@ -732,14 +760,17 @@ class Mapper:
         if len(query) > WIDE_VIEW_POINTS:  # an even share of every part of the local map
             query = query[np.linspace(0, len(query) - 1, WIDE_VIEW_POINTS).astype(int)]
         coarse = matcher.match(query, node.pose, reference, penalize=False, refine=False,
-                               branch_and_bound=self.branch_and_bound, distinct=distinct)
+                               branch_and_bound=self.branch_and_bound, distinct=distinct,
+                               peaks=self._peaks)
         # The composite reaches past what the chain's scans saw, so its response is lower
         # than a scan's and Karto's response gates do not apply to it: it only has to be
         # unique. The scan alone must then pass the fine gate at the pose it found.
-        unique = bool(0.0 < coarse.response
-                      and coarse.runner_up < p.loop_match_ambiguity_ratio * coarse.response)
-        return WideMatch(coarse.pose, float(coarse.response), float(coarse.runner_up), unique,
-                         query)
+        unique = bool(0.0 < coarse.response and not self._ambiguous(coarse))
+        if self._peaks:  # the heights the test compared
+            best, second = coarse.peak_response, coarse.runner_up_peak or 0.0
+        else:
+            best, second = coarse.response, coarse.runner_up
+        return WideMatch(coarse.pose, float(best), float(second), unique, query)
 
     def _link_loop(self, node_id: int, chain: list[int], fine: MatchResult, threshold: float,
                    verify: bool, wide_query: np.ndarray | None = None) -> str | None:

@@ -148,6 +148,11 @@ class MatchResult:
     # With the refinement: directions the scan does not observe took the odometry
     # prediction's value (match's from_odometry; refine.py).
     unobserved_from_odometry: bool = False
+    # With match's peaks (unpenalised): the best response of Karto's fine pass around the
+    # coarse optimum and around the runner-up (None when there is none): each peak's own
+    # height, which the coarse lattice samples at a phase of its own (_peak).
+    peak_response: float | None = None
+    runner_up_peak: float | None = None
 
 
 def smear_kernel(smear_deviation: float, resolution: float) -> np.ndarray:
@@ -221,7 +226,7 @@ class CorrelativeScanMatcher:
               penalize: bool = True, refine: bool = True,
               branch_and_bound: bool = False, exhaustive_fallback: bool = True,
               distinct: tuple[float, float] | None = None,
-              from_odometry: bool = False) -> MatchResult:
+              from_odometry: bool = False, peaks: bool = False) -> MatchResult:
         """
         Find the pose of a scan against reference points.
 
@@ -240,15 +245,20 @@ class CorrelativeScanMatcher:
             with the refinement and unobserved_from_prediction, the directions the scan
             does not observe take its value (a loop's, a near chain's or a constant-velocity
             guess's centre is not one).
+        :param peaks: also read the height of the coarse optimum's peak and of the
+            runner-up's (MatchResult.peak_response, runner_up_peak; see _peak).
         """
         if branch_and_bound and penalize:
             msg = 'branch_and_bound searches without motion penalties only'
+            raise ValueError(msg)
+        if peaks and penalize:
+            msg = 'peaks are read without motion penalties only'
             raise ValueError(msg)
         cfg = self.config
         centre = np.asarray(predicted_pose, dtype=float)
         if len(hits) == 0 or len(reference) == 0:
             cov = np.diag([MAX_VARIANCE, MAX_VARIANCE, 4.0 * cfg.coarse_angle_resolution ** 2])
-            return MatchResult(centre.copy(), cov, 0.0, 0.0)
+            return MatchResult(centre.copy(), cov, 0.0, 0.0, peak_response=0.0 if peaks else None)
         hits = np.asarray(hits, dtype=float)
         angle_offset = cfg.coarse_search_angle_offset
         tries = EXPANSION_TRIES if cfg.use_response_expansion else 0
@@ -268,6 +278,14 @@ class CorrelativeScanMatcher:
             angle_offset += EXPANSION_STEP
         mean, covariance, response, (second, second_pose), on_angle_border, _ = coarse
         coarse_response = response
+        heights = {}
+        if peaks:
+            # (the runner-up lies at least the distinct distance or angle from the best; its
+            # fine pass moves at most a cell and half a coarse step towards the best's peak,
+            # so it can read that peak's slope: a match then reads more ambiguous, not less)
+            heights = {'peak_response': self._peak(lookup, hits, mean),
+                       'runner_up_peak': (None if second_pose is None
+                                          else self._peak(lookup, hits, second_pose))}
         if refine:
             coarse_pose = mean
             mean, angular_variance, response = self._fine(lookup, hits, mean, penalize)
@@ -282,10 +300,30 @@ class CorrelativeScanMatcher:
                                    runner_up_pose=second_pose, lattice_pose=mean,
                                    lattice_covariance=covariance,
                                    on_angle_border=on_angle_border, heading_weight=weight,
-                                   scored_poses=scored, unobserved_from_odometry=predicted)
+                                   scored_poses=scored, unobserved_from_odometry=predicted,
+                                   **heights)
         return MatchResult(mean, covariance, min(response, 1.0), min(coarse_response, 1.0),
                            min(second, 1.0), runner_up_pose=second_pose,
-                           on_angle_border=on_angle_border, scored_poses=scored)
+                           on_angle_border=on_angle_border, scored_poses=scored, **heights)
+
+    def _peak(self, lookup, hits, pose) -> float:
+        """
+        Return the height of the response peak at a coarse pose: Karto's fine pass, unpenalised.
+
+        The coarse lattice steps two grid cells and coarse_angle_resolution, wider than the
+        smear (loop search: 10 cm against 3 cm), so a lattice point can sit anywhere on the
+        slope of its peak, and the best coarse response depends on where the lattice falls
+        (bench/loop_phase.py). Karto's fine pass (every grid cell within one, angles within
+        half a coarse step, as _fine) around the pose reads the top of the peak when the
+        lattice point is the one nearest it: what a gate on the match's quality, or a
+        comparison of two peaks, should read. It does not climb further: a pose two cells
+        or more from the top (the best lattice point not the nearest one, or a peak the
+        lattice missed altogether) reads below it, as it does in Karto's fine pass. Climbing
+        on (up to four windows a lattice step wide, the runner-up's among poses distinct
+        from the best's top) made the phase matter less still, but on the MIT infinite
+        corridor it kept more false loop edges (docs/results.md).
+        """
+        return min(self._fine(lookup, hits, np.asarray(pose, dtype=float), False)[2], 1.0)
 
     def _refined(self, hits, reference, coarse_pose, fine_pose, covariance, prediction=None):
         """
