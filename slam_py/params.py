@@ -321,7 +321,8 @@ class SlamParams:
         'back-end pruning); false gives the gates of Karto alone')
     loop_match_ambiguity_ratio: float = _param(
         0.85, EXTENSION, 'A loop match is ambiguous when a distinct pose scores at least this '
-        'fraction of the best coarse response', 0.5, 1.0)
+        'fraction of the best coarse response (with loop_match_peak_response: their peaks)',
+        0.5, 1.0)
     # Karto's coarse lattice steps wider than the loop grid's smear, so the best coarse
     # response depends on where the lattice happens to fall on the peak (matcher._peak).
     loop_match_peak_response: bool = _param(

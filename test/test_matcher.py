@@ -258,8 +258,9 @@ def test_the_peak_response_does_not_depend_on_where_the_lattice_falls():
     step = 2 * LOOP.resolution
     lattice, peak = [], []
     turn = LOOP.coarse_angle_resolution
-    # (not half a step off in x and y at once: every lattice point is then two cells or
-    # more from the noise-free top, and the best of them lies at another heading)
+    # (not half a step off in x and y at once: the lattice point nearest the top is then a
+    # cell off in both, and a point at another heading scores best; its fine pass is on
+    # another peak's slope)
     for shift in ((0.0, 0.0, 0.0), (step / 2, 0.0, 0.0), (0.0, step / 2, 0.0),
                   (0.0, 0.0, turn / 2), (step / 4, step / 4, turn / 4)):
         result = CorrelativeScanMatcher(LOOP).match(hits, truth + np.array(shift), reference,

@@ -19,9 +19,9 @@ on by default) two more gates follow, and a back-end check in the Mapper:
   (matcher.runner_up), scoring at least loop_match_ambiguity_ratio of the best means the
   match is not unique (the second peak of a periodic structure, the ridge of a corridor);
   this is the uniqueness test of place recognition, applied to the correlation surface;
-  with loop_match_peak_response it compares the two peaks' heights, each found by a fine
-  pass on the loop grid, as Karto's coarse response gate then reads the best's height
-  (matcher._peak: the lattice's sample of a peak depends on its phase);
+  with loop_match_peak_response it compares the two peaks' heights, each read by Karto's
+  fine pass on the search's own grid, and the coarse response gate reads the best's height
+  too (matcher._peak: the lattice's sample of a peak depends on its phase);
 - graph consistency: the correction the loop applies to its scan must be one that drift
   could have built up along the graph between the two scans (a chi-like bound that grows
   with the shortest graph path, graph_path_at_least): odometry and scan matching cannot

@@ -551,12 +551,13 @@ class Mapper:
         Return whether a loop search's runner-up scores too close to its best.
 
         With loop_match_peak_response the two peaks' heights are compared (matcher._peak:
-        the runner-up's climbed among poses distinct from the best's top), not the coarse
-        lattice's samples of them: the best sampled on the slope of its peak and the
-        runner-up on the top of its own read as ambiguous when they are not, and the other
-        way round. The runner-up is still the distinct pose of the best lattice sample, and
-        only ever one within Karto's band of the best (matcher.runner_up): a distinct peak
-        whose lattice samples all fall below those is not climbed.
+        Karto's fine pass around each lattice pose; the runner-up's may reach the best's
+        slope, which only makes a match read more ambiguous), not the coarse lattice's
+        samples of them: the best sampled on the slope of its peak and the runner-up on the
+        top of its own read as ambiguous when they are not, and the other way round. The
+        runner-up is still the distinct pose of the best lattice sample, and only ever one
+        within Karto's band of the best (matcher.runner_up): a distinct peak whose lattice
+        samples all fall below those is not measured.
         """
         ratio = self.params.loop_match_ambiguity_ratio
         if self._peaks:
@@ -738,7 +739,8 @@ class Mapper:
         is the chain's pass extended both ways by more than the query reaches plus the
         search window, so that no shift of the query gains points merely by overlapping
         more of the reference. Only the coarse pass runs (_wide_matcher), on points thinned
-        to one per cell.
+        to one per cell (with loop_match_peak_response, and the fine passes that read the
+        heights of its best and runner-up, on the wide grid).
         """
         p = self.params
         node = self.nodes[node_id]
