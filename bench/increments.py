@@ -22,10 +22,8 @@ Run: .venv/bin/python bench/increments.py [--only NAME[,NAME]] [--datasets DIR]
 
 from __future__ import annotations
 
-import argparse
 import datetime
 import os
-from pathlib import Path
 import platform
 
 import loops
@@ -116,13 +114,7 @@ def _paired(a: np.ndarray, b: np.ndarray, scale: float) -> str:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split('\n')[1])
-    parser.add_argument('--only', help='comma-separated parts of run names')
-    parser.add_argument('--datasets', type=Path, default=None,
-                        help='folder of the real recordings (default: ../shared/datasets)')
-    args = parser.parse_args()
-    if args.datasets is not None:
-        loops.DATASETS = args.datasets
+    args = loops.parse_run_options(__doc__.split('\n')[1])
     params = SlamParams().replace(do_loop_closing=False)
     print(f'# bench/increments.py  {datetime.date.today()}  {platform.node()}  '
           f'{platform.processor() or platform.machine()}  {os.cpu_count()} cores')

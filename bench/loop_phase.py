@@ -23,10 +23,8 @@ Run: .venv/bin/python bench/loop_phase.py [--only NAME[,NAME]] [--datasets DIR]
 
 from __future__ import annotations
 
-import argparse
 import datetime
 import os
-from pathlib import Path
 import platform
 
 import loops
@@ -67,13 +65,7 @@ def _spread(values: np.ndarray) -> np.ndarray:
 
 def main() -> None:
     """Print the table."""
-    parser = argparse.ArgumentParser(description=__doc__.split('\n')[1])
-    parser.add_argument('--only', help='comma-separated parts of run names')
-    parser.add_argument('--datasets', type=Path, default=None,
-                        help='folder of the real recordings (default: ../shared/datasets)')
-    args = parser.parse_args()
-    if args.datasets is not None:
-        loops.DATASETS = args.datasets
+    args = loops.parse_run_options(__doc__.split('\n')[1])
     params = SlamParams()
     gate = params.loop_match_minimum_response_coarse
     print(f'# bench/loop_phase.py  {datetime.date.today()}  {platform.node()}  '

@@ -82,6 +82,23 @@ def noisy_log(path: Path, seed: int) -> tuple[list[LaserRecord], np.ndarray]:
     return noisy, truth
 
 
+def parse_run_options(description: str) -> argparse.Namespace:
+    """
+    Parse the options of a bench that maps runs() (--only, --datasets) and apply them.
+
+    --datasets replaces the folder of the real recordings (../shared/datasets by default).
+    """
+    global DATASETS
+    parser = argparse.ArgumentParser(description=description)
+    parser.add_argument('--only', help='comma-separated parts of run names')
+    parser.add_argument('--datasets', type=Path, default=None,
+                        help='folder of the real recordings (default: ../shared/datasets)')
+    args = parser.parse_args()
+    if args.datasets is not None:
+        DATASETS = args.datasets
+    return args
+
+
 def _wanted(only: str | None, name: str) -> bool:
     """Return whether a row is run: --only is a comma-separated list of name parts."""
     return only is None or any(part and part in name for part in only.split(','))

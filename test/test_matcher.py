@@ -157,20 +157,30 @@ def brute_force_match(hits, centre, reference, cfg, refine):
                                             cfg.coarse_angle_resolution), True)
     if not refine:
         return coarse, coarse_best
-    return twin_search(grid, origin, hits, coarse, cfg, steps(cfg.resolution, cfg.resolution),
+    return twin_fine(grid, origin, hits, coarse, cfg, True)
+
+
+def twin_fine(grid, origin, hits, centre, cfg, penalize):
+    """Karto's fine pass written out: +-1 cell, angles within half a coarse step."""
+    return twin_search(grid, origin, hits, centre, cfg, steps(cfg.resolution, cfg.resolution),
                        steps(cfg.coarse_angle_resolution / 2, cfg.fine_search_angle_resolution),
-                       True)
+                       penalize)
+
+
+def noisy_case(seed: int, every: int):
+    """Return (hits, reference, predicted): every k-th beam with 1 cm noise, two scans, a guess."""
+    truth = np.array([2.0, 1.0, 0.4])
+    rng = np.random.default_rng(seed)
+    hits = scan_at(truth)[::every]
+    hits = hits + rng.normal(0, 0.01, hits.shape)
+    reference = reference_at(truth + [-0.4, 0.02, -0.1], truth + [0.3, -0.04, 0.08])
+    return hits, reference, truth + np.array([0.07, -0.11, 0.12])
 
 
 @pytest.mark.parametrize('refine', [False, True])
 def test_brute_force_twin_agrees(refine):
     """The fast matcher returns the brute-force search's pose and response."""
-    truth = np.array([2.0, 1.0, 0.4])
-    rng = np.random.default_rng(11)
-    hits = scan_at(truth)[::3]
-    hits = hits + rng.normal(0, 0.01, hits.shape)
-    reference = reference_at(truth + [-0.4, 0.02, -0.1], truth + [0.3, -0.04, 0.08])
-    predicted = truth + np.array([0.07, -0.11, 0.12])
+    hits, reference, predicted = noisy_case(11, 3)
     result = CorrelativeScanMatcher(KARTO).match(hits, predicted, reference, refine=refine)
     pose, response = brute_force_match(hits, predicted, reference, KARTO, refine)
     np.testing.assert_allclose(result.pose, pose, atol=1e-9)
@@ -224,22 +234,15 @@ LOOP = replace(MatcherConfig.loop(SlamParams().replace(use_scan_refinement=False
 
 def test_peaks_are_the_brute_force_tops_of_the_best_and_the_runner_up():
     """peak_response and runner_up_peak: the best of Karto's fine pass around each pose."""
-    truth = np.array([2.0, 1.0, 0.4])
-    rng = np.random.default_rng(5)
-    hits = scan_at(truth)[::2]
-    hits = hits + rng.normal(0, 0.01, hits.shape)
-    reference = reference_at(truth + [-0.4, 0.02, -0.1], truth + [0.3, -0.04, 0.08])
-    predicted = truth + np.array([0.07, -0.11, 0.12])
+    hits, reference, predicted = noisy_case(5, 2)
     matcher = CorrelativeScanMatcher(LOOP)
     result = matcher.match(hits, predicted, reference, penalize=False, refine=False,
                            distinct=(0.1, 0.05), peaks=True)
     assert result.runner_up_pose is not None
     grid, origin = twin_grid(reference, predicted, LOOP, 14.0)
-    fine_xy = steps(LOOP.resolution, LOOP.resolution)
-    fine_th = steps(LOOP.coarse_angle_resolution / 2, LOOP.fine_search_angle_resolution)
     for pose, peak in ((result.pose, result.peak_response),
                        (result.runner_up_pose, result.runner_up_peak)):
-        _, top = twin_search(grid, origin, hits, pose, LOOP, fine_xy, fine_th, False)
+        _, top = twin_fine(grid, origin, hits, pose, LOOP, False)
         assert peak == pytest.approx(top, abs=1e-9)
     assert result.peak_response > result.coarse_response
     plain = matcher.match(hits, predicted, reference, penalize=False, refine=False)

@@ -514,14 +514,13 @@ class Mapper:
         verify = p.loop_verification
         started = time.perf_counter()
         distinct = (p.loop_match_ambiguity_distance, p.loop_match_ambiguity_angle)
-        peaks = self._peaks
         coarse = self._matcher('loop', threshold).match(
             hits, pose, reference, penalize=False, refine=False,
             branch_and_bound=self.branch_and_bound, distinct=distinct if verify else None,
-            peaks=peaks)
+            peaks=self._peaks)
         search_ms = (time.perf_counter() - started) * 1e3
-        rejected = gate_coarse(coarse.peak_response if peaks else coarse.response,
-                               coarse.covariance, p.loop_match_minimum_response_coarse,
+        rejected = gate_coarse(self._heights(coarse)[0], coarse.covariance,
+                               p.loop_match_minimum_response_coarse,
                                p.loop_maximum_variance_coarse)
         wide = None
         if rejected is None and verify and self._ambiguous(coarse):
@@ -546,6 +545,12 @@ class Mapper:
         """Whether the loop gates read each peak's height (loop_match_peak_response)."""
         return self.params.loop_verification and self.params.loop_match_peak_response
 
+    def _heights(self, coarse: MatchResult) -> tuple[float, float]:
+        """Return the best and runner-up responses the loop gates read (0.0: no runner-up)."""
+        if self._peaks:
+            return coarse.peak_response, coarse.runner_up_peak or 0.0
+        return coarse.response, coarse.runner_up
+
     def _ambiguous(self, coarse: MatchResult) -> bool:
         """
         Return whether a loop search's runner-up scores too close to its best.
@@ -559,11 +564,10 @@ class Mapper:
         within Karto's band of the best (matcher.runner_up): a distinct peak whose lattice
         samples all fall below those is not measured.
         """
-        ratio = self.params.loop_match_ambiguity_ratio
-        if self._peaks:
-            return coarse.runner_up_peak is not None and \
-                coarse.runner_up_peak >= ratio * coarse.peak_response
-        return coarse.runner_up >= ratio * coarse.response
+        if self._peaks and coarse.runner_up_peak is None:
+            return False  # no distinct pose within Karto's band
+        best, second = self._heights(coarse)
+        return second >= self.params.loop_match_ambiguity_ratio * best
 
     def loop_finish(self, job: LoopJob, match: tuple) -> LoopRecord | None:
         """
@@ -768,10 +772,7 @@ class Mapper:
         # than a scan's and Karto's response gates do not apply to it: it only has to be
         # unique. The scan alone must then pass the fine gate at the pose it found.
         unique = bool(0.0 < coarse.response and not self._ambiguous(coarse))
-        if self._peaks:  # the heights the test compared
-            best, second = coarse.peak_response, coarse.runner_up_peak or 0.0
-        else:
-            best, second = coarse.response, coarse.runner_up
+        best, second = self._heights(coarse)  # the heights the test compared
         return WideMatch(coarse.pose, float(best), float(second), unique, query)
 
     def _link_loop(self, node_id: int, chain: list[int], fine: MatchResult, threshold: float,
