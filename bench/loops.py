@@ -32,10 +32,11 @@ Karto's gates).
 --seeds N runs every row N times: the corrected logs with N odometry-noise draws (seed
 offsets K to K+N-1), the synthetic worlds simulated with seeds K to K+N-1 (odometry and
 range noise; seed 0 is the one-seed table's run). It prints each run's row as it goes, then
-per row and system the mean and the worst over seeds of loop edges, false edges and ATE, the
-number of seeds on which one system was worse than another (refined against lattice in ATE
-and loop edges; slam_py against yag-slam and against no loops in ATE), and slam_py's false
-edges by seed as record indices (comparable across seeds, unlike node numbers).
+per row and system the mean and the worst over seeds of loop edges, false edges and ATE and
+the revisits left open over all seeds, the number of seeds on which one system was worse
+than another (refined against lattice in ATE, loop edges and revisits left open; slam_py
+against yag-slam and against no loops in ATE), and slam_py's false edges by seed as record
+indices (comparable across seeds, unlike node numbers).
 """
 
 from __future__ import annotations
@@ -168,7 +169,7 @@ def run_row(name, records, truth_all, systems, base):
     Run every system on one run, print its rows, and return their results.
 
     :returns: label -> (nodes, loop edges, false, disputed, pruned, open revisits, ATE,
-        false edges as false_list gives them).
+        false edges as false_list gives them, revisits).
     """
     taken, hits, out = None, None, {}
     for label, params in systems:
@@ -191,7 +192,8 @@ def run_row(name, records, truth_all, systems, base):
         row = score(edges, measurements, poses, truth, hits)
         _print(name, label, len(taken), row, pruned, truth, wall)
         out[label] = (len(taken), *row[:2], row[2], pruned, row[3], row[4],
-                      false_list(edges, measurements, truth, taken, hits))
+                      false_list(edges, measurements, truth, taken, hits),
+                      len(revisits(truth)))
     return out
 
 
@@ -240,18 +242,25 @@ def main() -> None:
 
 def print_seed_tables(results) -> None:
     """Print the mean and worst over seeds, the seeds one system lost on, the false edges."""
-    print('\n# over seeds: mean and worst (fewest loop edges, most false, highest ATE)')
-    print('| run | system | seeds | loop edges mean (min) | false mean (max) | ATE mean m | '
-          'ATE worst m |')
-    print('|---|---|---|---|---|---|---|')
+    print('\n# over seeds: mean and worst (fewest loop edges, most false, highest ATE); open '
+          'revisits: summed over the seeds, of the revisits summed')
+    print('| run | system | seeds | loop edges mean (min) | false mean (max) | open revisits | '
+          'ATE mean m | ATE worst m |')
+    print('|---|---|---|---|---|---|---|---|')
     for name, by_label in results.items():
         for label, by_seed in by_label.items():
             s = seed_summary({k: (v[1], v[2], v[6]) for k, v in by_seed.items()})
+            still_open = sum(v[5] for v in by_seed.values())
             print(f"| {name} | {label} | {s['seeds']} | {s['loops_mean']:.1f} "
                   f"({s['loops_min']}) | {s['false_mean']:.2f} ({s['false_max']}) | "
+                  f'{still_open} of {sum(v[8] for v in by_seed.values())} | '
                   f"{s['ate_mean']:.3f} | {s['ate_worst']:.3f} |")
     pairs = [('refined ATE > lattice', 'slam_py', 'slam_py lattice', 6, True, ATE_TIE),
              ('refined loops < lattice', 'slam_py', 'slam_py lattice', 1, False, 0),
+             # fewer loop edges need not mean a revisit left open: a map already consistent
+             # there links the pass as a near chain, or needs one loop where a drifted one
+             # needs several
+             ('refined open revisits > lattice', 'slam_py', 'slam_py lattice', 5, True, 0),
              ('ATE > yag-slam', 'slam_py', 'yag-slam', 6, True, ATE_TIE),
              ('ATE > no loops', 'slam_py', 'slam_py no loops', 6, True, ATE_TIE)]
     print('\n# seeds on which slam_py (refined) was worse than the other system, of the seeds '
