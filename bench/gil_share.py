@@ -23,9 +23,7 @@ from __future__ import annotations
 
 import argparse
 from collections import Counter
-import datetime
 import os
-import platform
 import re
 import shutil
 import subprocess
@@ -33,6 +31,7 @@ import sys
 import tempfile
 import time
 
+from machine import machine_line
 THREADS = ('slam_py_scans', 'slam_py_loops', 'slam_py_map', '(spin)', 'MainThread')
 NAMES = {'slam_py_scans': 'scan worker', 'slam_py_loops': 'loop closer',
          'slam_py_map': 'map builder', '(spin)': "rclpy's executor",
@@ -116,9 +115,8 @@ def main() -> int:
         if thread == 'slam_py_scans':
             for function in {function_of(f) for f in frames[1:]}:
                 inclusive[function] += count
-    print(f'# bench/gil_share.py  {datetime.date.today()}  {platform.node()}  '
-          f'{platform.machine()}  {os.cpu_count()} cores; slam_py from '
-          f'{os.path.dirname(os.path.dirname(__import__("slam_py").__file__))}')
+    source = os.path.dirname(os.path.dirname(__import__('slam_py').__file__))
+    print(machine_line(__file__, f'; slam_py from {source}'))
     print(f'# live part: {args.live_nodes} nodes, {scans} scans fed in {feed_seconds} s; '
           f'py-spy --gil at {args.rate} Hz for {wall:.0f} s (node up to the end of the run, '
           f'its drain included): {sum(per_thread.values())} samples holding the GIL')

@@ -13,11 +13,9 @@ bench/requirements.txt)
 from __future__ import annotations
 
 import argparse
-import datetime
-import os
-import platform
 import time
 
+from machine import machine_line
 import numpy as np
 from slam_py.core.grid import OccupancyGrid
 from slam_py.core.scan import scan_to_points
@@ -83,8 +81,7 @@ def main() -> None:
     # karto-scanmatcher renders the grid as an image: 0 occupied, 255 free, 200 unknown.
     image = np.array(holder['grid'].image)
 
-    print(f'# bench/grid.py  {datetime.date.today()}  {platform.node()}  '
-          f'{platform.processor() or platform.machine()}  {os.cpu_count()} cores')
+    print(machine_line(__file__))
     print(f'# rebuild of {len(scans)} scans x {SCAN_270.n_beams} beams at {RESOLUTION} m, '
           f'{args.repeats} runs')
     print('| builder                 | median s | p95 s  | occupied | free     |')

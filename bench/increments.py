@@ -22,11 +22,9 @@ Run: .venv/bin/python bench/increments.py [--only NAME[,NAME]] [--datasets DIR]
 
 from __future__ import annotations
 
-import datetime
-import os
-import platform
 
 import loops
+from machine import machine_line
 import numpy as np
 from slam_py.core.mapper import Mapper
 from slam_py.core.matcher import CorrelativeScanMatcher, MatcherConfig
@@ -116,8 +114,7 @@ def _paired(a: np.ndarray, b: np.ndarray, scale: float) -> str:
 def main() -> None:
     args = loops.parse_run_options(__doc__.split('\n')[1])
     params = SlamParams().replace(do_loop_closing=False)
-    print(f'# bench/increments.py  {datetime.date.today()}  {platform.node()}  '
-          f'{platform.processor() or platform.machine()}  {os.cpu_count()} cores')
+    print(machine_line(__file__))
     print('# slam_toolbox defaults, loop closing off; sequential matches paired: the refined '
           'pose (slam_py) and the lattice optimum (Karto) of the same match')
     print('| run | matches | refined RMS x / y mm, theta mrad | lattice RMS x / y mm, theta '

@@ -18,11 +18,9 @@ Run: make bench   (or .venv/bin/python bench/localization.py)
 
 from __future__ import annotations
 
-import datetime
-import os
-import platform
 import time
 
+from machine import machine_line
 import numpy as np
 from slam_py.core.localizer import EVENT_LOST, EVENT_RECOVERED, Localizer
 from slam_py.core.mapper import Mapper
@@ -57,8 +55,7 @@ def map_frame_ate(results, truth) -> float:
 
 def main() -> None:
     """Print the tracking table and the kidnapping table."""
-    print(f'# bench/localization.py  {datetime.date.today()}  {platform.node()}  '
-          f'{platform.processor() or platform.machine()}  {os.cpu_count()} cores')
+    print(machine_line(__file__))
     print('# slam_toolbox default parameters, mode localization; per-scan time of the '
           'processed scans (conversion, matching, bookkeeping)')
     header = (f"| {'lidar':26s} | {'run':22s} | {'scans':>5s} | {'median ms':>9s} | "

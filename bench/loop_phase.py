@@ -23,11 +23,9 @@ Run: .venv/bin/python bench/loop_phase.py [--only NAME[,NAME]] [--datasets DIR]
 
 from __future__ import annotations
 
-import datetime
-import os
-import platform
 
 import loops
+from machine import machine_line
 import numpy as np
 from slam_py.core.mapper import Mapper
 from slam_py.params import SlamParams
@@ -68,8 +66,7 @@ def main() -> None:
     args = loops.parse_run_options(__doc__.split('\n')[1])
     params = SlamParams()
     gate = params.loop_match_minimum_response_coarse
-    print(f'# bench/loop_phase.py  {datetime.date.today()}  {platform.node()}  '
-          f'{platform.processor() or platform.machine()}  {os.cpu_count()} cores')
+    print(machine_line(__file__))
     print('# slam_toolbox defaults; every loop candidate searched again at six lattice phases; '
           f'the coarse gate at {gate}')
     print('| run | candidates | best coarse response, median | lattice max / min, median / '

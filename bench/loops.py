@@ -42,12 +42,10 @@ indices (comparable across seeds, unlike node numbers).
 from __future__ import annotations
 
 import argparse
-import datetime
-import os
 from pathlib import Path
-import platform
 import time
 
+from machine import machine_line
 import numpy as np
 from slam import DATASETS, run_slam_py, run_yag_slam, synthetic_records
 from slam_py.fileio.logs import LaserRecord, read_log
@@ -217,8 +215,7 @@ def main() -> None:
         chosen = [c for c in chosen if c != 'yag']
     base = SlamParams()
     systems = system_table(base, chosen)
-    print(f'# bench/loops.py  {datetime.date.today()}  {platform.node()}  '
-          f'{platform.processor() or platform.machine()}  {os.cpu_count()} cores')
+    print(machine_line(__file__))
     print('# slam_toolbox default parameters; false edge: > 0.3 m or > 5 deg from the truth; '
           'disputed: false edges the scans side with against the reference; open: revisits '
           'without a loop edge; pruned: loop edges the back-end switched off')

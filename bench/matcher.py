@@ -22,12 +22,10 @@ from __future__ import annotations
 
 import argparse
 from collections import deque
-import datetime
 import math
-import os
-import platform
 import time
 
+from machine import machine_line
 import numpy as np
 from slam_py.core.filter import ScanFilter
 from slam_py.core.mapper import Mapper
@@ -126,8 +124,7 @@ def main() -> None:
     args = parser.parse_args()
     params = SlamParams().replace(do_loop_closing=False)
     warmed = warm_up_kernels(params)  # numba loads each kernel once, on its first call
-    print(f'# bench/matcher.py  {datetime.date.today()}  {platform.node()}  '
-          f'{platform.processor() or platform.machine()}  {os.cpu_count()} cores')
+    print(machine_line(__file__))
     print('# slam_toolbox default parameters; sequential matching only; per-scan time covers '
           f'scan conversion and matching; slam_py run {args.repeats} times, refined and '
           'lattice in turn; x lattice: the refined median per-scan time over the lattice '

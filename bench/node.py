@@ -17,17 +17,16 @@ Run: make bench   (or tools/isolated.sh .venv/bin/python bench/node.py)
 from __future__ import annotations
 
 import argparse
-import datetime
 import json
 import os
 from pathlib import Path
-import platform
 import re
 import subprocess
 import sys
 import threading
 import time
 
+from machine import machine_line
 import numpy as np
 import rclpy
 from rclpy.executors import SingleThreadedExecutor
@@ -127,8 +126,7 @@ def main() -> None:
     solvers = {'process': (True,), 'here': (False,), 'both': (True, False)}[args.solver]
     rows = [run(mode, args.seconds, args.rate, solver)
             for mode in ('async', 'sync') for solver in solvers]
-    print(f'# bench/node.py  {datetime.date.today()}  {platform.node()}  '
-          f'{platform.processor() or platform.machine()}  {os.cpu_count()} cores')
+    print(machine_line(__file__))
     print(f'# 1081-beam 270 deg scans at {args.rate:g} Hz for {args.seconds:g} s per mode; '
           'latency: scan published -> map -> odom carrying its stamp')
     print('| mode  | iSAM2   | published | received/s | processed/s | mapped | dropped | '

@@ -22,12 +22,10 @@ Run: .venv/bin/python bench/prune_stall.py [--nodes N] [--edges K]
 from __future__ import annotations
 
 import argparse
-import datetime
-import os
-import platform
 import threading
 import time
 
+from machine import machine_line
 import numpy as np
 from slam_py.core.loop_closer import LoopCloser
 from slam_py.core.mapper import LoopJob, Mapper
@@ -91,8 +89,7 @@ def main() -> None:
     parser.add_argument('--nodes', type=int, default=5000)
     parser.add_argument('--edges', type=int, default=3, help='false loop edges forced')
     args = parser.parse_args()
-    print(f'# bench/prune_stall.py  {datetime.date.today()}  {platform.node()}  '
-          f'{platform.processor() or platform.machine()}  {os.cpu_count()} cores')
+    print(machine_line(__file__))
     seq = street_walk(args.nodes + 100)
     params = make_params({})
     print(f'# street_walk to {args.nodes} nodes, slam_toolbox default parameters; '

@@ -61,13 +61,12 @@ from __future__ import annotations
 
 import argparse
 from dataclasses import dataclass
-import datetime
 import os
-import platform
 import resource
 import threading
 import time
 
+from machine import machine_line
 import numpy as np
 from slam_py.core.loop_closer import LoopCloser, lower_thread_priority
 from slam_py.core.mapper import Mapper
@@ -256,8 +255,7 @@ def main() -> None:
                         help="the live node's solver_process: iSAM2 in a process of its "
                              "own, in the node's process, or both runs, one after the other")
     args = parser.parse_args()
-    print(f'# bench/scale.py  {datetime.date.today()}  {platform.node()}  '
-          f'{platform.processor() or platform.machine()}  {os.cpu_count()} cores')
+    print(machine_line(__file__))
     began = time.perf_counter()
     nodes = args.nodes if args.part != 'live' else min(args.nodes, args.live_nodes + 100)
     seq = street_walk(nodes, seed=args.seed)

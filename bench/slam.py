@@ -19,12 +19,10 @@ bench/requirements.txt)
 from __future__ import annotations
 
 import argparse
-import datetime
-import os
 from pathlib import Path
-import platform
 import time
 
+from machine import machine_line
 import numpy as np
 from slam_py.core.mapper import Mapper
 from slam_py.core.scan import LaserMount
@@ -162,8 +160,7 @@ def main() -> None:
         else:
             skipped.append(f'# SKIPPED row {name!r}: {args.datasets / rel} not found '
                            '(pass --datasets DIR)')
-    print(f'# bench/slam.py  {datetime.date.today()}  {platform.node()}  '
-          f'{platform.processor() or platform.machine()}  {os.cpu_count()} cores')
+    print(machine_line(__file__))
     print('# slam_toolbox default parameters; both systems get the scans the filter takes; '
           'per-scan time of accepted scans; speed = recording duration / wall time')
     print('\n'.join(skipped) if skipped else '# every real-recording row is present')

@@ -22,13 +22,12 @@ Run: flock /work/bench.lock .venv/bin/python bench/tune.py   (on a shared machin
 from __future__ import annotations
 
 import argparse
-import datetime
 import os
 from pathlib import Path
-import platform
 import tempfile
 import time
 
+from machine import machine_line
 import numpy as np
 from slam_py.batch import ray_init
 from slam_py.sim.scenarios import write_offset_revisits
@@ -86,8 +85,7 @@ def main() -> None:
     results[('ray, cold', 2)] = cold  # one sample: ray.init and the first sweep
     n_runs = results[('local', 1)][1].shape[1]
     base = np.median(results[('local', 1)][0])
-    print(f'# bench/tune.py  {datetime.date.today()}  {platform.node()}  '
-          f'{os.cpu_count()} CPUs  repeats {args.repeats}')
+    print(machine_line(__file__, f'  repeats {args.repeats}'))
     print(f'# sweep: 2 x 2 values over 2 recordings + 2 default runs = {n_runs} runs; '
           f'Ray start (2 CPUs, loopback) {ray_start:.1f} s, not in the walls; 1-minute '
           f'load average {min(load):.1f} to {max(load):.1f}')
