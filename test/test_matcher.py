@@ -251,6 +251,12 @@ def test_peaks_are_the_brute_force_tops_of_the_best_and_the_runner_up():
         matcher.match(hits, predicted, reference, peaks=True)
     empty = matcher.match(hits, predicted, np.zeros((0, 2)), penalize=False, peaks=True)
     assert empty.peak_response == 0.0 and empty.runner_up_peak is None
+    # with the fine pass as well (refine), the optimum's peak is that pass's own response
+    refined = matcher.match(hits, predicted, reference, penalize=False,
+                            distinct=(0.1, 0.05), peaks=True)
+    assert refined.peak_response == pytest.approx(result.peak_response, abs=1e-12)
+    assert refined.peak_response == pytest.approx(refined.response, abs=1e-12)
+    assert refined.runner_up_peak == pytest.approx(result.runner_up_peak, abs=1e-12)
 
 
 def test_the_peak_response_does_not_depend_on_where_the_lattice_falls():

@@ -278,17 +278,21 @@ class CorrelativeScanMatcher:
             angle_offset += EXPANSION_STEP
         mean, covariance, response, (second, second_pose), on_angle_border, _ = coarse
         coarse_response = response
+        # Karto's fine pass around the coarse optimum; unpenalised (peaks), it is also the
+        # height of the optimum's peak (_peak), read once for both
+        fine = self._fine(lookup, hits, mean, penalize) if refine else None
         heights = {}
         if peaks:
             # (the runner-up lies at least the distinct distance or angle from the best; its
             # fine pass moves at most a cell and half a coarse step towards the best's peak,
             # so it can read that peak's slope: a match then reads more ambiguous, not less)
-            heights = {'peak_response': self._peak(lookup, hits, mean),
+            heights = {'peak_response': (self._peak(lookup, hits, mean) if fine is None
+                                         else min(fine[2], 1.0)),
                        'runner_up_peak': (None if second_pose is None
                                           else self._peak(lookup, hits, second_pose))}
         if refine:
             coarse_pose = mean
-            mean, angular_variance, response = self._fine(lookup, hits, mean, penalize)
+            mean, angular_variance, response = fine
             covariance[2, 2] = angular_variance
             if cfg.scan_refinement:
                 prediction = centre if from_odometry and cfg.unobserved_from_prediction \
