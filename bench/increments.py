@@ -30,13 +30,10 @@ from slam_py.core.mapper import Mapper
 from slam_py.core.matcher import CorrelativeScanMatcher, MatcherConfig
 from slam_py.core.se2 import compose, inverse, wrap_angle
 from slam_py.params import SlamParams
+from slam_py.sim.metrics import mean_interval
 
 
 BLOCK = 20  # matches per block for the intervals (batch means)
-# Student's t, 97.5% quantile, for 1, 2, ... degrees of freedom (the last for 30 and more)
-T_975 = (float('nan'), 12.71, 4.30, 3.18, 2.78, 2.57, 2.45, 2.36, 2.31, 2.26, 2.23, 2.20,
-         2.18, 2.16, 2.14, 2.13, 2.12, 2.11, 2.10, 2.09, 2.09, 2.08, 2.07, 2.07, 2.06, 2.06,
-         2.06, 2.05, 2.05, 2.05, 2.04)
 
 
 class RecordingMatcher(CorrelativeScanMatcher):
@@ -106,8 +103,8 @@ def _paired(a: np.ndarray, b: np.ndarray, scale: float) -> str:
     blocks = len(d) // BLOCK
     if blocks < 3:
         return f'{d.mean():+.2f} [-, -]'
-    means = d[:blocks * BLOCK].reshape(blocks, BLOCK).mean(axis=1)
-    half = T_975[min(blocks - 1, len(T_975) - 1)] * means.std(ddof=1) / np.sqrt(blocks)
+    centre, _, high = mean_interval(d[:blocks * BLOCK].reshape(blocks, BLOCK).mean(axis=1))
+    half = high - centre
     return f'{d.mean():+.2f} [{d.mean() - half:+.2f}, {d.mean() + half:+.2f}]'
 
 

@@ -35,8 +35,9 @@ range noise; seed 0 is the one-seed table's run). It prints each run's row as it
 per row and system the mean and the worst over seeds of loop edges, false edges and ATE and
 the revisits left open over all seeds, the number of seeds on which one system was worse
 than another (refined against lattice in ATE, loop edges and revisits left open; slam_py
-against yag-slam and against no loops in ATE), and slam_py's false edges by seed as record
-indices (comparable across seeds, unlike node numbers).
+against yag-slam and against no loops in ATE), slam_py's ATE minus each other system's
+with its 95% interval over the seeds (sim.metrics.paired_difference), and slam_py's false
+edges by seed as record indices (comparable across seeds, unlike node numbers).
 """
 
 from __future__ import annotations
@@ -50,8 +51,9 @@ import numpy as np
 from slam import DATASETS, run_slam_py, run_yag_slam, synthetic_records
 from slam_py.fileio.logs import LaserRecord, read_log
 from slam_py.params import SlamParams
-from slam_py.sim.metrics import (ate_rmse, edge_disputed, edge_errors, false_edges, revisits,
-                                 seed_summary, seeds_worse, unclosed)
+from slam_py.sim.metrics import (ate_rmse, edge_disputed, edge_errors, false_edges,
+                                 paired_difference, revisits, seed_summary, seeds_worse,
+                                 unclosed)
 from slam_py.sim.scenarios import aliasing_runs, building_loop, STRONG_DRIFT
 from slam_py.sim.trajectory import drift_odometry, OdometryError
 
@@ -274,6 +276,23 @@ def print_seed_tables(results) -> None:
                                       {k: v[index] for k, v in by_label[b].items()},
                                       higher_is_worse=higher, tolerance=tie)
             cells.append(f'{worse} of {both}')
+        print(f'| {name} | ' + ' | '.join(cells) + ' |')
+    print('\n# slam_py (refined) minus the other system, ATE m over the seeds both ran: mean '
+          '[95% interval]; an interval that spans 0: the seeds do not tell the two apart')
+    others = [('lattice', 'slam_py lattice'), ('yag-slam', 'yag-slam'),
+              ('no loops', 'slam_py no loops')]
+    print('| run | ' + ' | '.join(f'- {title}' for title, _ in others) + ' |')
+    print('|---|' + '---|' * len(others))
+    for name, by_label in results.items():
+        cells = []
+        for _, other in others:
+            if 'slam_py' not in by_label or other not in by_label:
+                cells.append('-')
+                continue
+            mean, low, high, _ = paired_difference(
+                {k: v[6] for k, v in by_label['slam_py'].items()},
+                {k: v[6] for k, v in by_label[other].items()})
+            cells.append(f'{mean:+.3f} [{low:+.3f}, {high:+.3f}]')
         print(f'| {name} | ' + ' | '.join(cells) + ' |')
     print("\n# slam_py's false loop edges by seed (record a -> record b, error m / deg; "
           'disputed: the scans side with the edge against the reference)')

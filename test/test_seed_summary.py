@@ -1,7 +1,10 @@
-"""The multi-seed aggregation of bench/loops.py (sim.metrics.seed_summary, seeds_worse)."""
+"""The seed tables of bench/loops.py: sim.metrics seed_summary, seeds_worse, paired_difference."""
 
+import math
+
+import numpy as np
 import pytest
-from slam_py.sim.metrics import seed_summary, seeds_worse
+from slam_py.sim.metrics import mean_interval, paired_difference, seed_summary, seeds_worse
 
 
 def test_seed_summary_gives_mean_and_worst():
@@ -43,3 +46,35 @@ def test_seeds_worse_tolerance_makes_small_differences_ties():
     assert seeds_worse(a, b, tolerance=0.001) == (1, 2)
     with pytest.raises(ValueError, match='tolerance'):
         seeds_worse(a, b, tolerance=-1.0)
+
+
+def test_paired_difference_is_a_t_interval_over_the_common_seeds():
+    # seed 3 of a has no partner: left out; differences 0.1, 0.3, 0.2 over seeds 0 to 2
+    a = {0: 1.1, 1: 1.3, 2: 1.2, 3: 9.0}
+    b = {0: 1.0, 1: 1.0, 2: 1.0}
+    mean, low, high, n = paired_difference(a, b)
+    assert n == 3
+    assert mean == pytest.approx(0.2)
+    half = 4.30 * 0.1 / math.sqrt(3)  # t(2 degrees of freedom), sample deviation 0.1
+    assert (low, high) == (pytest.approx(0.2 - half), pytest.approx(0.2 + half))
+    assert low < 0 < high  # three seeds this spread do not tell the two apart
+    # the same gap on every seed: the interval shrinks onto it
+    assert paired_difference({0: 2.0, 1: 3.0}, {0: 1.5, 1: 2.5})[:3] == \
+        (pytest.approx(0.5), pytest.approx(0.5), pytest.approx(0.5))
+
+
+def test_paired_difference_of_one_seed_has_no_interval_and_of_none_refuses():
+    mean, low, high, n = paired_difference({4: 0.3}, {4: 0.1, 5: 0.2})
+    assert (mean, n) == (pytest.approx(0.2), 1)
+    assert math.isnan(low) and math.isnan(high)
+    with pytest.raises(ValueError, match='share no seed'):
+        paired_difference({0: 1.0}, {1: 1.0})
+
+
+def test_mean_interval_uses_the_large_sample_quantile_past_the_table():
+    values = np.linspace(0.0, 1.0, 61)  # 60 degrees of freedom: the table's last, 2.04
+    mean, low, high = mean_interval(values)
+    assert mean == pytest.approx(0.5)
+    assert high - mean == pytest.approx(2.04 * values.std(ddof=1) / math.sqrt(61))
+    with pytest.raises(ValueError, match='at least one value'):
+        mean_interval([])

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from slam_py.core.se2 import pose_difference, relative
@@ -227,3 +229,40 @@ def seeds_worse(a: dict, b: dict, *, higher_is_worse: bool = True,
     common = sorted(set(a) & set(b))
     sign = 1.0 if higher_is_worse else -1.0
     return sum(sign * (a[s] - b[s]) > tolerance for s in common), len(common)
+
+
+# Student's t, 97.5% quantile, for 1, 2, ... degrees of freedom (the last for 30 and more)
+T_975 = (float('nan'), 12.71, 4.30, 3.18, 2.78, 2.57, 2.45, 2.36, 2.31, 2.26, 2.23, 2.20,
+         2.18, 2.16, 2.14, 2.13, 2.12, 2.11, 2.10, 2.09, 2.09, 2.08, 2.07, 2.07, 2.06, 2.06,
+         2.06, 2.05, 2.05, 2.05, 2.04)
+
+
+def mean_interval(values) -> tuple[float, float, float]:
+    """
+    Return the mean of independent samples and its two-sided 95% t interval (low, high).
+
+    With fewer than two samples the interval is unknown: (mean, nan, nan).
+    """
+    values = np.asarray(values, dtype=float).ravel()
+    if len(values) == 0:
+        raise ValueError('mean_interval needs at least one value')
+    mean = float(values.mean())
+    if len(values) < 2:
+        return mean, math.nan, math.nan
+    half = T_975[min(len(values) - 1, len(T_975) - 1)] * values.std(ddof=1) / math.sqrt(
+        len(values))
+    return mean, mean - half, mean + half
+
+
+def paired_difference(a: dict, b: dict) -> tuple[float, float, float, int]:
+    """
+    Return a - b over the seeds both have: mean, 95% interval (low, high), seeds.
+
+    Each seed draws the odometry noise (and the synthetic worlds' noise) afresh, so the
+    seeds' differences are independent samples; where the interval spans 0 the seeds do
+    not tell the two systems apart.
+    """
+    common = sorted(set(a) & set(b))
+    if not common:
+        raise ValueError('paired_difference: the two systems share no seed')
+    return (*mean_interval([a[s] - b[s] for s in common]), len(common))
