@@ -32,6 +32,7 @@ import tempfile
 import time
 
 from machine import machine_line
+
 THREADS = ('slam_py_scans', 'slam_py_loops', 'slam_py_map', '(spin)', 'MainThread')
 NAMES = {'slam_py_scans': 'scan worker', 'slam_py_loops': 'loop closer',
          'slam_py_map': 'map builder', '(spin)': "rclpy's executor",

@@ -22,7 +22,6 @@ Run: .venv/bin/python bench/increments.py [--only NAME[,NAME]] [--datasets DIR]
 
 from __future__ import annotations
 
-
 import loops
 from machine import machine_line
 import numpy as np
@@ -30,7 +29,7 @@ from slam_py.core.mapper import Mapper
 from slam_py.core.matcher import CorrelativeScanMatcher, MatcherConfig
 from slam_py.core.se2 import compose, inverse, wrap_angle
 from slam_py.params import SlamParams
-from slam_py.sim.metrics import mean_interval
+from slam_py.sim.metrics import T_975
 
 
 BLOCK = 20  # matches per block for the intervals (batch means)
@@ -103,8 +102,8 @@ def _paired(a: np.ndarray, b: np.ndarray, scale: float) -> str:
     blocks = len(d) // BLOCK
     if blocks < 3:
         return f'{d.mean():+.2f} [-, -]'
-    centre, _, high = mean_interval(d[:blocks * BLOCK].reshape(blocks, BLOCK).mean(axis=1))
-    half = high - centre
+    means = d[:blocks * BLOCK].reshape(blocks, BLOCK).mean(axis=1)
+    half = T_975[min(blocks - 1, len(T_975) - 1)] * means.std(ddof=1) / np.sqrt(blocks)
     return f'{d.mean():+.2f} [{d.mean() - half:+.2f}, {d.mean() + half:+.2f}]'
 
 

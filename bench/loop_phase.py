@@ -23,7 +23,6 @@ Run: .venv/bin/python bench/loop_phase.py [--only NAME[,NAME]] [--datasets DIR]
 
 from __future__ import annotations
 
-
 import loops
 from machine import machine_line
 import numpy as np

@@ -292,7 +292,8 @@ def print_seed_tables(results) -> None:
             mean, low, high, _ = paired_difference(
                 {k: v[6] for k, v in by_label['slam_py'].items()},
                 {k: v[6] for k, v in by_label[other].items()})
-            cells.append(f'{mean:+.3f} [{low:+.3f}, {high:+.3f}]')
+            cells.append(f'{mean:+.3f} [-, -]' if np.isnan(low)  # one seed: no interval
+                         else f'{mean:+.3f} [{low:+.3f}, {high:+.3f}]')
         print(f'| {name} | ' + ' | '.join(cells) + ' |')
     print("\n# slam_py's false loop edges by seed (record a -> record b, error m / deg; "
           'disputed: the scans side with the edge against the reference)')

@@ -71,8 +71,8 @@ def test_paired_difference_of_one_seed_has_no_interval_and_of_none_refuses():
         paired_difference({0: 1.0}, {1: 1.0})
 
 
-def test_mean_interval_uses_the_large_sample_quantile_past_the_table():
-    values = np.linspace(0.0, 1.0, 61)  # 60 degrees of freedom: the table's last, 2.04
+def test_mean_interval_uses_the_tables_last_quantile_past_30_degrees_of_freedom():
+    values = np.linspace(0.0, 1.0, 61)  # 60 degrees of freedom: the table's last, 2.04 (t at 30)
     mean, low, high = mean_interval(values)
     assert mean == pytest.approx(0.5)
     assert high - mean == pytest.approx(2.04 * values.std(ddof=1) / math.sqrt(61))
