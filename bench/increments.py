@@ -29,7 +29,7 @@ from slam_py.core.mapper import Mapper
 from slam_py.core.matcher import CorrelativeScanMatcher, MatcherConfig
 from slam_py.core.se2 import compose, inverse, wrap_angle
 from slam_py.params import SlamParams
-from slam_py.sim.metrics import T_975
+from slam_py.sim.metrics import half_width_95
 
 
 BLOCK = 20  # matches per block for the intervals (batch means)
@@ -102,8 +102,7 @@ def _paired(a: np.ndarray, b: np.ndarray, scale: float) -> str:
     blocks = len(d) // BLOCK
     if blocks < 3:
         return f'{d.mean():+.2f} [-, -]'
-    means = d[:blocks * BLOCK].reshape(blocks, BLOCK).mean(axis=1)
-    half = T_975[min(blocks - 1, len(T_975) - 1)] * means.std(ddof=1) / np.sqrt(blocks)
+    half = half_width_95(d[:blocks * BLOCK].reshape(blocks, BLOCK).mean(axis=1))
     return f'{d.mean():+.2f} [{d.mean() - half:+.2f}, {d.mean() + half:+.2f}]'
 
 

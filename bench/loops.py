@@ -126,28 +126,25 @@ def runs(only: str | None, seed_offset: int = 0, synthetic_seed: int = 0):
             yield name, records, truth
 
 
-def score(edges, measurements, poses, truth, hits) -> tuple[int, int, int, int, float]:
+def score(edges, measurements, poses, truth, hits, taken, revisit_runs) -> tuple[tuple, list]:
     """
-    Return loop edges, false ones, disputed ones, revisits left open and ATE of one output.
+    Return one output's loop edges, false ones, disputed ones, revisits left open and ATE.
 
-    A false edge is disputed when the scans side with it against the reference
+    Also returns its false edges as (record a, record b, error m, error deg, disputed). A
+    false edge is disputed when the scans side with it against the reference
     (metrics.edge_disputed): the corrected logs carry glitches, and the edge may then be
     right where the reference is not.
+
+    :param taken: the record index of each node.
+    :param revisit_runs: the true trajectory's revisits (metrics.revisits).
     """
     errors = edge_errors(edges, measurements, truth)
-    false = false_edges(errors)
-    disputed = sum(edge_disputed(a, b, m, truth, hits)
-                   for (a, b), m, f in zip(edges, measurements, false) if f)
-    open_revisits = unclosed(revisits(truth), [b for _, b in edges])
-    return (len(edges), int(false.sum()), disputed, open_revisits, ate_rmse(poses, truth))
-
-
-def false_list(edges, measurements, truth, taken, hits) -> list[tuple]:
-    """Return the false edges as (record a, record b, error m, error deg, disputed)."""
-    errors = edge_errors(edges, measurements, truth)
-    return [(taken[a], taken[b], float(e[0]), float(np.degrees(e[1])),
-             edge_disputed(a, b, m, truth, hits))
-            for (a, b), m, e, f in zip(edges, measurements, errors, false_edges(errors)) if f]
+    found = [(taken[a], taken[b], float(e[0]), float(np.degrees(e[1])),
+              edge_disputed(a, b, m, truth, hits))
+             for (a, b), m, e, f in zip(edges, measurements, errors, false_edges(errors)) if f]
+    disputed = sum(f[4] for f in found)
+    open_revisits = unclosed(revisit_runs, [b for _, b in edges])
+    return (len(edges), len(found), disputed, open_revisits, ate_rmse(poses, truth)), found
 
 
 def system_table(base: SlamParams, chosen: list[str]) -> list[tuple[str, SlamParams | None]]:
@@ -169,7 +166,7 @@ def run_row(name, records, truth_all, systems, base):
     Run every system on one run, print its rows, and return their results.
 
     :returns: label -> (nodes, loop edges, false, disputed, pruned, open revisits, ATE,
-        false edges as false_list gives them, revisits).
+        false edges as score gives them, revisits).
     """
     taken, hits, out = None, None, {}
     for label, params in systems:
@@ -189,11 +186,11 @@ def run_row(name, records, truth_all, systems, base):
             edges, measurements = [(e.a, e.b) for e in loops], [e.measurement for e in loops]
             poses, pruned = mapper.poses(), mapper.stats['loop_pruned']
         truth = truth_all[taken]
-        row = score(edges, measurements, poses, truth, hits)
-        _print(name, label, len(taken), row, pruned, truth, wall)
-        out[label] = (len(taken), *row[:2], row[2], pruned, row[3], row[4],
-                      false_list(edges, measurements, truth, taken, hits),
-                      len(revisits(truth)))
+        revisit_runs = revisits(truth)
+        row, found = score(edges, measurements, poses, truth, hits, taken, revisit_runs)
+        _print(name, label, len(taken), row, pruned, len(revisit_runs), wall)
+        out[label] = (len(taken), *row[:2], row[2], pruned, row[3], row[4], found,
+                      len(revisit_runs))
     return out
 
 
@@ -306,12 +303,12 @@ def print_seed_tables(results) -> None:
                 print(f'# {name} seed {seed}: {text}')
 
 
-def _print(name, label, nodes, row, pruned, truth, wall) -> None:
+def _print(name, label, nodes, row, pruned, n_revisits, wall) -> None:
     loops, false, disputed, open_revisits, ate = row
     pruned_text = '-' if pruned is None else str(pruned)
     print(f'| {name:44s} | {label:19s} | {nodes:5d} | {loops:10d} | {false:5d} | '
           f'{disputed:8d} | {pruned_text:>6s} | {open_revisits:13d} | '
-          f'{len(revisits(truth)):8d} | {ate:7.3f} | {wall:6.1f} |', flush=True)
+          f'{n_revisits:8d} | {ate:7.3f} | {wall:6.1f} |', flush=True)
 
 
 if __name__ == '__main__':

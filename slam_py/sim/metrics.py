@@ -237,6 +237,13 @@ T_975 = (float('nan'), 12.71, 4.30, 3.18, 2.78, 2.57, 2.45, 2.36, 2.31, 2.26, 2.
          2.06, 2.05, 2.05, 2.05, 2.04)
 
 
+def half_width_95(values) -> float:
+    """Return the half-width of the 95% t interval of the mean of 2 or more samples."""
+    values = np.asarray(values, dtype=float).ravel()
+    return float(T_975[min(len(values) - 1, len(T_975) - 1)] * values.std(ddof=1)
+                 / math.sqrt(len(values)))
+
+
 def mean_interval(values) -> tuple[float, float, float]:
     """
     Return the mean of independent samples and its two-sided 95% t interval (low, high).
@@ -249,8 +256,7 @@ def mean_interval(values) -> tuple[float, float, float]:
     mean = float(values.mean())
     if len(values) < 2:
         return mean, math.nan, math.nan
-    half = T_975[min(len(values) - 1, len(T_975) - 1)] * values.std(ddof=1) / math.sqrt(
-        len(values))
+    half = half_width_95(values)
     return mean, mean - half, mean + half
 
 
