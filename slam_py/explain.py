@@ -23,8 +23,8 @@ from pathlib import Path
 import numpy as np
 
 from slam_py.core.loop import (
-    REJECT_AMBIGUOUS, REJECT_COARSE_RESPONSE, REJECT_COARSE_VARIANCE, REJECT_FINE_RESPONSE,
-    REJECT_INCONSISTENT, REJECT_PAIR, REJECT_TOO_FAR)
+    REJECT_AMBIGUOUS, REJECT_BEYOND_WINDOW, REJECT_COARSE_RESPONSE, REJECT_COARSE_VARIANCE,
+    REJECT_FINE_RESPONSE, REJECT_INCONSISTENT, REJECT_PAIR, REJECT_TOO_FAR)
 from slam_py.errors import InputError, os_problem
 
 MAX_REPORT_BYTES = 512 << 20
@@ -45,6 +45,11 @@ GATE_PARAMETERS = {
     REJECT_INCONSISTENT: ('loop_consistency_distance',
                           'the correction must be one drift along the graph path explains '
                           '(and loop_consistency_angle for the rotation)'),
+    REJECT_BEYOND_WINDOW: ('loop_match_window_check',
+                           'where the graph path allows drift past half the loop window, '
+                           'the scan with its recent past, matched over twice the window, '
+                           'must land within loop_match_ambiguity_distance of the match and '
+                           'be unique'),
     REJECT_TOO_FAR: ('link_scan_maximum_distance',
                      'a chain scan must lie within it of the matched pose'),
     REJECT_PAIR: ('loop_match_ambiguity_distance',
@@ -52,7 +57,8 @@ GATE_PARAMETERS = {
                   'loop_match_ambiguity_angle) of the chain match'),
 }
 GATE_ORDER = (REJECT_COARSE_RESPONSE, REJECT_COARSE_VARIANCE, REJECT_AMBIGUOUS,
-              REJECT_FINE_RESPONSE, REJECT_INCONSISTENT, REJECT_TOO_FAR, REJECT_PAIR)
+              REJECT_FINE_RESPONSE, REJECT_INCONSISTENT, REJECT_BEYOND_WINDOW, REJECT_TOO_FAR,
+              REJECT_PAIR)
 
 
 def read_report(path: str | os.PathLike[str]) -> tuple[dict, Path]:
@@ -152,6 +158,14 @@ def _needed(gate: str, cand: dict, link: float | None) -> tuple[str, float | Non
         if over > 0:
             return text, over, 'raised by'
         return text, correction[1] - allowed[1], 'raised by (loop_consistency_angle)'
+    if gate == REJECT_BEYOND_WINDOW:
+        offset = _number(cand.get('wider_offset'))
+        best = _number(cand.get('wider_response')) or 0.0
+        second = _number(cand.get('wider_runner_up')) or 0.0
+        ratio = second / best if best > 0 else 1.0
+        where = 'not recorded' if offset is None else f'{offset:.2f} m from the match'
+        return (f'the wider view landed {where}, runner-up / best {ratio:.3f}', None,
+                'above')
     if gate == REJECT_TOO_FAR:
         if link is None:
             return 'distance to the chain not recorded', None, 'above'
@@ -217,6 +231,10 @@ def explain(report: dict, folder: Path | None = None, *, shown: int = SHOWN_PER_
 def _suggestion(gate: str, parameter: str, values: list[float], count: int) -> str:
     """Return the line saying which value of the parameter lets how many through."""
     if not values:
+        if gate == REJECT_BEYOND_WINDOW:
+            return ('set loop_match_window_check: false to let these through; beware: the '
+                    'true place may lie outside the loop window, and one false loop folds '
+                    'the map')
         if gate == REJECT_PAIR:
             return ('raise loop_match_ambiguity_distance / loop_match_ambiguity_angle, or '
                     'set loop_verification: false (Karto gates only)')

@@ -335,6 +335,14 @@ class SlamParams:
     loop_match_wide_view_distance: float = _param(
         20.0, EXTENSION, 'How far back along its own path (m) the wide view of an ambiguous '
         'loop match reaches', 0.0, 1000.0)
+    # A unique match inside the loop window proves nothing when the true place may lie
+    # outside it: in a long corridor with doors, drift along it beyond the window's
+    # half-width leaves only aliases inside, and the best of them looks unique.
+    loop_match_window_check: bool = _param(
+        True, EXTENSION, 'With loop_verification: a loop whose graph path allows more drift '
+        '(loop_consistency_*) than half the loop window is matched again as a wide view over '
+        'a window twice as wide; it must land within loop_match_ambiguity_distance of the '
+        'match and be unique there')
     loop_match_ambiguity_distance: float = _param(
         0.3, EXTENSION, 'Poses further than this (m) from the best loop match are distinct',
         0.01, 100.0)

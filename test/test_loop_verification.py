@@ -6,9 +6,9 @@ import math
 import numpy as np
 import pytest
 from slam_py.core.loop import (
-    consistency_limit, graph_path_at_least, path_needed, REJECT_AMBIGUOUS,
-    REJECT_INCONSISTENT, REJECT_PAIR)
-from slam_py.core.mapper import Mapper, thin_points
+    beyond_window_path, consistency_limit, graph_path_at_least, path_needed, REJECT_AMBIGUOUS,
+    REJECT_BEYOND_WINDOW, REJECT_INCONSISTENT, REJECT_PAIR)
+from slam_py.core.mapper import LoopJob, Mapper, thin_points, WINDOW_CHECK_SCALE
 from slam_py.core.matcher import CorrelativeScanMatcher, MatcherConfig, MatchResult, runner_up
 from slam_py.core.scan import scan_to_points
 from slam_py.core.se2 import compose, pose_difference, relative, transform_points
@@ -455,3 +455,106 @@ def test_wide_view_makes_a_corridor_match_unique_at_the_true_place():
     assert wide.unique and len(wide.query) > 2 * len(mapper.nodes[current].scan.hits)
     moved, turned = pose_difference(wide.pose, expected)
     assert moved < 0.15 and turned < math.radians(2.0)
+
+
+# -- the window check: drift past the loop window, and an alias inside it --------------------
+
+def _corridor_of_alcoves(length: float = 60.0, at=(20.0, 26.0, 32.0)) -> World:
+    """Return a corridor, 2 m wide, with identical 2 m alcoves every 6 m along one wall."""
+    bottom = [(0.0, 0.0)]
+    for x in at:
+        bottom += [(x, 0.0), (x, -2.0), (x + 2.0, -2.0), (x + 2.0, 0.0)]
+    bottom.append((length, 0.0))
+    return World(np.vstack([polyline(bottom), polyline([(0, 2), (length, 2)]),
+                            polyline([(0, 0), (0, 2)]), polyline([(length, 0), (length, 2)])]),
+                 'corridor of alcoves')
+
+
+def _drifted_past_the_window(check: bool, **options):
+    """
+    Return (mapper, node, chain, where the truth puts the node) with the first pass 6 m off.
+
+    Down a corridor of identical alcoves 6 m apart and back, the graph holds the first pass
+    one period (6 m) off, past the loop window's 4 m half-width: inside the window only an
+    alias of the true place is left, and it fits uniquely. loop_consistency_drift 1.0 lets
+    drift over this graph path reach past half the window, so the window check applies.
+    """
+    seq = simulate(_corridor_of_alcoves(), [(1.0, 1.0), (59.0, 1.0), (27.0, 1.0)], SCAN_360,
+                   seed=0)
+    mapper = Mapper(SlamParams().replace(do_loop_closing=False, loop_consistency_drift=1.0,
+                                         loop_match_window_check=check), **options)
+    taken = run(mapper, seq)
+    truth = seq.true_poses[taken]
+    current = len(mapper.nodes) - 1
+    past = mapper._own_past(current, mapper.params.loop_match_wide_view_distance)
+    for i in range(min(past)):
+        mapper.nodes[i] = replace(mapper.nodes[i], pose=mapper.nodes[i].pose + [6.0, 0, 0])
+        mapper._store_position(i)
+    pose = mapper.nodes[current].pose
+    chain = [i for i in range(current // 2) if abs(mapper.nodes[i].pose[0] - pose[0]) < 3.0]
+    closest = min(chain, key=lambda i: abs(truth[i, 0] - truth[current, 0]))
+    expected = compose(mapper.nodes[closest].pose, relative(truth[closest], truth[current]))
+    assert pose_difference(pose, expected)[0] > 5.5  # the true place is outside the window
+    mapper.params = mapper.params.replace(do_loop_closing=True)
+    return mapper, current, chain, expected
+
+
+def test_window_check_refuses_the_alias_that_drift_past_the_window_leaves():
+    """
+    Karto's gates and the others close the loop on the alias; the window check refuses it.
+
+    The wide view over twice the window reaches the true place, where the scan and its
+    recent past fit best, 6 m from the match.
+    """
+    mapper, current, chain, expected = _drifted_past_the_window(check=False)
+    folded = mapper._try_chain(current, chain, SCAN_360.range_max)
+    assert folded.accepted and folded.wider_offset is None
+    assert pose_difference(np.array(folded.pose), expected)[0] > 5.5  # the fold
+
+    mapper, current, chain, expected = _drifted_past_the_window(check=True)
+    assert mapper._consistency(current, chain, mapper.nodes[current].pose)['beyond']
+    record = mapper._try_chain(current, chain, SCAN_360.range_max)
+    assert not record.accepted and record.rejected_by == REJECT_BEYOND_WINDOW
+    assert record.wider_offset > 5.5 and record.wider_response > 0.0
+    wider = mapper._wide_match(current, chain, SCAN_360.range_max, DISTINCT,
+                               WINDOW_CHECK_SCALE)
+    assert pose_difference(wider.pose, expected)[0] < 0.1  # it found the true place
+    assert not mapper.graph.loop_edges()
+
+
+def test_window_check_needs_a_graph_path_long_enough_for_that_drift():
+    """
+    At the defaults the check starts at 75 m of graph path (4 m of drift at 5 %).
+
+    Below that path the check does not run: drift cannot have carried the scan out of the
+    window, so a unique match inside it is taken (here the alias, as the graph was moved
+    by more than its drift allows, and by the whole period, so it needs no correction).
+    """
+    params = SlamParams()
+    assert beyond_window_path(params) == pytest.approx((4.0 - 0.25) / 0.05)
+    assert consistency_limit(beyond_window_path(params), params)[0] == pytest.approx(4.0)
+    mapper, current, chain, _ = _drifted_past_the_window(check=True)
+    mapper.params = mapper.params.replace(loop_consistency_drift=0.01)  # 375 m: not here
+    record = mapper._try_chain(current, chain, SCAN_360.range_max)
+    assert record.wider_offset is None and record.wider_response is None
+    assert record.accepted and record.correction[0] < 0.25
+
+
+def test_background_closer_matches_the_window_checks_wide_view_outside_the_lock():
+    """
+    A background job's chain that needs the check goes back to the front of the job, marked.
+
+    loop_finish (under the lock) does not match it; loop_prematch (outside it) does the
+    next time round, and loop_finish then refuses the chain as the inline mapper does.
+    """
+    mapper, current, chain, _ = _drifted_past_the_window(check=True, background_loops=True)
+    assert mapper._deferred
+    job = LoopJob(current, SCAN_360.range_max, chains=[chain])
+    verdicts = []
+    while (snapshot := mapper.loop_pick(job)) is not None:
+        match = mapper.loop_match(*snapshot)
+        mapper.loop_prematch(job, match)
+        verdicts.append(mapper.loop_finish(job, match))
+    assert verdicts[0] is None and job.beyond == {chain[0]}
+    assert len(verdicts) == 2 and verdicts[1].rejected_by == REJECT_BEYOND_WINDOW
+    assert verdicts[1].wider_offset > 5.5 and not job.wider

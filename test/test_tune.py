@@ -224,6 +224,18 @@ def test_explain_reads_the_values_the_gates_read():
                for line in lines), lines
 
 
+def test_explain_names_the_window_check_and_what_it_measured():
+    """A beyond_window refusal says where the wider view landed and how to switch it off."""
+    cand = {'accepted': False, 'rejected_by': 'beyond_window', 'node_id': 7, 'chain': [1, 3],
+            'wider_offset': 6.01, 'wider_response': 0.977, 'wider_runner_up': 0.955}
+    lines = explain({'loop_closures': {'candidates': [cand]}})
+    assert any(line.startswith('beyond_window: refused 1; parameter loop_match_window_check')
+               for line in lines), lines
+    assert any('landed 6.01 m from the match, runner-up / best 0.977' in line
+               for line in lines), lines
+    assert any('loop_match_window_check: false' in line for line in lines), lines
+
+
 def test_explain_refuses_what_is_not_a_report(tmp_path, capsys):
     """A file that is not a replay report is named in one line."""
     (tmp_path / 'r.json').write_text('[1, 2]')

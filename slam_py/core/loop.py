@@ -28,6 +28,12 @@ on by default) two more gates follow, and a back-end check in the Mapper:
   explain a jump of metres between two rooms a few metres of travel apart. This plays the
   role of the Mahalanobis test against the graph's own uncertainty (Olson 2009, Latif et
   al. 2013) with a drift model instead of the over-confident matcher covariances;
+- the window check: the search only sees the loop window, so where that drift model allows
+  more than half the window (a long graph path), the true place may lie outside it, and the
+  best alias inside (a door, a pillar along a corridor) then looks unique. Such a loop is
+  matched again as a wide view (the scan with its recent past) over a window twice as wide,
+  and must land where it matched and be unique there (loop_match_window_check); the
+  multi-metre false edges along the MIT infinite corridor were of this kind;
 - pair agreement: the loop edge joins the scan to one node of the chain (Karto links the
   closest), and its measurement is that node's graph pose to the matched pose; a node the
   graph holds at a wrong pose (a sequential match that turned one scan by the width of the
@@ -58,6 +64,7 @@ REJECT_TOO_FAR = 'link_distance'
 REJECT_AMBIGUOUS = 'ambiguous'
 REJECT_INCONSISTENT = 'graph_consistency'
 REJECT_PAIR = 'pair_disagrees'
+REJECT_BEYOND_WINDOW = 'beyond_window'
 
 
 @dataclass(frozen=True)
@@ -94,6 +101,12 @@ class LoopRecord:
     wide_runner_up: float | None = None
     # coarse poses the loop search scored (MatchResult.scored_poses), as search_ms times it
     scored_poses: int = 0
+    # the window check (loop_match_window_check), None when it did not run: the wider wide
+    # view's response and runner-up (their peaks, with loop_match_peak_response), and how
+    # far (m) its pose lies from the match
+    wider_response: float | None = None
+    wider_runner_up: float | None = None
+    wider_offset: float | None = None
 
     def as_dict(self) -> dict:
         """Return the record as plain JSON-ready values."""
@@ -195,6 +208,11 @@ def consistency_limit(path_length: float, params) -> tuple[float, float]:
             params.loop_consistency_angle + params.loop_consistency_angle_drift * path_length)
 
 
+def beyond_window_path(params) -> float:
+    """Return the graph path (m) over which drift may exceed half the loop window."""
+    return path_needed((0.5 * params.loop_search_space_dimension, 0.0), params)
+
+
 def path_needed(correction: tuple[float, float], params) -> float:
     """Return the shortest graph path (m) over which a correction (m, rad) is plausible."""
     need = 0.0
@@ -212,21 +230,28 @@ def graph_path_at_least(start: int, goal: int, adjacency: dict[int, set[int]],
     """
     Return the shortest path length (m) from start to goal through the graph's edges.
 
-    Dijkstra over the edges, each as long as the distance between its nodes; the search
-    stops once every open path is longer than limit and returns that bound instead, so its
-    cost depends on the neighbourhood within limit, not on the size of the graph. A goal
-    that cannot be reached gives inf.
+    A* over the edges, each as long as the distance between its nodes, guided by the
+    straight line to the goal (admissible and consistent: no path is shorter than it); the
+    search stops once every open path is longer than limit and returns that bound instead,
+    so its cost depends on the neighbourhood within limit, not on the size of the graph,
+    and a direct path is found without searching the area around it. A goal that cannot be
+    reached gives inf.
     """
     if start == goal:
         return 0.0
+    gx, gy = float(positions[goal][0]), float(positions[goal][1])
+
+    def to_goal(node: int) -> float:
+        return math.hypot(float(positions[node][0]) - gx, float(positions[node][1]) - gy)
+
     best = {start: 0.0}
-    heap = [(0.0, start)]
+    heap = [(to_goal(start), 0.0, start)]
     while heap:
-        d, node = heapq.heappop(heap)
+        f, d, node = heapq.heappop(heap)
         if node == goal:
             return d
-        if d > limit:
-            return d  # every open path is longer than the limit: a lower bound
+        if f > limit:
+            return f  # every open path is longer than the limit: a lower bound
         if d > best.get(node, math.inf):
             continue
         for other in adjacency.get(node, ()):
@@ -234,7 +259,7 @@ def graph_path_at_least(start: int, goal: int, adjacency: dict[int, set[int]],
             nd = d + math.hypot(step[0], step[1])
             if nd < best.get(other, math.inf):
                 best[other] = nd
-                heapq.heappush(heap, (nd, other))
+                heapq.heappush(heap, (nd + to_goal(other), nd, other))
     return math.inf
 
 

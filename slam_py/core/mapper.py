@@ -26,9 +26,9 @@ from slam_py.core.filter import ScanFilter
 from slam_py.core.grid import GridMap, MapBuilder, OccupancyGrid
 from slam_py.core.kernels import facing_points_mask
 from slam_py.core.loop import (
-    candidate_chains, consistency_limit, gate_coarse, graph_path_at_least, LoopRecord,
-    near_chains, path_needed, REJECT_AMBIGUOUS, REJECT_FINE_RESPONSE, REJECT_INCONSISTENT,
-    REJECT_PAIR, REJECT_TOO_FAR, SpatialIndex)
+    beyond_window_path, candidate_chains, consistency_limit, gate_coarse, graph_path_at_least,
+    LoopRecord, near_chains, path_needed, REJECT_AMBIGUOUS, REJECT_BEYOND_WINDOW,
+    REJECT_FINE_RESPONSE, REJECT_INCONSISTENT, REJECT_PAIR, REJECT_TOO_FAR, SpatialIndex)
 from slam_py.core.matcher import CorrelativeScanMatcher, MatcherConfig, MatchResult
 from slam_py.core.scan import (
     convert_ranges, LaserMount, ScanGeometry, ScanPoints)
@@ -51,6 +51,9 @@ LINK_TOLERANCE = 1e-6
 # the corridor that the other settings did not. Kept at 0.1 mm until that is understood.
 MOVE_TOLERANCE = (1e-4, 1e-4)
 WIDE_VIEW_POINTS = 3000  # at most this many points in a wide view's query (Mapper._wide_match)
+# The window check's wide view searches this many times the loop window (each way): twice
+# the window covers the drift of a graph path twice as long as the check's threshold.
+WINDOW_CHECK_SCALE = 2.0
 
 
 @dataclass(frozen=True)
@@ -152,6 +155,14 @@ class LoopJob:
     solve_due: bool = False
     accepted: list[LoopRecord] = field(default_factory=list)
     pairs: dict = field(default_factory=dict)  # (node, pose) -> pair agreement, prematched
+    # the window check: chains (by first node) whose match needs it, and its wide views,
+    # matched outside the lock (loop_prematch) when the loop closer runs the job
+    beyond: set = field(default_factory=set)
+    wider: dict = field(default_factory=dict)
+
+
+class _NeedsWiderView(Exception):
+    """A background loop match must come back with the window check's wide view."""
 
 
 def weighted_mean(means: list[np.ndarray], covariances: list[np.ndarray]) -> np.ndarray:
@@ -238,27 +249,30 @@ class Mapper:
             self._matchers[key] = CorrelativeScanMatcher(make(self.params, range_threshold))
         return self._matchers[key]
 
-    def _wide_matcher(self, range_threshold: float) -> CorrelativeScanMatcher:
+    def _wide_matcher(self, range_threshold: float, scale: float = 1.0
+                      ) -> CorrelativeScanMatcher:
         """
         Return the loop matcher for wide views (Mapper._wide_match), at twice its cell size.
 
         Karto's grid keeps the reference within the range threshold of the search centre,
         and a wide view reaches that far from every scan of its past; the coarser lattice
         keeps the larger grid's cost near a single scan's. Its pose only has to be right to
-        a cell: the scan alone is fine-matched from it.
+        a cell: the scan alone is fine-matched from it. scale widens the search window (the
+        window check).
         """
-        key = ('wide', range_threshold)
+        key = ('wide', range_threshold, scale)
         if key not in self._matchers:
             p = self.params
-            config = MatcherConfig.loop(p, range_threshold + self._wide_reach())
+            config = MatcherConfig.loop(p, range_threshold + self._wide_reach(scale))
             self._matchers[key] = CorrelativeScanMatcher(
-                replace(config, resolution=2.0 * config.resolution))
+                replace(config, resolution=2.0 * config.resolution,
+                        search_size=scale * config.search_size))
         return self._matchers[key]
 
-    def _wide_reach(self) -> float:
+    def _wide_reach(self, scale: float = 1.0) -> float:
         """Return how far (m) a wide view's query reaches from its scan, plus the window."""
         p = self.params
-        return p.loop_match_wide_view_distance + 0.5 * p.loop_search_space_dimension
+        return p.loop_match_wide_view_distance + 0.5 * scale * p.loop_search_space_dimension
 
     def _reference(self, node_ids, viewpoint: np.ndarray) -> np.ndarray:
         """Return the map-frame hits of nodes that face the viewpoint."""
@@ -576,6 +590,8 @@ class Mapper:
         If the chain or the scan moved since loop_pick (not by the loop closer itself,
         which solves between a chain's phases, but by a restored or reset graph), the
         match is stale: the chain goes back to the front of the job and None is returned.
+        So it does, marked, when the window check finds it needs a wide view that the loop
+        closer did not match outside the lock (loop_prematch does, the next time).
         """
         node_id, chain = job.node_id, job.chain
         if not np.array_equal(self._poses[chain + [node_id]], job.poses):
@@ -584,7 +600,12 @@ class Mapper:
             return None
         self._pair_memo = job.pairs
         try:
-            record = self._try_chain(node_id, chain, job.threshold, match)
+            record = self._try_chain(node_id, chain, job.threshold, match,
+                                     wider=job.wider.pop(chain[0], None))
+        except _NeedsWiderView:  # match it again, with the window check outside the lock
+            job.beyond.add(chain[0])
+            job.chains.insert(0, chain)
+            return None
         finally:
             self._pair_memo, job.pairs = {}, {}
         self.loop_records.append(record)
@@ -607,11 +628,18 @@ class Mapper:
         Phase (b), continued: the pair checks _link_loop will ask for, outside the lock.
 
         The chain's nodes within link distance of the match, closest first, until one
-        agrees (as _link_loop tries them); loop_finish's link then finds them done.
+        agrees (as _link_loop tries them); loop_finish's link then finds them done. And
+        the window check's wide view, for a chain loop_finish marked as needing it.
         """
         fine, rejected, wide = match[1], match[2], match[4]
         if rejected is not None or not self.params.loop_verification:
             return
+        if job.chain[0] in job.beyond:  # the window check asked for it (loop_finish)
+            p = self.params
+            job.wider[job.chain[0]] = self._wide_match(
+                job.node_id, job.chain, job.threshold,
+                (p.loop_match_ambiguity_distance, p.loop_match_ambiguity_angle),
+                WINDOW_CHECK_SCALE)
         limit = self.params.link_scan_maximum_distance ** 2 + LINK_TOLERANCE
         near = sorted((d, c) for c, d in self._distances(job.chain, job.node_id, fine.pose)
                       if d * d < limit)
@@ -667,11 +695,14 @@ class Mapper:
         return self.background_loops and self.params.do_loop_closing
 
     def _try_chain(self, node_id: int, chain: list[int], threshold: float,
-                   match: tuple | None = None) -> LoopRecord:
+                   match: tuple | None = None, wider: WideMatch | None = None) -> LoopRecord:
         """
         Match one candidate chain through the gates and link it if it passes them all.
 
         :param match: loop_match's result for the chain, if it was matched already.
+        :param wider: the window check's wide view, if it was matched already; without it,
+            a background loop closer's match that needs it raises _NeedsWiderView before
+            anything changes.
         """
         p = self.params
         verify = p.loop_verification
@@ -686,6 +717,19 @@ class Mapper:
             consistency = self._consistency(node_id, chain, fine.pose)
             if not consistency['consistent']:
                 rejected = REJECT_INCONSISTENT
+        distinct = (p.loop_match_ambiguity_distance, p.loop_match_ambiguity_angle)
+        wider_offset = None
+        if rejected is None and verify and p.loop_match_window_check and consistency['beyond']:
+            if wider is None:
+                if self._deferred:
+                    raise _NeedsWiderView
+                wider = self._wide_match(node_id, chain, threshold, distinct,
+                                         WINDOW_CHECK_SCALE)
+            wider_offset = float(pose_difference(wider.pose, fine.pose)[0])
+            if not (wider.unique and _within(wider.pose, fine.pose, distinct)):
+                rejected = REJECT_BEYOND_WINDOW
+        else:
+            wider = None
         if rejected is None:
             rejected = self._link_loop(node_id, chain, fine, threshold, verify,
                                        None if wide is None else wide.query)
@@ -708,7 +752,10 @@ class Mapper:
             allowed_correction=consistency.get('allowed'),
             path_length=consistency.get('path_length'),
             wide_response=None if wide is None else wide.response,
-            wide_runner_up=None if wide is None else wide.runner_up)
+            wide_runner_up=None if wide is None else wide.runner_up,
+            wider_response=None if wider is None else wider.response,
+            wider_runner_up=None if wider is None else wider.runner_up,
+            wider_offset=wider_offset)
 
     def _path_run(self, start: int, step: int, length: float, stop: int) -> list[int]:
         """
@@ -731,7 +778,7 @@ class Mapper:
         return self._path_run(node_id, -1, length, node_id)
 
     def _wide_match(self, node_id: int, chain: list[int], threshold: float,
-                    distinct: tuple[float, float]) -> WideMatch:
+                    distinct: tuple[float, float], scale: float = 1.0) -> WideMatch:
         """
         Match an ambiguous scan with its own recent past against the chain's pass.
 
@@ -744,7 +791,8 @@ class Mapper:
         search window, so that no shift of the query gains points merely by overlapping
         more of the reference. Only the coarse pass runs (_wide_matcher), on points thinned
         to one per cell (with loop_match_peak_response, and the fine passes that read the
-        heights of its best and runner-up, on the wide grid).
+        heights of its best and runner-up, on the wide grid). scale widens the search window
+        (and the reference with it) for the window check.
         """
         p = self.params
         node = self.nodes[node_id]
@@ -756,12 +804,12 @@ class Mapper:
         for other in past:
             parts.append(transform_points(relative(node.pose, self.nodes[other].pose),
                                           self.nodes[other].scan.hits))
-        reach = self._wide_reach()
+        reach = self._wide_reach(scale)
         stop = min(past) if past else node_id  # never the query's own scans
         pass_ids = (self._path_run(chain[0], -1, reach, stop)[::-1] + list(chain)
                     + self._path_run(chain[-1], 1, reach, stop))
         reference = self._reference(pass_ids, node.pose[:2])
-        matcher = self._wide_matcher(threshold)
+        matcher = self._wide_matcher(threshold, scale)
         query = thin_points(np.vstack(parts), matcher.config.resolution)
         if len(query) > WIDE_VIEW_POINTS:  # an even share of every part of the local map
             query = query[np.linspace(0, len(query) - 1, WIDE_VIEW_POINTS).astype(int)]
@@ -827,16 +875,21 @@ class Mapper:
 
         The loop would move the scan from its pose (sequential matching) to pose; drift
         builds up with the graph path between the scan and the chain's closest node, so
-        the correction must stay within consistency_limit of that path's length.
+        the correction must stay within consistency_limit of that path's length. 'beyond'
+        says whether the path is long enough for drift past half the loop window (the
+        window check, with loop_match_window_check).
         """
+        p = self.params
         correction = tuple(float(v) for v in pose_difference(self.nodes[node_id].pose, pose))
         closest, _ = self._closest(chain, node_id, pose)
-        need = path_needed(correction, self.params)
+        need = path_needed(correction, p)
+        far = beyond_window_path(p) if p.loop_match_window_check else 0.0
         length = graph_path_at_least(node_id, closest, self.adjacency, self.positions(),
-                                     need)
-        allowed = consistency_limit(min(length, 1e9), self.params)
+                                     max(need, far))
+        allowed = consistency_limit(min(length, 1e9), p)
         return {'consistent': length >= need, 'correction': correction,
-                'allowed': tuple(float(a) for a in allowed), 'path_length': float(length)}
+                'allowed': tuple(float(a) for a in allowed), 'path_length': float(length),
+                'beyond': bool(p.loop_match_window_check and length >= far)}
 
     def prune_loops(self, node_id: int) -> None:
         """
