@@ -146,6 +146,11 @@ def run_job(job: Job) -> dict:
     except Exception as err:  # the job's error becomes its row
         row.update(status=STATUS_ERROR, error=describe(err)[0])
     row['elapsed_s'] = time.perf_counter() - started
+    if timer and row['status'] == STATUS_OK and row['elapsed_s'] > job.timeout_s:
+        # The alarm can be lost (raised where Python ignores exceptions: a finalizer, say);
+        # a run past its limit is still a timeout row, not a result.
+        row.update(status=STATUS_TIMEOUT, result=None,
+                   error=f'timed out after {job.timeout_s:g} s')
     row['cpu_s'] = time.process_time() - cpu  # this process's CPU time over the run
     return row
 

@@ -3,10 +3,12 @@
 import json
 import os
 import re
+import time
 
 import numpy as np
 import pytest
-from slam_py.batch import Job, RowRecords, run_batch, STATUS_TIMEOUT
+from slam_py import batch
+from slam_py.batch import Job, RowRecords, run_batch, run_job, STATUS_TIMEOUT
 from slam_py.cli import main
 from slam_py.explain import explain
 from slam_py.sim.scenarios import (
@@ -155,6 +157,25 @@ def test_a_run_past_its_time_limit_is_a_row(recordings, tmp_path):
                      records=RowRecords(tmp_path / 'rows'), workers=1, progress=False)
     assert rows[0]['status'] == STATUS_TIMEOUT and 'timed out after 0.05 s' in rows[0]['error']
     assert json.loads((tmp_path / 'rows' / 'slow.json').read_text())['status'] == STATUS_TIMEOUT
+
+
+def test_a_run_past_its_limit_is_a_timeout_row_even_if_the_alarm_is_lost(monkeypatch):
+    """A task that keeps the alarm (a handler that catches everything) still times out."""
+    def keeps_the_alarm(job):
+        end = time.perf_counter() + 0.2
+        while time.perf_counter() < end:
+            try:
+                time.sleep(0.01)
+            except BaseException:  # the alarm is lost here, on purpose
+                pass
+        return {'done': True}
+
+    monkeypatch.setattr(batch, '_task', lambda name: keeps_the_alarm)
+    row = run_job(Job('lost', 'slam_py.tune:measure_task', {}, 0.05))
+    assert row['status'] == STATUS_TIMEOUT and row['result'] is None
+    assert row['error'] == 'timed out after 0.05 s' and row['elapsed_s'] > 0.05
+    monkeypatch.setattr(batch, '_task', lambda name: lambda job: {'done': True})
+    assert run_job(Job('quick', 'slam_py.tune:measure_task', {}, 5.0))['status'] == 'ok'
 
 
 @pytest.mark.parametrize('vary, problem', [
