@@ -48,8 +48,8 @@ GATE_PARAMETERS = {
     REJECT_BEYOND_WINDOW: ('loop_match_window_check',
                            'where the graph path allows drift past half the loop window, '
                            'the scan with its recent past, matched over twice the window, '
-                           'must land within loop_match_ambiguity_distance of the match and '
-                           'be unique'),
+                           'must land within loop_match_ambiguity_distance and _angle of '
+                           'the match and be unique'),
     REJECT_TOO_FAR: ('link_scan_maximum_distance',
                      'a chain scan must lie within it of the matched pose'),
     REJECT_PAIR: ('loop_match_ambiguity_distance',
@@ -159,13 +159,14 @@ def _needed(gate: str, cand: dict, link: float | None) -> tuple[str, float | Non
             return text, over, 'raised by'
         return text, correction[1] - allowed[1], 'raised by (loop_consistency_angle)'
     if gate == REJECT_BEYOND_WINDOW:
-        offset = _number(cand.get('wider_offset'))
+        offset = cand.get('wider_offset') or [math.nan, math.nan]
         best = _number(cand.get('wider_response')) or 0.0
         second = _number(cand.get('wider_runner_up')) or 0.0
         ratio = second / best if best > 0 else 1.0
-        where = 'not recorded' if offset is None else f'{offset:.2f} m from the match'
-        return (f'the wider view landed {where}, runner-up / best {ratio:.3f}', None,
-                'above')
+        threshold = _number(cand.get('max_ambiguity_ratio'))
+        limit = '' if threshold is None else f' (ambiguous at {threshold:.3f})'
+        return (f'the wider view landed {offset[0]:.2f} m, {offset[1]:.3f} rad from the '
+                f'match, runner-up / best {ratio:.3f}{limit}', None, 'above')
     if gate == REJECT_TOO_FAR:
         if link is None:
             return 'distance to the chain not recorded', None, 'above'

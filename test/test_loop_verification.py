@@ -515,7 +515,7 @@ def test_window_check_refuses_the_alias_that_drift_past_the_window_leaves():
     assert mapper._consistency(current, chain, mapper.nodes[current].pose)['beyond']
     record = mapper._try_chain(current, chain, SCAN_360.range_max)
     assert not record.accepted and record.rejected_by == REJECT_BEYOND_WINDOW
-    assert record.wider_offset > 5.5 and record.wider_response > 0.0
+    assert record.wider_offset[0] > 5.5 and record.wider_response > 0.0
     wider = mapper._wide_match(current, chain, SCAN_360.range_max, DISTINCT,
                                WINDOW_CHECK_SCALE)
     assert pose_difference(wider.pose, expected)[0] < 0.1  # it found the true place
@@ -550,11 +550,12 @@ def test_background_closer_matches_the_window_checks_wide_view_outside_the_lock(
     mapper, current, chain, _ = _drifted_past_the_window(check=True, background_loops=True)
     assert mapper._deferred
     job = LoopJob(current, SCAN_360.range_max, chains=[chain])
-    verdicts = []
+    verdicts, marked = [], []
     while (snapshot := mapper.loop_pick(job)) is not None:
         match = mapper.loop_match(*snapshot)
         mapper.loop_prematch(job, match)
         verdicts.append(mapper.loop_finish(job, match))
-    assert verdicts[0] is None and job.beyond == {chain[0]}
+        marked.append(set(job.beyond))
+    assert verdicts[0] is None and marked[0] == {chain[0]}
     assert len(verdicts) == 2 and verdicts[1].rejected_by == REJECT_BEYOND_WINDOW
-    assert verdicts[1].wider_offset > 5.5 and not job.wider
+    assert verdicts[1].wider_offset[0] > 5.5 and not job.wider and not job.beyond

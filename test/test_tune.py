@@ -248,11 +248,13 @@ def test_explain_reads_the_values_the_gates_read():
 def test_explain_names_the_window_check_and_what_it_measured():
     """A beyond_window refusal says where the wider view landed and how to switch it off."""
     cand = {'accepted': False, 'rejected_by': 'beyond_window', 'node_id': 7, 'chain': [1, 3],
-            'wider_offset': 6.01, 'wider_response': 0.977, 'wider_runner_up': 0.955}
+            'wider_offset': [6.01, 0.002], 'wider_response': 0.8, 'wider_runner_up': 0.76,
+            'max_ambiguity_ratio': 0.85}
     lines = explain({'loop_closures': {'candidates': [cand]}})
     assert any(line.startswith('beyond_window: refused 1; parameter loop_match_window_check')
                for line in lines), lines
-    assert any('landed 6.01 m from the match, runner-up / best 0.977' in line
+    assert any('landed 6.01 m, 0.002 rad from the match, runner-up / best 0.950 '
+               '(ambiguous at 0.850)' in line
                for line in lines), lines
     assert any('loop_match_window_check: false' in line for line in lines), lines
 

@@ -13,7 +13,7 @@ LoopRecord saying which gate stopped it, so a user can see why a loop was not cl
 Karto's gates measure how well a scan fits a chain, not whether it fits only there; in
 buildings (identical rooms, corridors, periodic doors) a scan fits several places equally
 well, and one wrong loop edge folds the map. With loop_verification (a slam_py extension,
-on by default) two more gates follow, and a back-end check in the Mapper:
+on by default) more gates follow, and a back-end check in the Mapper:
 
 - ambiguity: the coarse search's runner-up, the best pose distinct from the optimum
   (matcher.runner_up), scoring at least loop_match_ambiguity_ratio of the best means the
@@ -103,10 +103,10 @@ class LoopRecord:
     scored_poses: int = 0
     # the window check (loop_match_window_check), None when it did not run: the wider wide
     # view's response and runner-up (their peaks, with loop_match_peak_response), and how
-    # far (m) its pose lies from the match
+    # far its pose lies from the match (m, rad)
     wider_response: float | None = None
     wider_runner_up: float | None = None
-    wider_offset: float | None = None
+    wider_offset: tuple[float, float] | None = None
 
     def as_dict(self) -> dict:
         """Return the record as plain JSON-ready values."""

@@ -17,6 +17,7 @@ from __future__ import annotations
 from collections import Counter, defaultdict, deque
 from dataclasses import dataclass, field, replace
 import logging
+import math
 import time
 
 import numpy as np
@@ -602,6 +603,7 @@ class Mapper:
         try:
             record = self._try_chain(node_id, chain, job.threshold, match,
                                      wider=job.wider.pop(chain[0], None))
+            job.beyond.discard(chain[0])  # a later chain from the same node starts afresh
         except _NeedsWiderView:  # match it again, with the window check outside the lock
             job.beyond.add(chain[0])
             job.chains.insert(0, chain)
@@ -725,7 +727,7 @@ class Mapper:
                     raise _NeedsWiderView
                 wider = self._wide_match(node_id, chain, threshold, distinct,
                                          WINDOW_CHECK_SCALE)
-            wider_offset = float(pose_difference(wider.pose, fine.pose)[0])
+            wider_offset = tuple(float(v) for v in pose_difference(wider.pose, fine.pose))
             if not (wider.unique and _within(wider.pose, fine.pose, distinct)):
                 rejected = REJECT_BEYOND_WINDOW
         else:
@@ -883,13 +885,14 @@ class Mapper:
         correction = tuple(float(v) for v in pose_difference(self.nodes[node_id].pose, pose))
         closest, _ = self._closest(chain, node_id, pose)
         need = path_needed(correction, p)
-        far = beyond_window_path(p) if p.loop_match_window_check else 0.0
+        # no drift allowance (loop_consistency_drift 0): no path reaches past the window
+        far = beyond_window_path(p) if p.loop_match_window_check else math.inf
         length = graph_path_at_least(node_id, closest, self.adjacency, self.positions(),
-                                     max(need, far))
+                                     need if math.isinf(far) else max(need, far))
         allowed = consistency_limit(min(length, 1e9), p)
         return {'consistent': length >= need, 'correction': correction,
                 'allowed': tuple(float(a) for a in allowed), 'path_length': float(length),
-                'beyond': bool(p.loop_match_window_check and length >= far)}
+                'beyond': bool(not math.isinf(far) and length >= far)}
 
     def prune_loops(self, node_id: int) -> None:
         """
