@@ -47,9 +47,10 @@ GATE_PARAMETERS = {
                           '(and loop_consistency_angle for the rotation)'),
     REJECT_BEYOND_WINDOW: ('loop_match_window_check',
                            'where the graph path allows drift past half the loop window, '
-                           'the scan with its recent past, matched over twice the window, '
-                           'must land within loop_match_ambiguity_distance and _angle of '
-                           'the match and be unique'),
+                           'the scan with its recent past, matched over twice the window '
+                           'and fitting at least loop_match_minimum_response_coarse, must '
+                           'land within loop_match_ambiguity_distance and _angle of the '
+                           'match and be unique'),
     REJECT_TOO_FAR: ('link_scan_maximum_distance',
                      'a chain scan must lie within it of the matched pose'),
     REJECT_PAIR: ('loop_match_ambiguity_distance',

@@ -341,8 +341,9 @@ class SlamParams:
     loop_match_window_check: bool = _param(
         True, EXTENSION, 'With loop_verification: a loop whose graph path allows more drift '
         '(loop_consistency_*) than half the loop window is matched again as a wide view over '
-        'a window twice as wide; it must land within loop_match_ambiguity_distance and _angle '
-        'of the match and be unique there')
+        'a window twice as wide; where that fits at least loop_match_minimum_response_coarse, '
+        'it must land within loop_match_ambiguity_distance and _angle of the match and be '
+        'unique there')
     loop_match_ambiguity_distance: float = _param(
         0.3, EXTENSION, 'Poses further than this (m) from the best loop match are distinct',
         0.01, 100.0)

@@ -8,7 +8,7 @@ import pytest
 from slam_py.core.loop import (
     beyond_window_path, consistency_limit, graph_path_at_least, path_needed, REJECT_AMBIGUOUS,
     REJECT_BEYOND_WINDOW, REJECT_INCONSISTENT, REJECT_PAIR)
-from slam_py.core.mapper import LoopJob, Mapper, thin_points, WINDOW_CHECK_SCALE
+from slam_py.core.mapper import LoopJob, Mapper, thin_points, WideMatch, WINDOW_CHECK_SCALE
 from slam_py.core.matcher import CorrelativeScanMatcher, MatcherConfig, MatchResult, runner_up
 from slam_py.core.scan import scan_to_points
 from slam_py.core.se2 import compose, pose_difference, relative, transform_points
@@ -515,7 +515,8 @@ def test_window_check_refuses_the_alias_that_drift_past_the_window_leaves():
     assert mapper._consistency(current, chain, mapper.nodes[current].pose)['beyond']
     record = mapper._try_chain(current, chain, SCAN_360.range_max)
     assert not record.accepted and record.rejected_by == REJECT_BEYOND_WINDOW
-    assert record.wider_offset[0] > 5.5 and record.wider_response > 0.0
+    assert record.wider_offset[0] > 5.5  # and it fits well enough to count:
+    assert record.wider_response >= mapper.params.loop_match_minimum_response_coarse
     wider = mapper._wide_match(current, chain, SCAN_360.range_max, DISTINCT,
                                WINDOW_CHECK_SCALE)
     assert pose_difference(wider.pose, expected)[0] < 0.1  # it found the true place
@@ -559,3 +560,17 @@ def test_background_closer_matches_the_window_checks_wide_view_outside_the_lock(
     assert verdicts[0] is None and marked[0] == {chain[0]}
     assert len(verdicts) == 2 and verdicts[1].rejected_by == REJECT_BEYOND_WINDOW
     assert verdicts[1].wider_offset[0] > 5.5 and not job.wider and not job.beyond
+
+
+def test_window_check_lets_a_loop_stand_when_its_wide_view_fits_too_weakly_to_tell():
+    """Below the coarse response gate the wide view's verdict does not count."""
+    verdicts = {}
+    for fit in (0.2, 0.5):  # either side of loop_match_minimum_response_coarse (0.35)
+        mapper, current, chain, _ = _drifted_past_the_window(check=True)
+        pose = mapper.nodes[current].pose
+        elsewhere = WideMatch(pose + np.array([7.0, 0.0, 0.0]), fit, 0.9 * fit, False,
+                              np.zeros((0, 2)))
+        mapper._wide_match = lambda *args, found=elsewhere: found
+        verdicts[fit] = mapper._try_chain(current, chain, SCAN_360.range_max)
+    assert verdicts[0.2].accepted and verdicts[0.2].wider_response == 0.2
+    assert verdicts[0.5].rejected_by == REJECT_BEYOND_WINDOW

@@ -728,7 +728,11 @@ class Mapper:
                 wider = self._wide_match(node_id, chain, threshold, distinct,
                                          WINDOW_CHECK_SCALE)
             wider_offset = tuple(float(v) for v in pose_difference(wider.pose, fine.pose))
-            if not (wider.unique and _within(wider.pose, fine.pose, distinct)):
+            # A wide view fitting less than the coarse gate asks of a scan (its past reaches
+            # beyond what the chain's pass saw) says nothing about where the place is: the
+            # loop then stands on the other gates.
+            weak = wider.response < p.loop_match_minimum_response_coarse
+            if not weak and not (wider.unique and _within(wider.pose, fine.pose, distinct)):
                 rejected = REJECT_BEYOND_WINDOW
         else:
             wider = None
