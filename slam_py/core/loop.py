@@ -32,7 +32,8 @@ on by default) more gates follow, and a back-end check in the Mapper:
   more than half the window (a long graph path), the true place may lie outside it, and the
   best alias inside (a door, a pillar along a corridor) then looks unique. Such a loop is
   matched again as a wide view (the scan with its recent past) over a window twice as wide,
-  and must land where it matched and be unique there (loop_match_window_check); the
+  and must land where it matched and be unique there (loop_match_window_check); a wide view
+  that fits below the coarse response gate says nothing and does not count. The
   multi-metre false edges along the MIT infinite corridor were of this kind;
 - pair agreement: the loop edge joins the scan to one node of the chain (Karto links the
   closest), and its measurement is that node's graph pose to the matched pose; a node the

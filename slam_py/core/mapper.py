@@ -528,7 +528,7 @@ class Mapper:
         p = self.params
         verify = p.loop_verification
         started = time.perf_counter()
-        distinct = (p.loop_match_ambiguity_distance, p.loop_match_ambiguity_angle)
+        distinct = self._distinct
         coarse = self._matcher('loop', threshold).match(
             hits, pose, reference, penalize=False, refine=False,
             branch_and_bound=self.branch_and_bound, distinct=distinct if verify else None,
@@ -554,6 +554,16 @@ class Mapper:
             elif wide is not None and not _within(fine.pose, wide.pose, distinct):
                 rejected = REJECT_AMBIGUOUS  # the scan alone slid away from the wide match
         return coarse, fine, rejected, search_ms, wide
+
+    @property
+    def _distinct(self) -> tuple[float, float]:
+        """Return how far (m, rad) a pose must be from a loop match to count as distinct."""
+        return (self.params.loop_match_ambiguity_distance,
+                self.params.loop_match_ambiguity_angle)
+
+    def _window_view(self, node_id: int, chain: list[int], threshold: float) -> WideMatch:
+        """Return the window check's wide view: _wide_match over twice the loop window."""
+        return self._wide_match(node_id, chain, threshold, self._distinct, WINDOW_CHECK_SCALE)
 
     @property
     def _peaks(self) -> bool:
@@ -637,11 +647,7 @@ class Mapper:
         if rejected is not None or not self.params.loop_verification:
             return
         if job.chain[0] in job.beyond:  # the window check asked for it (loop_finish)
-            p = self.params
-            job.wider[job.chain[0]] = self._wide_match(
-                job.node_id, job.chain, job.threshold,
-                (p.loop_match_ambiguity_distance, p.loop_match_ambiguity_angle),
-                WINDOW_CHECK_SCALE)
+            job.wider[job.chain[0]] = self._window_view(job.node_id, job.chain, job.threshold)
         limit = self.params.link_scan_maximum_distance ** 2 + LINK_TOLERANCE
         near = sorted((d, c) for c, d in self._distances(job.chain, job.node_id, fine.pose)
                       if d * d < limit)
@@ -719,20 +725,19 @@ class Mapper:
             consistency = self._consistency(node_id, chain, fine.pose)
             if not consistency['consistent']:
                 rejected = REJECT_INCONSISTENT
-        distinct = (p.loop_match_ambiguity_distance, p.loop_match_ambiguity_angle)
         wider_offset = None
         if rejected is None and verify and p.loop_match_window_check and consistency['beyond']:
             if wider is None:
                 if self._deferred:
                     raise _NeedsWiderView
-                wider = self._wide_match(node_id, chain, threshold, distinct,
-                                         WINDOW_CHECK_SCALE)
+                wider = self._window_view(node_id, chain, threshold)
             wider_offset = tuple(float(v) for v in pose_difference(wider.pose, fine.pose))
             # A wide view fitting less than the coarse gate asks of a scan (its past reaches
             # beyond what the chain's pass saw) says nothing about where the place is: the
             # loop then stands on the other gates.
             weak = wider.response < p.loop_match_minimum_response_coarse
-            if not weak and not (wider.unique and _within(wider.pose, fine.pose, distinct)):
+            if not weak and not (wider.unique
+                                 and _within(wider.pose, fine.pose, self._distinct)):
                 rejected = REJECT_BEYOND_WINDOW
         else:
             wider = None
@@ -863,7 +868,6 @@ class Mapper:
         A loop the wide view made unique is checked with the wide view too (the scan alone
         slides along the corridor that made it ambiguous), on the loop lattice.
         """
-        p = self.params
         reference = self._reference([other], pose[:2])
         if wide_query is None:
             pair = self._matcher('sequential', threshold).match(
@@ -872,8 +876,7 @@ class Mapper:
             pair = self._wide_matcher(threshold).match(
                 wide_query, pose, reference, penalize=False, refine=False,
                 branch_and_bound=self.branch_and_bound)
-        return _within(pose, pair.pose,
-                       (p.loop_match_ambiguity_distance, p.loop_match_ambiguity_angle))
+        return _within(pose, pair.pose, self._distinct)
 
     def _consistency(self, node_id: int, chain: list[int], pose: np.ndarray) -> dict:
         """
