@@ -29,6 +29,7 @@ bench: setup
 	$(PY) bench/grid.py
 	$(PY) bench/slam.py
 	$(PY) bench/loops.py
+	$(PY) bench/wide_view_pose.py
 	$(PY) bench/loop_phase.py
 	$(PY) bench/increments.py
 	$(PY) bench/localization.py

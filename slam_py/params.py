@@ -335,6 +335,12 @@ class SlamParams:
     loop_match_wide_view_distance: float = _param(
         20.0, EXTENSION, 'How far back along its own path (m) the wide view of an ambiguous '
         'loop match reaches', 0.0, 1000.0)
+    # From the wide view's pose the scan alone can still slide along the corridor that made
+    # it ambiguous; its local map cannot (bench/wide_view_pose.py, docs/results.md).
+    loop_match_local_map_pose: bool = _param(
+        False, EXTENSION, "A loop the wide view made unique takes the scan's and its local "
+        "map's fine matches fused by their covariances as its pose; false: the scan "
+        "alone's (all three are recorded either way)")
     # A unique match inside the loop window proves nothing when the true place may lie
     # outside it: in a long corridor with doors, drift along it beyond the window's
     # half-width leaves only aliases inside, and the best of them looks unique.

@@ -419,14 +419,12 @@ def test_thin_points_keeps_the_first_point_of_each_cell_in_order():
     assert thin_points(np.zeros((0, 2)), 0.1).shape == (0, 2)
 
 
-def test_wide_view_makes_a_corridor_match_unique_at_the_true_place():
+def _corridor_scan_a_metre_off():
     """
-    A scan that fits a plain corridor anywhere fits one place with its own recent past.
+    Return (mapper, node, chain, where the truth puts the node) back down a plain corridor.
 
     Back down the corridor, out of range of the hall it passed, the scan fits the first
-    pass anywhere along it. The scan's own recent past saw the hall, which the first pass
-    saw too: matched together they fit one place, the true one, a metre from where the
-    graph holds the scan.
+    pass anywhere along it; the graph holds that pass, up to the scan's own past, 1 m off.
     """
     seq = simulate(_corridor_past_a_hall(), [(1.0, 1.0), (39.0, 1.0), (14.0, 1.0)],
                    SCAN_360, seed=0)
@@ -435,7 +433,6 @@ def test_wide_view_makes_a_corridor_match_unique_at_the_true_place():
     truth = seq.true_poses[taken]
     current = len(mapper.nodes) - 1
     pose = mapper.nodes[current].pose
-    # the graph as drift leaves it: the first pass, up to the query's own past, 1 m off
     past = mapper._own_past(current, mapper.params.loop_match_wide_view_distance)
     for i in range(min(past)):
         mapper.nodes[i] = replace(mapper.nodes[i], pose=mapper.nodes[i].pose + [1.0, 0, 0])
@@ -446,6 +443,18 @@ def test_wide_view_makes_a_corridor_match_unique_at_the_true_place():
     closest = min(chain, key=lambda i: abs(truth[i, 0] - truth[current, 0]))
     expected = compose(mapper.nodes[closest].pose, relative(truth[closest], truth[current]))
     assert pose_difference(pose, expected)[0] > 0.8  # the passes really are apart
+    return mapper, current, chain, expected
+
+
+def test_wide_view_makes_a_corridor_match_unique_at_the_true_place():
+    """
+    A scan that fits a plain corridor anywhere fits one place with its own recent past.
+
+    The scan's own recent past saw the hall, which the first pass saw too: matched
+    together they fit one place, the true one, a metre from where the graph holds the scan.
+    """
+    mapper, current, chain, expected = _corridor_scan_a_metre_off()
+    pose = mapper.nodes[current].pose
     reference = mapper._reference(chain, pose[:2])
     loop = mapper._matcher('loop', SCAN_360.range_max)
     alone = loop.match(mapper.nodes[current].scan.hits, pose, reference, penalize=False,
@@ -455,6 +464,43 @@ def test_wide_view_makes_a_corridor_match_unique_at_the_true_place():
     assert wide.unique and len(wide.query) > 2 * len(mapper.nodes[current].scan.hits)
     moved, turned = pose_difference(wide.pose, expected)
     assert moved < 0.15 and turned < math.radians(2.0)
+
+
+@pytest.mark.parametrize('fused', [True, False])
+def test_a_loop_the_wide_view_made_unique_can_lean_on_its_local_map(fused):
+    """
+    With loop_match_local_map_pose the loop's pose leans on the local map's fine match.
+
+    From the wide view's pose the scan alone, fine-matched, slides along the corridor by a
+    decimetre (a false edge of this kind reaches the distinct distance, 0.3 m, on the
+    recorded corridors of bench/loops.py); the scan with its recent past, matched finely
+    against the same reference as the wide view, stays at the true place, and the fused
+    pose follows it along the corridor, where the scan alone's covariance is wide. Off,
+    the loop keeps the scan alone's pose; the record holds all three either way.
+    """
+    mapper, current, chain, expected = _corridor_scan_a_metre_off()
+    mapper.params = mapper.params.replace(do_loop_closing=True,
+                                          loop_match_local_map_pose=fused)
+    node = mapper.nodes[current]
+    reference = mapper._reference(chain, node.pose[:2])
+    coarse, fine, rejected, _, wide = mapper.loop_match(
+        node.scan.hits, node.pose, reference, SCAN_360.range_max, current, chain)
+    assert rejected is None and wide is not None and wide.unique
+    alone = mapper._matcher('sequential', SCAN_360.range_max).match(
+        node.scan.hits, wide.pose, reference, penalize=False)
+    assert pose_difference(alone.pose, expected)[0] > 0.05  # the scan alone slides
+    assert pose_difference(wide.local_map_pose, expected)[0] < 0.02
+    moved, turned = pose_difference(wide.fused_pose, expected)
+    assert moved < 0.03 and turned < math.radians(0.5)
+    np.testing.assert_allclose(wide.scan_pose, alone.pose)
+    np.testing.assert_allclose(fine.pose, wide.fused_pose if fused else alone.pose)
+    # the scan alone still decides the gate and the covariance
+    assert fine.response == alone.response
+    np.testing.assert_array_equal(fine.covariance, alone.covariance)
+    record = mapper._try_chain(current, chain, SCAN_360.range_max)
+    assert record.local_map_pose == tuple(wide.local_map_pose)
+    assert record.fused_pose == tuple(wide.fused_pose)
+    assert record.scan_pose == tuple(alone.pose) and record.pose == tuple(fine.pose)
 
 
 # -- the window check: drift past the loop window, and an alias inside it --------------------

@@ -112,6 +112,13 @@ class WideMatch:
     runner_up: float
     unique: bool  # no distinct pose scores near the best
     query: np.ndarray  # the scan with its recent past, in the scan's frame, thinned
+    reference: np.ndarray | None = None  # the chain's pass, extended both ways (map frame)
+    # a loop's two fine matches from the wide view's pose (Mapper.loop_match): the scan
+    # alone's, the local map's and the two fused (None where the local map fitted nowhere
+    # near, or none was run)
+    scan_pose: np.ndarray | None = None
+    local_map_pose: np.ndarray | None = None
+    fused_pose: np.ndarray | None = None
 
 
 def thin_points(points: np.ndarray, cell: float) -> np.ndarray:
@@ -258,8 +265,8 @@ class Mapper:
         Karto's grid keeps the reference within the range threshold of the search centre,
         and a wide view reaches that far from every scan of its past; the coarser lattice
         keeps the larger grid's cost near a single scan's. Its pose only has to be right to
-        a cell: the scan alone is fine-matched from it. scale widens the search window (the
-        window check).
+        a cell: the scan alone and the local map are fine-matched from it
+        (_local_map_match). scale widens the search window (the window check).
         """
         key = ('wide', range_threshold, scale)
         if key not in self._matchers:
@@ -553,7 +560,42 @@ class Mapper:
                 rejected = REJECT_FINE_RESPONSE
             elif wide is not None and not _within(fine.pose, wide.pose, distinct):
                 rejected = REJECT_AMBIGUOUS  # the scan alone slid away from the wide match
+            elif wide is not None and wide.reference is not None:
+                local = self._local_map_match(wide, threshold)
+                # fused by their covariances, as Karto fuses a scan's matches against its
+                # near chains: along the corridor the local map counts, across it both
+                fused = None if local is None else weighted_mean(
+                    [fine.pose, local.pose], [fine.covariance, local.covariance])
+                wide = replace(wide, scan_pose=fine.pose, fused_pose=fused,
+                               local_map_pose=None if local is None else local.pose)
+                if fused is not None and p.loop_match_local_map_pose:
+                    # the scan alone keeps its response (the gate) and its covariance
+                    fine = replace(fine, pose=fused)
         return coarse, fine, rejected, search_ms, wide
+
+    def _local_map_match(self, wide: WideMatch, threshold: float) -> MatchResult | None:
+        """
+        Return the fine match of the wide view's local map, or None if it fits nowhere near.
+
+        The wide view was needed because the scan alone fits the chain in more than one
+        place (a corridor, a periodic wall): from the wide view's pose its own fine match
+        can still slide along the corridor to the nearest of them, by up to the distinct
+        distance. The local map (the scan with its recent past, the wide view's query) is
+        what fitted one place only; matched finely (the sequential matcher) against the
+        wide view's extended reference, it pins the pose along the corridor, but carries
+        the drift of its past where the scan alone is sharp, so loop_match fuses the two
+        (the loop's pose with loop_match_local_map_pose; recorded either way, for
+        bench/wide_view_pose.py).
+        """
+        key = ('local map', threshold)
+        if key not in self._matchers:  # the reference reaches as far as the wide view's
+            self._matchers[key] = CorrelativeScanMatcher(MatcherConfig.sequential(
+                self.params, threshold + self._wide_reach()))
+        local = self._matchers[key].match(wide.query, wide.pose, wide.reference,
+                                          penalize=False)
+        if local.response <= 0.0 or not _within(local.pose, wide.pose, self._distinct):
+            return None
+        return local
 
     @property
     def _distinct(self) -> tuple[float, float]:
@@ -766,7 +808,13 @@ class Mapper:
             wide_runner_up=None if wide is None else wide.runner_up,
             wider_response=None if wider is None else wider.response,
             wider_runner_up=None if wider is None else wider.runner_up,
-            wider_offset=wider_offset)
+            wider_offset=wider_offset,
+            scan_pose=None if wide is None or wide.scan_pose is None
+            else tuple(float(v) for v in wide.scan_pose),
+            local_map_pose=None if wide is None or wide.local_map_pose is None
+            else tuple(float(v) for v in wide.local_map_pose),
+            fused_pose=None if wide is None or wide.fused_pose is None
+            else tuple(float(v) for v in wide.fused_pose))
 
     def _path_run(self, start: int, step: int, length: float, stop: int) -> list[int]:
         """
@@ -832,7 +880,7 @@ class Mapper:
         # unique. The scan alone must then pass the fine gate at the pose it found.
         unique = bool(0.0 < coarse.response and not self._ambiguous(coarse))
         best, second = self._heights(coarse)  # the heights the test compared
-        return WideMatch(coarse.pose, float(best), float(second), unique, query)
+        return WideMatch(coarse.pose, float(best), float(second), unique, query, reference)
 
     def _link_loop(self, node_id: int, chain: list[int], fine: MatchResult, threshold: float,
                    verify: bool, wide_query: np.ndarray | None = None) -> str | None:
