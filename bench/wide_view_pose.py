@@ -3,9 +3,10 @@ Which pose a loop the wide view made unique should take: the scan's, its local m
 
 A loop match that the scan alone cannot place (a corridor, a periodic wall) is tried again
 as a wide view, the scan with its recent past; once that is unique, the scan alone and the
-local map are each fine-matched from the wide view's pose (Mapper.loop_match). The loop
-takes the scan alone's pose, or with loop_match_local_map_pose the two fused by their
-covariances; its record keeps all three (LoopRecord.scan_pose, local_map_pose, fused_pose).
+local map are each fine-matched from the wide view's pose (Mapper.loop_match, with
+loop_match_local_map_pose record or fuse). The loop takes the scan alone's pose (record),
+or the two fused by their covariances (fuse); its record keeps all three
+(LoopRecord.scan_pose, local_map_pose, fused_pose).
 For every such loop edge left in the final graph of bench/loops.py's runs, this scores the
 edge against the true relative pose of its two nodes three ways, on the same graph (the
 edge's measurement moved by each alternative's offset from the pose it was measured at):
@@ -14,7 +15,8 @@ edges, the false ones (> 0.3 m or 5 degrees, as bench/loops.py counts them) and 
 and largest translation error of each.
 
 Run: .venv/bin/python bench/wide_view_pose.py [--seeds 4] [--only NAME] [--seed-offset K]
-[--local-map-pose] (the runs with loop_match_local_map_pose on)
+[--local-map-pose fuse] (the runs with the fused pose; default record: the scan alone's,
+as the default code has it)
 """
 
 from __future__ import annotations
@@ -68,13 +70,14 @@ def main() -> None:
     parser.add_argument('--seeds', type=int, default=4)
     parser.add_argument('--seed-offset', type=int, default=0)
     parser.add_argument('--only', help='run only the rows whose name contains this')
-    parser.add_argument('--local-map-pose', action='store_true',
-                        help='run with loop_match_local_map_pose on (the fused pose)')
+    parser.add_argument('--local-map-pose', choices=('record', 'fuse'), default='record',
+                        help="loop_match_local_map_pose: record (the scan alone's pose, as "
+                        'the default off has it) or fuse')
     args = parser.parse_args()
     params = SlamParams().replace(loop_match_local_map_pose=args.local_map_pose)
     print(machine_line(__file__))
     print(f'# slam_toolbox default parameters, loop_match_local_map_pose '
-          f'{str(args.local_map_pose).lower()}; wide-view loop edges of the final graph, each '
+          f'{args.local_map_pose}; wide-view loop edges of the final graph, each '
           'scored with the fused pose, the local map pose and the scan alone pose; false: '
           '> 0.3 m or > 5 deg from the truth')
     totals: dict[str, list] = {}

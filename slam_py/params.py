@@ -336,11 +336,13 @@ class SlamParams:
         20.0, EXTENSION, 'How far back along its own path (m) the wide view of an ambiguous '
         'loop match reaches', 0.0, 1000.0)
     # From the wide view's pose the scan alone can still slide along the corridor that made
-    # it ambiguous; its local map cannot (bench/wide_view_pose.py, docs/results.md).
-    loop_match_local_map_pose: bool = _param(
-        False, EXTENSION, "A loop the wide view made unique takes the scan's and its local "
-        "map's fine matches fused by their covariances as its pose; false: the scan "
-        "alone's (all three are recorded either way)")
+    # it ambiguous; its local map cannot (bench/wide_view_pose.py, docs/results.md). Off by
+    # default: no better over whole runs, and the local map's fine match costs tens of ms.
+    loop_match_local_map_pose: str = _param(
+        'off', EXTENSION, "A loop the wide view made unique: fuse takes the scan's and its "
+        "local map's fine matches fused by their covariances as its pose; record keeps the "
+        "scan alone's and records all three poses; off matches the scan alone only",
+        choices=('off', 'record', 'fuse'))
     # A unique match inside the loop window proves nothing when the true place may lie
     # outside it: in a long corridor with doors, drift along it beyond the window's
     # half-width leaves only aliases inside, and the best of them looks unique.

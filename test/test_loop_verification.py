@@ -466,8 +466,8 @@ def test_wide_view_makes_a_corridor_match_unique_at_the_true_place():
     assert moved < 0.15 and turned < math.radians(2.0)
 
 
-@pytest.mark.parametrize('fused', [True, False])
-def test_a_loop_the_wide_view_made_unique_can_lean_on_its_local_map(fused):
+@pytest.mark.parametrize('setting', ['fuse', 'record'])
+def test_a_loop_the_wide_view_made_unique_can_lean_on_its_local_map(setting):
     """
     With loop_match_local_map_pose the loop's pose leans on the local map's fine match.
 
@@ -475,12 +475,14 @@ def test_a_loop_the_wide_view_made_unique_can_lean_on_its_local_map(fused):
     decimetre (a false edge of this kind reaches the distinct distance, 0.3 m, on the
     recorded corridors of bench/loops.py); the scan with its recent past, matched finely
     against the same reference as the wide view, stays at the true place, and the fused
-    pose follows it along the corridor, where the scan alone's covariance is wide. Off,
-    the loop keeps the scan alone's pose; the record holds all three either way.
+    pose follows it along the corridor, where the scan alone's covariance is wide. With
+    record the loop keeps the scan alone's pose; the record holds all three either way, and
+    off (the default) matches the scan alone only.
     """
     mapper, current, chain, expected = _corridor_scan_a_metre_off()
+    fused = setting == 'fuse'
     mapper.params = mapper.params.replace(do_loop_closing=True,
-                                          loop_match_local_map_pose=fused)
+                                          loop_match_local_map_pose=setting)
     node = mapper.nodes[current]
     reference = mapper._reference(chain, node.pose[:2])
     coarse, fine, rejected, _, wide = mapper.loop_match(
@@ -501,6 +503,12 @@ def test_a_loop_the_wide_view_made_unique_can_lean_on_its_local_map(fused):
     assert record.local_map_pose == tuple(wide.local_map_pose)
     assert record.fused_pose == tuple(wide.fused_pose)
     assert record.scan_pose == tuple(alone.pose) and record.pose == tuple(fine.pose)
+    # off: the scan alone only, nothing recorded
+    mapper.params = mapper.params.replace(loop_match_local_map_pose='off')
+    _, plain, _, _, wide = mapper.loop_match(
+        node.scan.hits, node.pose, reference, SCAN_360.range_max, current, chain)
+    np.testing.assert_allclose(plain.pose, alone.pose)
+    assert wide.scan_pose is None and wide.local_map_pose is None and wide.fused_pose is None
 
 
 # -- the window check: drift past the loop window, and an alias inside it --------------------

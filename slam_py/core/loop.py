@@ -108,9 +108,9 @@ class LoopRecord:
     wider_response: float | None = None
     wider_runner_up: float | None = None
     wider_offset: tuple[float, float] | None = None
-    # a loop the wide view made unique: the scan alone's fine match from the wide view's
-    # pose, the local map's and the two fused (None if it fitted nowhere near); pose is the
-    # fused one with loop_match_local_map_pose, else the scan alone's
+    # a loop the wide view made unique, with loop_match_local_map_pose record or fuse: the
+    # scan alone's fine match from the wide view's pose, the local map's and the two fused
+    # (None if it fitted nowhere near); pose is the fused one with fuse, else the scan's
     scan_pose: tuple[float, float, float] | None = None
     local_map_pose: tuple[float, float, float] | None = None
     fused_pose: tuple[float, float, float] | None = None

@@ -113,9 +113,9 @@ class WideMatch:
     unique: bool  # no distinct pose scores near the best
     query: np.ndarray  # the scan with its recent past, in the scan's frame, thinned
     reference: np.ndarray | None = None  # the chain's pass, extended both ways (map frame)
-    # a loop's two fine matches from the wide view's pose (Mapper.loop_match): the scan
-    # alone's, the local map's and the two fused (None where the local map fitted nowhere
-    # near, or none was run)
+    # with loop_match_local_map_pose, a loop's two fine matches from the wide view's pose
+    # (Mapper.loop_match): the scan alone's, the local map's and the two fused (None where
+    # the local map fitted nowhere near, or none was run)
     scan_pose: np.ndarray | None = None
     local_map_pose: np.ndarray | None = None
     fused_pose: np.ndarray | None = None
@@ -265,8 +265,9 @@ class Mapper:
         Karto's grid keeps the reference within the range threshold of the search centre,
         and a wide view reaches that far from every scan of its past; the coarser lattice
         keeps the larger grid's cost near a single scan's. Its pose only has to be right to
-        a cell: the scan alone and the local map are fine-matched from it
-        (_local_map_match). scale widens the search window (the window check).
+        a cell: the scan alone (and with loop_match_local_map_pose the local map,
+        _local_map_match) is fine-matched from it. scale widens the search window (the
+        window check).
         """
         key = ('wide', range_threshold, scale)
         if key not in self._matchers:
@@ -560,7 +561,8 @@ class Mapper:
                 rejected = REJECT_FINE_RESPONSE
             elif wide is not None and not _within(fine.pose, wide.pose, distinct):
                 rejected = REJECT_AMBIGUOUS  # the scan alone slid away from the wide match
-            elif wide is not None and wide.reference is not None:
+            elif (wide is not None and wide.reference is not None
+                  and p.loop_match_local_map_pose != 'off'):
                 local = self._local_map_match(wide, threshold)
                 # fused by their covariances, as Karto fuses a scan's matches against its
                 # near chains: along the corridor the local map counts, across it both
@@ -568,7 +570,7 @@ class Mapper:
                     [fine.pose, local.pose], [fine.covariance, local.covariance])
                 wide = replace(wide, scan_pose=fine.pose, fused_pose=fused,
                                local_map_pose=None if local is None else local.pose)
-                if fused is not None and p.loop_match_local_map_pose:
+                if fused is not None and p.loop_match_local_map_pose == 'fuse':
                     # the scan alone keeps its response (the gate) and its covariance
                     fine = replace(fine, pose=fused)
         return coarse, fine, rejected, search_ms, wide
@@ -584,8 +586,8 @@ class Mapper:
         what fitted one place only; matched finely (the sequential matcher) against the
         wide view's extended reference, it pins the pose along the corridor, but carries
         the drift of its past where the scan alone is sharp, so loop_match fuses the two
-        (the loop's pose with loop_match_local_map_pose; recorded either way, for
-        bench/wide_view_pose.py).
+        (loop_match_local_map_pose: fuse takes that as the loop's pose, record only records
+        it, for bench/wide_view_pose.py; off does not run this).
         """
         key = ('local map', threshold)
         if key not in self._matchers:  # the reference reaches as far as the wide view's
