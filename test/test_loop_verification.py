@@ -623,7 +623,7 @@ def test_window_check_lets_a_loop_stand_when_its_wide_view_fits_too_weakly_to_te
         mapper, current, chain, _ = _drifted_past_the_window(check=True)
         pose = mapper.nodes[current].pose
         elsewhere = WideMatch(pose + np.array([7.0, 0.0, 0.0]), fit, 0.9 * fit, False,
-                              np.zeros((0, 2)))
+                              np.zeros((0, 2)), np.zeros((0, 2)))
         mapper._wide_match = lambda *args, found=elsewhere: found
         verdicts[fit] = mapper._try_chain(current, chain, SCAN_360.range_max)
     assert verdicts[0.2].accepted and verdicts[0.2].wider_response == 0.2

@@ -112,13 +112,18 @@ class WideMatch:
     runner_up: float
     unique: bool  # no distinct pose scores near the best
     query: np.ndarray  # the scan with its recent past, in the scan's frame, thinned
-    reference: np.ndarray | None = None  # the chain's pass, extended both ways (map frame)
+    reference: np.ndarray  # the chain's pass, extended both ways (map frame)
     # with loop_match_local_map_pose, a loop's two fine matches from the wide view's pose
     # (Mapper.loop_match): the scan alone's, the local map's and the two fused (None where
     # the local map fitted nowhere near, or none was run)
     scan_pose: np.ndarray | None = None
     local_map_pose: np.ndarray | None = None
     fused_pose: np.ndarray | None = None
+
+
+def _floats(values) -> tuple[float, ...] | None:
+    """Return an array's values as a tuple of floats for a LoopRecord, None for None."""
+    return None if values is None else tuple(float(v) for v in values)
 
 
 def thin_points(points: np.ndarray, cell: float) -> np.ndarray:
@@ -561,8 +566,7 @@ class Mapper:
                 rejected = REJECT_FINE_RESPONSE
             elif wide is not None and not _within(fine.pose, wide.pose, distinct):
                 rejected = REJECT_AMBIGUOUS  # the scan alone slid away from the wide match
-            elif (wide is not None and wide.reference is not None
-                  and p.loop_match_local_map_pose != 'off'):
+            elif wide is not None and p.loop_match_local_map_pose != 'off':
                 local = self._local_map_match(wide, threshold)
                 # fused by their covariances, as Karto fuses a scan's matches against its
                 # near chains: along the corridor the local map counts, across it both
@@ -797,7 +801,7 @@ class Mapper:
             max_coarse_variance=p.loop_maximum_variance_coarse,
             min_fine_response=p.loop_match_minimum_response_fine,
             accepted=rejected is None, rejected_by=rejected,
-            pose=None if fine is None else tuple(float(v) for v in fine.pose),
+            pose=None if fine is None else _floats(fine.pose),
             search_ms=search_ms, scored_poses=int(coarse.scored_poses),
             runner_up=float(coarse.runner_up) if verify else None,
             coarse_peak=coarse.peak_response,
@@ -811,12 +815,9 @@ class Mapper:
             wider_response=None if wider is None else wider.response,
             wider_runner_up=None if wider is None else wider.runner_up,
             wider_offset=wider_offset,
-            scan_pose=None if wide is None or wide.scan_pose is None
-            else tuple(float(v) for v in wide.scan_pose),
-            local_map_pose=None if wide is None or wide.local_map_pose is None
-            else tuple(float(v) for v in wide.local_map_pose),
-            fused_pose=None if wide is None or wide.fused_pose is None
-            else tuple(float(v) for v in wide.fused_pose))
+            scan_pose=None if wide is None else _floats(wide.scan_pose),
+            local_map_pose=None if wide is None else _floats(wide.local_map_pose),
+            fused_pose=None if wide is None else _floats(wide.fused_pose))
 
     def _path_run(self, start: int, step: int, length: float, stop: int) -> list[int]:
         """
