@@ -36,7 +36,8 @@ per row and system the mean and the worst over seeds of loop edges, false edges 
 the revisits left open over all seeds, the number of seeds on which one system was worse
 than another (refined against lattice in ATE, loop edges and revisits left open; slam_py
 against yag-slam and against no loops in ATE), slam_py's ATE minus each other system's
-with its 95% interval over the seeds (sim.metrics.paired_difference), and slam_py's false
+with its 95% interval over the seeds (sim.metrics.paired_difference), the refined runs'
+loop edges and open revisits minus the lattice's (the same way), and slam_py's false
 edges by seed as record indices (comparable across seeds, unlike node numbers).
 """
 
@@ -286,12 +287,17 @@ def print_seed_tables(results) -> None:
             if 'slam_py' not in by_label or other not in by_label:
                 cells.append('-')
                 continue
-            mean, low, high, _ = paired_difference(
-                {k: v[6] for k, v in by_label['slam_py'].items()},
-                {k: v[6] for k, v in by_label[other].items()})
-            cells.append(f'{mean:+.3f} [-, -]' if np.isnan(low)  # one seed: no interval
-                         else f'{mean:+.3f} [{low:+.3f}, {high:+.3f}]')
+            cells.append(_paired_cell(by_label['slam_py'], by_label[other], 6, 3))
         print(f'| {name} | ' + ' | '.join(cells) + ' |')
+    print('\n# slam_py (refined) minus slam_py lattice, over the seeds both ran: mean [95% '
+          'interval] of loop edges and of open revisits; below 0: fewer with the refinement')
+    print('| run | loop edges, refined - lattice | open revisits, refined - lattice |')
+    print('|---|---|---|')
+    for name, by_label in results.items():
+        if 'slam_py' in by_label and 'slam_py lattice' in by_label:
+            cells = [_paired_cell(by_label['slam_py'], by_label['slam_py lattice'], index, 1)
+                     for index in (1, 5)]
+            print(f'| {name} | ' + ' | '.join(cells) + ' |')
     print("\n# slam_py's false loop edges by seed (record a -> record b, error m / deg; "
           'disputed: the scans side with the edge against the reference)')
     for name, by_label in results.items():
@@ -301,6 +307,15 @@ def print_seed_tables(results) -> None:
                                  f"{', disputed' if disputed else ''})"
                                  for a, b, m, d, disputed in value[7])
                 print(f'# {name} seed {seed}: {text}')
+
+
+def _paired_cell(a: dict, b: dict, index: int, digits: int) -> str:
+    """Return 'mean [low, high]' of a - b in run_row's field index over their common seeds."""
+    mean, low, high, _ = paired_difference({k: v[index] for k, v in a.items()},
+                                           {k: v[index] for k, v in b.items()})
+    if np.isnan(low):  # one seed: no interval
+        return f'{mean:+.{digits}f} [-, -]'
+    return f'{mean:+.{digits}f} [{low:+.{digits}f}, {high:+.{digits}f}]'
 
 
 def _print(name, label, nodes, row, pruned, n_revisits, wall) -> None:

@@ -46,6 +46,9 @@ def _params_of(args: argparse.Namespace) -> SlamParams:
     if getattr(args, 'map', None):
         params = params.replace(map_file_name=args.map)
     if getattr(args, 'start_pose', None):
+        if not params.map_file_name:
+            raise InputError('--start-pose', 'is a pose in a saved map: give the map with '
+                                             '--map (or map_file_name in --params)')
         params = params.replace(map_start_pose=tuple(args.start_pose))
     return params
 

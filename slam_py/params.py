@@ -538,8 +538,9 @@ def parse_parameter_document(document: Any, *, node_name: str = DEFAULT_NODE_NAM
     Extract a node's parameter values from a parsed ROS 2 parameter YAML document.
 
     Sections apply as rcl applies them: ``/**`` and other wildcards first, then the node's
-    own name (``slam_toolbox``, ``/slam_toolbox`` or ``/ns/slam_toolbox``); nested mappings
-    under ``ros__parameters`` become dotted names.
+    own name (``slam_toolbox``, ``/slam_toolbox`` or ``/ns/slam_toolbox``, also written as
+    a namespace's mapping holding the node's); nested mappings under ``ros__parameters``
+    become dotted names.
 
     :param document: the YAML document as loaded.
     :param node_name: the node's name or fully qualified name.
@@ -550,10 +551,7 @@ def parse_parameter_document(document: Any, *, node_name: str = DEFAULT_NODE_NAM
         raise ParameterError(msg)
     fqn = node_name if node_name.startswith('/') else '/' + node_name
     matched: list[tuple[int, dict[str, Any]]] = []
-    for key, section in document.items():
-        if not isinstance(section, dict) or 'ros__parameters' not in section:
-            msg = f'{source}: section {shown(key)} has no ros__parameters mapping'
-            raise ParameterError(msg)
+    for key, section in _sections(document, source):
         if _node_pattern_matches(str(key), fqn):
             params = section['ros__parameters'] or {}
             if not isinstance(params, dict):
@@ -572,6 +570,24 @@ def parse_parameter_document(document: Any, *, node_name: str = DEFAULT_NODE_NAM
     for _, params in sorted(matched, key=lambda item: item[0]):
         values.update(params)
     return values
+
+
+def _sections(document: dict, source: str, prefix: str = '', depth: int = 0):
+    """
+    Yield (node name, section) for every section with ros__parameters.
+
+    Namespaces may nest, as rcl reads them: ``ns: {slam_toolbox: {ros__parameters: ...}}``
+    is the section ``ns/slam_toolbox``.
+    """
+    for key, section in document.items():
+        name = f"{prefix.rstrip('/')}/{str(key).strip('/')}" if prefix else str(key)
+        if isinstance(section, dict) and 'ros__parameters' in section:
+            yield name, section
+        elif isinstance(section, dict) and section and depth < MAX_NESTING:
+            yield from _sections(section, source, name, depth + 1)
+        else:
+            msg = f'{source}: section {shown(name)} has no ros__parameters mapping'
+            raise ParameterError(msg)
 
 
 def _node_pattern_matches(pattern: str, fqn: str) -> bool:
@@ -611,6 +627,14 @@ _Loader.add_implicit_resolver(
     'tag:yaml.org,2002:float',
     re.compile(r'^[-+]?(?:[0-9][0-9_]*)(?:\.[0-9_]*)?[eE][-+]?[0-9]+$'),
     list('-+0123456789'))
+
+
+def yaml_value(text: str) -> Any:
+    """Return one value written as in a parameter file (1e-2 is a number), or the text."""
+    try:
+        return yaml.load(text, Loader=_Loader)  # a SafeLoader: no Python objects
+    except yaml.YAMLError:
+        return text
 
 
 def read_parameter_document(path: str | os.PathLike[str]) -> Any:

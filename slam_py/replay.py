@@ -13,6 +13,7 @@ from __future__ import annotations
 
 from collections import Counter
 import logging
+import math
 import os
 from pathlib import Path
 import sys
@@ -32,6 +33,7 @@ from slam_py.localize import start_mapper
 from slam_py.params import SlamParams
 
 _LOG = logging.getLogger(__name__)
+MAX_RESTART_WARNINGS = 3  # a recording whose clock restarts more often: the rest are counted
 OUTPUTS = ('map.pgm', 'map.yaml', 'map.png', 'trajectory.tum', 'posegraph.npz', 'report.json')
 
 
@@ -73,7 +75,9 @@ def replay(records: Iterable[LaserRecord], out_dir: str | os.PathLike[str], *,
     out = Path(out_dir)
     output_set = OutputSet(out, OUTPUTS)
     mapper = start_mapper(params)  # map_file_name: continue that map
-    first = last = None
+    last = None
+    recording = 0.0  # s of recording mapped: the stamps' forward steps (a restart adds none)
+    clock_restarts = 0
     read_seconds = []
     interrupted = False
     stopped: InputError | None = None
@@ -84,7 +88,18 @@ def replay(records: Iterable[LaserRecord], out_dir: str | os.PathLike[str], *,
         tick = time.perf_counter()
         for rec in iterator:
             read_seconds.append(time.perf_counter() - tick)
-            first = rec.stamp if first is None else first
+            if last is not None and rec.stamp < last - 1e-6:
+                # a recording's clock restarted (as the node does: ros/node.py _process)
+                clock_restarts += 1
+                if clock_restarts <= MAX_RESTART_WARNINGS:
+                    _LOG.warning('%s: time went backwards on the scans (%.3f s after %.3f s): '
+                                 'filter clock restarted%s', source or 'replay', rec.stamp,
+                                 last, '; further restarts are only counted (report.json '
+                                 'clock_restarts)' if clock_restarts == MAX_RESTART_WARNINGS
+                                 else '')
+                mapper.filter.restart_clock(rec.stamp)
+            elif last is not None and math.isfinite(rec.stamp - last):
+                recording += rec.stamp - last
             last = rec.stamp
             mapper.process_ranges(rec.ranges, rec.geometry, rec.odom_pose, rec.stamp,
                                   mount=rec.mount)
@@ -106,11 +121,14 @@ def replay(records: Iterable[LaserRecord], out_dir: str | os.PathLike[str], *,
     if interrupted and not mapper.stats['scans']:  # keep the previous set: nothing to add
         raise Interrupted(out, 'interrupted before the first scan: nothing written')
     processing = time.perf_counter() - started
+    for reason, n in sorted((reader_skips or {}).items()):
+        if n:
+            _LOG.warning('%s: %d scans skipped by the reader: %s', source or 'replay', n,
+                         reason)
     counts = _losses(source, message_counts, unreadable_lines)
     with output_set:
         report = _write_outputs(mapper, output_set.staging, source=source)
         wall = time.perf_counter() - started
-        recording = (last - first) if first is not None else 0.0
         skipped = {k[len('skipped_'):]: v for k, v in mapper.stats.items()
                    if k.startswith('skipped_')}
         skipped.update({k[len('rejected_'):]: v for k, v in mapper.stats.items()
@@ -141,6 +159,7 @@ def replay(records: Iterable[LaserRecord], out_dir: str | os.PathLike[str], *,
                        'process_accepted_scan': _summary(mapper.timing['process']),
                        'near_chains': _summary(mapper.timing['near_chains']),
                        'loop_search': _summary(mapper.timing['loop_search'])},
+            'clock_restarts': clock_restarts,
             'recording_s': recording,
             'processing_s': processing,
             'wall_s': wall,

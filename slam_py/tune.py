@@ -41,8 +41,7 @@ from slam_py.batch import Job, RowRecords, run_batch, spec_hash, STATUS_OK
 from slam_py.errors import InputError, os_problem, shown
 from slam_py.fileio.outputs import OutputSet, write_atomic, write_json
 from slam_py.params import (
-    load_parameter_file, load_params, make_params, ParameterError, SPEC_BY_NAME)
-import yaml
+    load_parameter_file, load_params, make_params, ParameterError, SPEC_BY_NAME, yaml_value)
 
 MEASURE_TASK = 'slam_py.tune:measure_task'
 MAX_RUNS = 10000
@@ -81,10 +80,7 @@ def parse_vary(texts: Iterable[str]) -> dict[str, list]:
             raise InputError('--vary', f'{name} is given twice; list all its values once')
         values = []
         for item in values_text.split(','):
-            try:
-                value = yaml.safe_load(item.strip()) if item.strip() else None
-            except yaml.YAMLError:
-                value = item.strip()
+            value = yaml_value(item.strip()) if item.strip() else None
             if spec.kind is str and value is not None:
                 value = item.strip()
             try:

@@ -189,6 +189,9 @@ REPLAY_CASES = {
                                ['/odom', 'nav_msgs/Odometry']),
     'a laser mount with NaN': (lambda t, r: [_nan_static_bag(t, r)], 2,
                                ['/tf_static', 'NaN']),
+    '--start-pose without a map': (
+        lambda t, r: [_bag(t, r[:5]), '--start-pose', '1', '2', '0'], 2,
+        ['--start-pose', 'give the map with --map']),
 }
 
 

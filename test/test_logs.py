@@ -47,6 +47,26 @@ def test_duke_and_mrpt_formats(tmp_path):
     assert record.geometry.angle_increment == pytest.approx(math.pi / 2, rel=1e-6)
 
 
+@pytest.mark.parametrize('name, bad', [
+    ('a.clf', 'FLASER 0 0 0 0 0 0 0 10.0 host 10.0'),
+    ('b.clf', 'FLASER 1 3.0 0 0 0 0 0 0 10.0 host 10.0'),
+    ('loop.log', 'Laser 1 3.0'),
+    ('x.laser2d.txt', 'LASER2D 10.5 1 3.141593 -1.570796 1 80.0 0.78 0.0 0.0 1.0 2.0 0.1 '
+                      '1.0 1'),
+])
+def test_a_scan_of_fewer_than_two_beams_is_an_unreadable_line(tmp_path, name, bad):
+    """0 or 1 beams cannot give the beams' angles: the line is counted, the rest read."""
+    good = {'a.clf': 'FLASER 3 1 2 3 0 0 0 0 0 0 {t} host {t}',
+            'b.clf': 'FLASER 3 1 2 3 0 0 0 0 0 0 {t} host {t}',
+            'loop.log': 'Odometry 1.0 2.0 0.5\nLaser 3 1.0 2.0 3.0',
+            'x.laser2d.txt': 'LASER2D {t} 3 3.141593 -1.570796 1 80.0 0.78 0.0 0.0 1.0 2.0 '
+                             '0.1 1.0 2.0 3.0 1 0 1'}[name]
+    path = tmp_path / name
+    path.write_text('\n'.join([good.format(t=1.0), bad, good.format(t=2.0)]) + '\n')
+    stats = LogStats()
+    assert len(list(read_log(path, stats))) == 2 and len(stats.bad_lines) == 1
+
+
 def test_unknown_format_is_refused(tmp_path):
     """A file that is no laser log is refused with its name."""
     path = tmp_path / 'notes.txt'

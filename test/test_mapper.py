@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 from slam_py.core.mapper import Mapper
-from slam_py.core.scan import REJECT_NO_VALID_BEAM
+from slam_py.core.scan import LaserMount, REJECT_NO_VALID_BEAM
 from slam_py.core.se2 import compose
 from slam_py.params import SlamParams
 from slam_py.sim.lidar import SCAN_360
@@ -143,6 +143,27 @@ def test_mapping_without_odometry():
     assert ate_rmse(mapper.poses(), seq.true_poses[taken]) < 0.05
     # The odometry slam_py makes is smooth scan-matched dead reckoning.
     assert ate_rmse(np.array(odometry), seq.true_poses[taken]) < 0.5
+
+
+def test_every_scan_is_mapped_or_counted_with_its_reason():
+    """Without odometry, scans too soon to track are counted; so is a NaN laser mount."""
+    seq = building_loop(SCAN_360)
+    mapper = Mapper(SlamParams())
+    geometry = geometry_of(seq.model)
+    accepted = 0
+    for i, ranges in enumerate(seq.ranges[:40]):
+        mount = LaserMount(np.nan, 0.0, 0.0) if i == 20 else LaserMount()
+        # 0.02 s apart: faster than minimum_time_interval, so tracking skips some
+        result = mapper.process_ranges(ranges, geometry, None, 0.02 * i, mount=mount)
+        accepted += result.accepted
+        assert result.accepted or result.reason
+    counted = sum(v for k, v in mapper.stats.items()
+                  if k.startswith(('skipped_', 'rejected_')))
+    assert mapper.stats['skipped_too_soon_to_track'] > 0
+    assert mapper.stats['rejected_laser_mount_not_finite'] == 1
+    assert accepted >= 2 and accepted + counted == 40
+    assert all(np.all(np.isfinite(node.pose)) for node in mapper.nodes)
+    assert mapper.occupancy_map() is not None
 
 
 def test_a_solve_moves_only_the_nodes_it_changed(loop_run):

@@ -261,10 +261,14 @@ def test_serialize_reset_and_deserialize(loop_session, tmp_path):
     assert len(slam.mapper.nodes) == nodes
     np.testing.assert_allclose(slam.mapper._anchor, [1.5, -2.0, 0.25])
     (tmp_path / 'bad.npz').write_bytes(b'garbage')
+    whole = (tmp_path / 'graph.npz').read_bytes()
+    (tmp_path / 'cut.npz').write_bytes(whole[:len(whole) // 2])  # a copy cut short
     before = slam.mapper
-    session.call(DeserializePoseGraph, '/slam_toolbox/deserialize_map', deserialize(
-        filename=str(tmp_path / 'bad'), match_type=deserialize.START_AT_FIRST_NODE))
-    assert slam.mapper is before  # the running session is untouched
+    for bad in ('bad', 'cut'):
+        for match_type in (deserialize.START_AT_FIRST_NODE, deserialize.START_AT_GIVEN_POSE):
+            session.call(DeserializePoseGraph, '/slam_toolbox/deserialize_map', deserialize(
+                filename=str(tmp_path / bad), match_type=match_type))
+            assert slam.mapper is before  # the running session is untouched
     reset = session.call(Reset, '/slam_toolbox/reset', Reset.Request())
     assert not slam._paused and len(slam.mapper.nodes) == 0
     session.call(DeserializePoseGraph, '/slam_toolbox/deserialize_map', deserialize(

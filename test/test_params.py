@@ -212,6 +212,21 @@ def test_wildcard_and_node_sections_merge():
     assert parse_parameter_document(qualified, node_name='/robot2/slam_toolbox') == {}
 
 
+def test_namespaces_may_nest_as_rcl_reads_them():
+    """`ns: {slam_toolbox: {ros__parameters: ...}}` is the section of /ns/slam_toolbox."""
+    document = yaml.safe_load('robot1:\n  slam_toolbox:\n    ros__parameters:\n'
+                              '      resolution: 0.2\n'
+                              '/robot2/:\n  /slam_toolbox:\n    ros__parameters:\n'
+                              '      resolution: 0.3\n')
+    assert parse_parameter_document(document, node_name='/robot1/slam_toolbox') == {
+        'resolution': 0.2}
+    assert parse_parameter_document(document, node_name='/robot2/slam_toolbox') == {
+        'resolution': 0.3}
+    assert parse_parameter_document(document, node_name='/slam_toolbox') == {}
+    with pytest.raises(ParameterError, match="section 'robot1/slam_toolbox/resolution' has no"):
+        parse_parameter_document(yaml.safe_load('robot1:\n  slam_toolbox:\n    resolution: 1\n'))
+
+
 def test_malformed_files_are_refused(tmp_path):
     """A file that is not a ROS parameter file, or not YAML, is refused with its name."""
     for text in ('just a string\n', 'slam_toolbox:\n  resolution: 0.1\n', 'a: [1, 2\n'):

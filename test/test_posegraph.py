@@ -100,6 +100,11 @@ def test_a_restored_mapper_gives_back_the_same_record(saved):
     (lambda a: a['poses'].__setitem__((1, 2), np.nan), 'poses'),
     (lambda a: a.update(edge_kinds=a['edge_kinds'][:-1]), 'edge kinds'),
     (lambda a: a.update(params=np.array('{not json')), 'params'),
+    (lambda a: a.update(edge_kinds=np.array(['bogus'] * len(a['edge_kinds']))), 'bogus'),
+    (lambda a: a['edge_covariances'].__setitem__(0, 0.0), 'positive definite'),
+    (lambda a: a['edge_covariances'].__setitem__(0, -np.eye(3)), 'positive definite'),
+    (lambda a: a['poses'].__setitem__((1, 0), 1e12), 'poses reach 1e\\+12 m'),
+    (lambda a: a['hits'].__setitem__((0, 1), 1e7), 'scan points further'),
 ])
 def test_a_damaged_file_is_refused(saved, tmp_path, damage, message):
     """Missing arrays, offsets that do not cut, bad node ids or numbers: GraphFileError."""
@@ -108,6 +113,21 @@ def test_a_damaged_file_is_refused(saved, tmp_path, damage, message):
     damage(arrays)
     np.savez_compressed(tmp_path / 'bad.npz', **arrays)
     with pytest.raises(GraphFileError, match=message):
+        read_pose_graph(tmp_path / 'bad.npz')
+
+
+@pytest.mark.parametrize('damage', ['truncated', 'flipped bytes'])
+def test_a_damaged_archive_is_refused(saved, tmp_path, damage):
+    """A file cut short or with bytes flipped (zip's own errors): GraphFileError, named."""
+    *_, path = saved
+    data = bytearray(path.read_bytes())
+    if damage == 'truncated':
+        data = data[:len(data) // 2]
+    else:
+        at = len(data) // 3
+        data[at:at + 2] = bytes(255 - b for b in data[at:at + 2])
+    (tmp_path / 'bad.npz').write_bytes(bytes(data))
+    with pytest.raises(GraphFileError, match='bad.npz: not a readable pose-graph file'):
         read_pose_graph(tmp_path / 'bad.npz')
 
 

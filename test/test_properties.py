@@ -13,15 +13,16 @@ from hypothesis import given, HealthCheck, settings, strategies as st
 import numpy as np
 from slam_py.core.mapper import Mapper
 from slam_py.core.scan import (
-    REJECT_BAD_INCREMENT, REJECT_BAD_LIMITS, REJECT_BEAM_COUNT, REJECT_NO_VALID_BEAM,
-    scan_to_points, ScanGeometry, ScanRejected)
+    REJECT_BAD_ANGLES, REJECT_BAD_INCREMENT, REJECT_BAD_LIMITS, REJECT_BEAM_COUNT,
+    REJECT_NO_VALID_BEAM, scan_to_points, ScanGeometry, ScanRejected)
 from slam_py.params import (
     make_params, ParameterError, parse_parameter_document, SlamParams, SPECS)
 import yaml
 
 SETTINGS = settings(max_examples=300, deadline=None, derandomize=True, database=None,
                     suppress_health_check=[HealthCheck.too_slow])
-REASONS = {REJECT_BAD_INCREMENT, REJECT_BAD_LIMITS, REJECT_BEAM_COUNT, REJECT_NO_VALID_BEAM}
+REASONS = {REJECT_BAD_ANGLES, REJECT_BAD_INCREMENT, REJECT_BAD_LIMITS, REJECT_BEAM_COUNT,
+           REJECT_NO_VALID_BEAM}
 
 scalars = (st.none() | st.booleans() | st.integers(-2**70, 2**70)
            | st.floats(allow_nan=True, allow_infinity=True) | st.text(max_size=300))

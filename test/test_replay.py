@@ -124,6 +124,22 @@ def test_bad_scans_and_stamps_are_skipped_and_counted(tmp_path, loop_records):
     assert report['scans_read'] == len(bad)
 
 
+def test_a_clock_restart_in_a_log_restarts_the_filter_with_a_warning(
+        tmp_path, loop_records, caplog):
+    """Stamps that start over mid-log (a text log's clock reset) map on, said and counted."""
+    _, records = loop_records
+    first, rest = records[:30], records[30:60]
+    restarted = first + [LaserRecord(r.stamp - rest[0].stamp, r.ranges, r.geometry, r.mount,
+                                     r.odom_pose) for r in rest]
+    report = replay(restarted, tmp_path, progress=False)
+    whole = replay(records[:60], tmp_path / 'whole', progress=False)
+    assert report['clock_restarts'] == 1 and whole['clock_restarts'] == 0
+    assert report['scans_accepted'] == whole['scans_accepted']
+    assert report['recording_s'] == pytest.approx(
+        whole['recording_s'] - (rest[0].stamp - first[-1].stamp))
+    assert any('time went backwards' in r.getMessage() for r in caplog.records)
+
+
 def test_interrupted_replay_still_writes(tmp_path, loop_records):
     """Ctrl-C during a replay leaves the map and trajectory of what was processed."""
     _, records = loop_records

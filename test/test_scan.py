@@ -54,12 +54,22 @@ def test_min_laser_range_and_beyond_max_laser_range():
     (ScanGeometry(0.0, 0.1, 0.1, 10.0, angle_max=1.0), [1.0] * 5, sc.REJECT_BEAM_COUNT),
     (ScanGeometry(0.0, 0.1, 0.1, 10.0), [np.nan, np.inf, 0.0], sc.REJECT_NO_VALID_BEAM),
     (ScanGeometry(0.0, 0.1, 5.0, 1.0), [1.0], sc.REJECT_BAD_LIMITS),
+    (ScanGeometry(math.nan, 0.1, 0.1, 10.0), [1.0] * 3, sc.REJECT_BAD_ANGLES),
+    (ScanGeometry(0.0, 0.1, 0.1, 10.0, angle_max=math.inf), [1.0] * 3, sc.REJECT_BAD_ANGLES),
 ])
 def test_rejected_scans_carry_their_reason(geometry, ranges, reason):
     """Unusable scans raise ScanRejected naming why."""
     with pytest.raises(ScanRejected) as err:
         scan_to_points(ranges, geometry)
     assert err.value.reason == reason and reason in str(err.value)
+
+
+@pytest.mark.parametrize('mount', [LaserMount(math.nan, 0.0, 0.0), LaserMount(0.0, 0.0, math.inf)])
+def test_a_laser_mount_that_is_not_finite_is_rejected(mount):
+    """A NaN or inf mount would put every point nowhere: the scan is rejected, named."""
+    with pytest.raises(ScanRejected, match='laser mount') as err:
+        scan_to_points([1.0] * 3, ScanGeometry(0.0, 0.1, 0.1, 10.0), mount=mount)
+    assert err.value.reason == sc.REJECT_BAD_MOUNT
 
 
 def test_off_by_one_beam_count_is_tolerated():

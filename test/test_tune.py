@@ -201,10 +201,11 @@ def test_vary_values_keep_their_types():
     """Values are read as a parameter file would give them, then checked by the contract."""
     varied = parse_vary(['do_loop_closing=true,false', 'scan_buffer_size=5,10',
                          'loop_search_maximum_distance=2,4.5',
-                         'ceres_loss_function=None,HuberLoss'])
+                         'ceres_loss_function=None,HuberLoss', 'resolution=1e-2,5E-2'])
     assert varied == {'do_loop_closing': [True, False], 'scan_buffer_size': [5, 10],
                       'loop_search_maximum_distance': [2.0, 4.5],
-                      'ceres_loss_function': ['None', 'HuberLoss']}
+                      'ceres_loss_function': ['None', 'HuberLoss'],
+                      'resolution': [0.01, 0.05]}
 
 
 def test_explain_names_the_gate_and_the_parameter(tmp_path, capsys):

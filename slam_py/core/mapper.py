@@ -35,7 +35,7 @@ from slam_py.core.scan import (
     convert_ranges, LaserMount, ScanGeometry, ScanPoints)
 from slam_py.core.se2 import (compose, inverse, pose_difference, relative, transform_points,
                               wrap_angle)
-from slam_py.fileio.posegraph import PoseGraphFile
+from slam_py.fileio.posegraph import GraphFileError, PoseGraphFile
 from slam_py.graph import EDGE_LINK, EDGE_LOOP, EDGE_SEQUENTIAL, PoseGraph
 from slam_py.params import SlamParams
 
@@ -326,6 +326,7 @@ class Mapper:
         if odom_pose is None:
             odom_pose, matched = self._track(scan, stamp, threshold)
             if odom_pose is None:
+                self.stats[f'skipped_{SKIP_NOT_TRACKED}'] += 1
                 return self._skipped(SKIP_NOT_TRACKED)
         odom_pose = np.asarray(odom_pose, dtype=float)
         tracked = odom_pose if matched is not None else None  # the odometry we made
@@ -1077,7 +1078,12 @@ class Mapper:
             mapper.graph.add_measured_edge(int(a), int(b), measurement, covariance, str(kind))
             mapper.adjacency[int(a)].add(int(b))
             mapper.adjacency[int(b)].add(int(a))
-        mapper.graph.update()
+        try:
+            mapper.graph.update()
+        except (RuntimeError, ValueError) as err:  # GTSAM: a graph that cannot be solved
+            mapper.close()
+            msg = f'the saved graph cannot be solved: {err}'
+            raise GraphFileError(msg) from err
         anchor = (mapper.nodes[0].pose if params.map_start_at_dock and mapper.nodes
                   else np.array(params.map_start_pose))
         mapper._anchor = anchor

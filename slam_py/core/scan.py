@@ -21,6 +21,8 @@ REJECT_BAD_INCREMENT = 'bad_angle_increment'
 REJECT_BEAM_COUNT = 'beam_count_mismatch'
 REJECT_NO_VALID_BEAM = 'no_valid_beam'
 REJECT_BAD_LIMITS = 'bad_range_limits'
+REJECT_BAD_ANGLES = 'bad_angle_limits'
+REJECT_BAD_MOUNT = 'laser_mount_not_finite'
 
 # Reasons a single beam is invalid, as counted in ScanPoints.invalid.
 BEAM_NAN = 'nan'
@@ -69,6 +71,10 @@ class ScanGeometry:
         inc = self.angle_increment
         if not math.isfinite(inc) or inc == 0.0:
             raise ScanRejected(REJECT_BAD_INCREMENT, f'angle_increment is {inc!r}')
+        if not math.isfinite(self.angle_min) or (self.angle_max is not None
+                                                 and not math.isfinite(self.angle_max)):
+            raise ScanRejected(REJECT_BAD_ANGLES,
+                               f'angle_min {self.angle_min!r}, angle_max {self.angle_max!r}')
         if not (math.isfinite(self.range_max) and self.range_max > 0.0
                 and math.isfinite(self.range_min) and self.range_min < self.range_max):
             raise ScanRejected(REJECT_BAD_LIMITS,
@@ -125,6 +131,9 @@ def scan_to_points(ranges, geometry: ScanGeometry, *, mount: LaserMount = LaserM
     from slam_py.core.kernels import scan_points
     ranges = np.asarray(ranges, dtype=np.float64).ravel()
     geometry.check(ranges.size)
+    if not all(math.isfinite(v) for v in (mount.x, mount.y, mount.yaw)):
+        raise ScanRejected(REJECT_BAD_MOUNT,
+                           f'laser mount x {mount.x!r}, y {mount.y!r}, yaw {mount.yaw!r}')
     use_range = min(max_laser_range, geometry.range_max)
     angles = geometry.beam_angles(ranges.size)
     if mount.upside_down:
@@ -155,6 +164,9 @@ def convert_ranges(ranges, geometry: ScanGeometry, odom_pose, stamp: float, para
     rejected_<reason>). Every scan is counted in stats['scans'], its invalid beams in
     stats['invalid_beams'].
     """
+    if odom_pose is not None and np.shape(odom_pose) != (3,):
+        msg = f'odom_pose must be (x, y, theta), not of shape {np.shape(odom_pose)}'
+        raise ValueError(msg)
     stats['scans'] += 1
     if not np.isfinite(stamp) or (odom_pose is not None and not np.all(np.isfinite(odom_pose))):
         stats[f'skipped_{SKIP_NOT_FINITE}'] += 1

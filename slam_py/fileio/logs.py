@@ -55,6 +55,14 @@ class LogStats:
         self.bad_lines.append(number)
 
 
+def _beam_count(field: str) -> int:
+    """Return a line's beam count; fewer than 2 beams cannot say where the beams point."""
+    n = int(field)
+    if n < 2:
+        raise ValueError(f'{n} beams (a scan needs at least 2)')
+    return n
+
+
 def _half_circle(n: int, range_max: float) -> ScanGeometry:
     """Return a 180 degree scan from -90 deg: n odd spans it end to end, n even in n steps."""
     inc = math.pi / (n - 1) if n % 2 else math.pi / n
@@ -62,7 +70,7 @@ def _half_circle(n: int, range_max: float) -> ScanGeometry:
 
 
 def _flaser(fields: list[str]) -> LaserRecord:
-    n = int(fields[1])
+    n = _beam_count(fields[1])
     ranges = np.array(fields[2:2 + n], dtype=float)
     laser = np.array(fields[2 + n:5 + n], dtype=float)
     odom = np.array(fields[5 + n:8 + n], dtype=float)
@@ -74,7 +82,7 @@ def _flaser(fields: list[str]) -> LaserRecord:
 
 def _robotlaser1(fields: list[str]) -> LaserRecord:
     start, fov, res, max_range = (float(v) for v in fields[2:6])
-    n = int(fields[8])
+    n = _beam_count(fields[8])
     ranges = np.array(fields[9:9 + n], dtype=float)
     k = 9 + n
     k += 1 + int(fields[k])  # remissions
@@ -141,7 +149,7 @@ def read_duke(path: str | os.PathLike[str], *, period: float = 1.0,
         if fields[0] == 'Odometry':
             state['odom'] = np.array(fields[1:4], dtype=float)
             return None
-        n = int(fields[1])
+        n = _beam_count(fields[1])
         ranges = np.array(fields[2:2 + n], dtype=float)
         if len(ranges) != n:
             raise ValueError(f'{len(ranges)} of {n} ranges')
@@ -156,7 +164,7 @@ def read_duke(path: str | os.PathLike[str], *, period: float = 1.0,
 
 def _laser2d(fields: list[str]) -> LaserRecord:
     stamp = float(fields[1])
-    n = int(fields[2])
+    n = _beam_count(fields[2])
     aperture, angle_min = float(fields[3]), float(fields[4])
     right_to_left = fields[5] == '1'
     max_range = float(fields[6])

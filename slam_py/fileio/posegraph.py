@@ -15,6 +15,10 @@ read with allow_pickle=False, so nothing is ever unpickled:
   edge_measurements (E, 3) b seen from a; edge_covariances (E, 3, 3) in a's frame
 
 A file is validated entirely before anything uses it: a bad one raises GraphFileError.
+Besides shapes and finite numbers that means poses within MAX_POSITION of the origin, scan
+points within MAX_REACH of their base (no map could hold more; GTSAM cannot solve poses of
+1e12 m), edge kinds that slam_py writes, and covariances that are symmetric and positive
+definite (GTSAM refuses the others only when it solves).
 """
 
 from __future__ import annotations
@@ -24,6 +28,7 @@ import io
 import json
 import os
 from pathlib import Path
+import zipfile
 import zlib
 
 import numpy as np
@@ -32,6 +37,9 @@ from slam_py.errors import InputError
 from slam_py.fileio.outputs import write_atomic
 
 GRAPH_FORMAT = 'slam_py.posegraph.v1'
+EDGE_KINDS = ('sequential', 'link', 'loop')  # graph.EDGE_SEQUENTIAL, EDGE_LINK, EDGE_LOOP
+MAX_POSITION = 1e5  # m: poses further from the origin than this are not a map's
+MAX_REACH = 1e4  # m: scan points further than this from their base are not a laser's
 _KEYS = ('format', 'params', 'stamps', 'poses', 'odom_poses', 'origins', 'hit_offsets', 'hits',
          'free_offsets', 'free_ends', 'edge_nodes', 'edge_kinds', 'edge_measurements',
          'edge_covariances')
@@ -46,6 +54,15 @@ def _shape_ok(array: np.ndarray, shape: tuple) -> bool:
     return (array.ndim == len(shape)
             and all(want is None or got == want for got, want in zip(array.shape, shape))
             and np.issubdtype(array.dtype, np.number) and bool(np.all(np.isfinite(array))))
+
+
+def _positive_definite(covariances: np.ndarray) -> bool:
+    """Return whether every (3, 3) matrix is symmetric (to rounding) and positive definite."""
+    symmetric = 0.5 * (covariances + covariances.transpose(0, 2, 1))
+    scale = np.abs(covariances).max(axis=(1, 2), keepdims=True)
+    if np.any(np.abs(covariances - symmetric) > 1e-6 * scale):
+        return False
+    return bool(np.all(np.linalg.eigvalsh(symmetric) > 0.0))
 
 
 def _split(points: np.ndarray, offsets: np.ndarray, n: int, name: str) -> tuple:
@@ -107,17 +124,31 @@ class PoseGraphFile:
         for name, (array, shape) in arrays.items():
             if not isinstance(array, np.ndarray) or not _shape_ok(array, shape):
                 return f'{name} is not {shape} of finite numbers'
+        for name, array, limit in (('poses', self.poses, MAX_POSITION),
+                                   ('odom_poses', self.odom_poses, MAX_POSITION),
+                                   ('origins', self.origins, MAX_REACH),
+                                   ('edge_measurements', self.edge_measurements,
+                                    2 * MAX_POSITION)):
+            if len(array) and np.abs(array[:, :2]).max() > limit:
+                return f'{name} reach {np.abs(array[:, :2]).max():.3g} m (at most {limit:g})'
+        if e and not _positive_definite(self.edge_covariances):
+            return 'edge_covariances that are not symmetric and positive definite'
         if len(self.hits) != n or len(self.free_ends) != n:
             return f'{len(self.hits)} hit and {len(self.free_ends)} free-end sets for {n} nodes'
         if not all(_shape_ok(h, (None, 2)) and len(h) for h in self.hits):
             return 'a node has no hits, or hits that are not (K, 2) finite numbers'
         if not all(_shape_ok(f, (None, 2)) for f in self.free_ends):
             return 'free ends that are not (K, 2) finite numbers'
+        if any(len(p) and np.abs(p).max() > MAX_REACH for p in self.hits + self.free_ends):
+            return f'scan points further than {MAX_REACH:g} m from their base'
         if not np.issubdtype(self.edge_nodes.dtype, np.integer) or (
                 e and (self.edge_nodes.min() < 0 or self.edge_nodes.max() >= n)):
             return f'edge_nodes name nodes outside 0..{n - 1}'
         if len(self.edge_kinds) != e or not all(isinstance(k, str) for k in self.edge_kinds):
             return f'{len(self.edge_kinds)} edge kinds for {e} edges'
+        unknown = sorted(set(self.edge_kinds) - set(EDGE_KINDS))
+        if unknown:
+            return f'edge kinds {unknown[:3]} (known: {", ".join(EDGE_KINDS)})'
         if not isinstance(self.params, dict):
             return 'params is not a mapping'
         return None
@@ -175,7 +206,7 @@ class PoseGraphFile:
         try:
             with np.load(path, allow_pickle=False) as data:
                 arrays = {k: data[k] for k in data.files}
-        except (OSError, ValueError, EOFError, zlib.error) as err:
+        except (OSError, ValueError, EOFError, zlib.error, zipfile.BadZipFile) as err:
             msg = f'{path}: not a readable pose-graph file: {err}'
             raise GraphFileError(msg) from err
         try:
