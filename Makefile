@@ -4,7 +4,6 @@ SHELL := /bin/bash
 VENV := .venv
 PY := $(VENV)/bin/python
 ISOLATED := tools/isolated.sh
-export NUMBA_CACHE_DIR := $(CURDIR)/.cache/numba
 
 .PHONY: setup demo test lint bench lock clean
 
@@ -43,3 +42,4 @@ lock: setup
 
 clean:
 	rm -rf $(VENV) .cache build install log slam_py_demo
+	find slam_py -name "*.nb[ic]" -delete

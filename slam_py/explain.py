@@ -206,8 +206,12 @@ def explain(report: dict, folder: Path | None = None, *, shown: int = SHOWN_PER_
             passes.append(value)
             if len(passes) <= shown:
                 chain = cand.get('chain') or [0]
-                through = (f'{parameter} {how} {value:.4g}' if value is not None
-                           else 'no value of it')
+                if value is not None:
+                    through = f'{parameter} {how} {value:.4g}'
+                elif gate == REJECT_PAIR:  # the pair's own match is not in the report
+                    through = 'a larger value (how large is not in the report)'
+                else:
+                    through = 'no value of it'
                 lines.append(f'  node {cand.get("node_id")} with chain {chain[0]}-{chain[-1]}:'
                              f' {measured}; passes with {through}')
         if len(ids) > shown:
@@ -242,16 +246,22 @@ def _suggestion(gate: str, parameter: str, values: list[float], count: int) -> s
                     'set loop_verification: false (Karto gates only)')
         return f'no value of {parameter} lets these through'
     values = sorted(values)
+    one = f'{values[0]:.3g}' == f'{values[-1]:.3g}'  # a single value lets them all through
+    them = 'it' if len(values) == 1 else f'all {len(values)}'
     if gate in (REJECT_COARSE_RESPONSE, REJECT_FINE_RESPONSE):
         best, all_ = values[-1], values[0]
         word = 'below' if gate == REJECT_COARSE_RESPONSE else 'at most'
-        text = (f'{parameter} {word} {best:.3g} lets the best through, {word} {all_:.3g} '
+        text = (f'{parameter} {word} {all_:.3g} lets {them} through' if one else
+                f'{parameter} {word} {best:.3g} lets the best through, {word} {all_:.3g} '
                 f'all {len(values)}')
     elif gate == REJECT_INCONSISTENT:
-        text = (f'raising loop_consistency_distance (or _angle) by {values[0]:.3g} lets one '
+        text = (f'raising loop_consistency_distance (or _angle) by {values[0]:.3g} lets '
+                f'{them} through' if one else
+                f'raising loop_consistency_distance (or _angle) by {values[0]:.3g} lets one '
                 f'through, by {values[-1]:.3g} all {len(values)}')
     else:
-        text = (f'{parameter} above {values[0]:.3g} lets one through, above '
+        text = (f'{parameter} above {values[0]:.3g} lets {them} through' if one else
+                f'{parameter} above {values[0]:.3g} lets one through, above '
                 f'{values[-1]:.3g} all {len(values)}')
     if len(values) < count:
         text += f' ({count - len(values)} pass with no value)'

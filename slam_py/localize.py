@@ -38,12 +38,14 @@ def start_mapper(params: SlamParams) -> Mapper:
     """Return a new Mapper, or one continuing map_file_name by the start-pose rule."""
     if not params.map_file_name:
         return Mapper(params)
-    record = read_pose_graph(graph_file(params.map_file_name))
+    path = graph_file(params.map_file_name)
+    record = read_pose_graph(path)
     pose, messages = start_pose(params, localization=False)
     for level, text in messages:
         _LOG.log(level, '%s', text)
     return Mapper.from_pose_graph(record, params.replace(
-        map_start_at_dock=False, map_start_pose=tuple(float(v) for v in pose)))
+        map_start_at_dock=False, map_start_pose=tuple(float(v) for v in pose)),
+        source=str(path))
 
 
 def open_localizer(params: SlamParams) -> Localizer:
@@ -68,19 +70,18 @@ def localize_replay(records: Iterable[LaserRecord], out_dir: str | os.PathLike[s
     The same arguments as replay.replay, whose place it takes in mode localization; the
     outputs are written as one set (fileio.outputs.OutputSet), as the replay's are.
     """
-    from slam_py.replay import _losses, _progress  # here: replay imports this module
+    from slam_py.replay import _losses, _progress, RecordingClock  # replay imports this module
     localizer = open_localizer(params)
     out = Path(out_dir)
     output_set = OutputSet(out, LOCALIZATION_OUTPUTS)
     per_scan = []
-    first = last = None
+    clock = RecordingClock(source)
     interrupted = False
     records, bar = _progress(records, total, progress)
     started = time.perf_counter()
     try:
         for rec in records:
-            first = rec.stamp if first is None else first
-            last = rec.stamp
+            clock.step(rec.stamp, localizer)
             tick = time.perf_counter()
             result = localizer.process_ranges(rec.ranges, rec.geometry, rec.odom_pose,
                                               rec.stamp, mount=rec.mount)
@@ -98,14 +99,14 @@ def localize_replay(records: Iterable[LaserRecord], out_dir: str | os.PathLike[s
     counts = _losses(source, message_counts, unreadable_lines)
     with output_set:
         report = _localization_report(localizer, output_set.staging, params, source,
-                                      interrupted, reader_skips, per_scan, first, last, wall)
+                                      interrupted, reader_skips, per_scan, clock, wall)
         report.update(counts)
         write_json(output_set.staging / 'report.json', report)
     return report
 
 
 def _localization_report(localizer, out: Path, params: SlamParams, source: str,
-                         interrupted: bool, reader_skips, per_scan, first, last,
+                         interrupted: bool, reader_skips, per_scan, clock,
                          wall: float) -> dict:
     """Write the trajectory and picture into out; return the report (not yet written)."""
     from slam_py.replay import _summary  # here: replay imports this module
@@ -116,7 +117,6 @@ def _localization_report(localizer, out: Path, params: SlamParams, source: str,
     outputs['map_png'] = png.name
     stats = localizer.stats
     events = [e for e in localizer.events if e['event'] != 'initial_pose']
-    recording = (last - first) if first is not None else 0.0
     report = {
         'mode': 'localization',
         'source': source,
@@ -140,8 +140,9 @@ def _localization_report(localizer, out: Path, params: SlamParams, source: str,
                    'recovery_found': _summary(localizer.timing['recovery']),
                    'recovery_failed': _summary(localizer.timing['recovery_failed'])},
         'scans': per_scan,
-        'recording_s': recording,
+        'clock_restarts': clock.restarts,
+        'recording_s': clock.recording,
         'wall_s': wall,
-        'real_time_factor': recording / wall if wall > 0 else None,
+        'real_time_factor': clock.recording / wall if wall > 0 else None,
     }
     return report

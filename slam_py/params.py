@@ -583,7 +583,8 @@ def _sections(document: dict, source: str, prefix: str = '', depth: int = 0):
         name = f"{prefix.rstrip('/')}/{str(key).strip('/')}" if prefix else str(key)
         if isinstance(section, dict) and 'ros__parameters' in section:
             yield name, section
-        elif isinstance(section, dict) and section and depth < MAX_NESTING:
+        elif (isinstance(section, dict) and section and depth < MAX_NESTING
+              and all(isinstance(v, dict) for v in section.values())):
             yield from _sections(section, source, name, depth + 1)
         else:
             msg = f'{source}: section {shown(name)} has no ros__parameters mapping'

@@ -75,9 +75,7 @@ def replay(records: Iterable[LaserRecord], out_dir: str | os.PathLike[str], *,
     out = Path(out_dir)
     output_set = OutputSet(out, OUTPUTS)
     mapper = start_mapper(params)  # map_file_name: continue that map
-    last = None
-    recording = 0.0  # s of recording mapped: the stamps' forward steps (a restart adds none)
-    clock_restarts = 0
+    clock = RecordingClock(source)
     read_seconds = []
     interrupted = False
     stopped: InputError | None = None
@@ -88,19 +86,7 @@ def replay(records: Iterable[LaserRecord], out_dir: str | os.PathLike[str], *,
         tick = time.perf_counter()
         for rec in iterator:
             read_seconds.append(time.perf_counter() - tick)
-            if last is not None and rec.stamp < last - 1e-6:
-                # a recording's clock restarted (as the node does: ros/node.py _process)
-                clock_restarts += 1
-                if clock_restarts <= MAX_RESTART_WARNINGS:
-                    _LOG.warning('%s: time went backwards on the scans (%.3f s after %.3f s): '
-                                 'filter clock restarted%s', source or 'replay', rec.stamp,
-                                 last, '; further restarts are only counted (report.json '
-                                 'clock_restarts)' if clock_restarts == MAX_RESTART_WARNINGS
-                                 else '')
-                mapper.filter.restart_clock(rec.stamp)
-            elif last is not None and math.isfinite(rec.stamp - last):
-                recording += rec.stamp - last
-            last = rec.stamp
+            clock.step(rec.stamp, mapper)
             mapper.process_ranges(rec.ranges, rec.geometry, rec.odom_pose, rec.stamp,
                                   mount=rec.mount)
             freeze(len(mapper.nodes))
@@ -159,11 +145,11 @@ def replay(records: Iterable[LaserRecord], out_dir: str | os.PathLike[str], *,
                        'process_accepted_scan': _summary(mapper.timing['process']),
                        'near_chains': _summary(mapper.timing['near_chains']),
                        'loop_search': _summary(mapper.timing['loop_search'])},
-            'clock_restarts': clock_restarts,
-            'recording_s': recording,
+            'clock_restarts': clock.restarts,
+            'recording_s': clock.recording,
             'processing_s': processing,
             'wall_s': wall,
-            'real_time_factor': recording / wall if wall > 0 else None,
+            'real_time_factor': clock.recording / wall if wall > 0 else None,
         })
         write_json(output_set.staging / 'report.json', report)
     if stopped is not None:
@@ -173,6 +159,39 @@ def replay(records: Iterable[LaserRecord], out_dir: str | os.PathLike[str], *,
     if on_done is not None:
         on_done(mapper, report)
     return report
+
+
+class RecordingClock:
+    """
+    The stamps of a replay: the seconds of recording they span, and restarts of its clock.
+
+    Stamps that go backwards mean the recording's clock restarted: the target (a Mapper or
+    a Localizer) measures from the new stamp (restart_clock), as the node does
+    (ros/node.py _process), with a warning for the first MAX_RESTART_WARNINGS. NaN and inf
+    stamps (skipped and counted by the target) are passed over.
+    """
+
+    def __init__(self, source: str) -> None:
+        self.source = source or 'replay'
+        self.last: float | None = None
+        self.recording = 0.0  # s: the forward steps (a restart adds none)
+        self.restarts = 0
+
+    def step(self, stamp: float, target) -> None:
+        """Take the next scan's stamp; restart the target's clock if time went backwards."""
+        if not math.isfinite(stamp):
+            return
+        if self.last is not None and stamp < self.last - 1e-6:
+            self.restarts += 1
+            if self.restarts <= MAX_RESTART_WARNINGS:
+                _LOG.warning('%s: time went backwards on the scans (%.3f s after %.3f s): '
+                             'filter clock restarted%s', self.source, stamp, self.last,
+                             '; further restarts are only counted (report.json '
+                             'clock_restarts)' if self.restarts == MAX_RESTART_WARNINGS else '')
+            target.restart_clock(stamp)
+        elif self.last is not None:
+            self.recording += stamp - self.last
+        self.last = stamp
 
 
 def _losses(source: str, message_counts, unreadable_lines) -> dict:

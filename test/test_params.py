@@ -223,7 +223,7 @@ def test_namespaces_may_nest_as_rcl_reads_them():
     assert parse_parameter_document(document, node_name='/robot2/slam_toolbox') == {
         'resolution': 0.3}
     assert parse_parameter_document(document, node_name='/slam_toolbox') == {}
-    with pytest.raises(ParameterError, match="section 'robot1/slam_toolbox/resolution' has no"):
+    with pytest.raises(ParameterError, match="section 'robot1/slam_toolbox' has no"):
         parse_parameter_document(yaml.safe_load('robot1:\n  slam_toolbox:\n    resolution: 1\n'))
 
 

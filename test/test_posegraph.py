@@ -5,7 +5,8 @@ import json
 import numpy as np
 import pytest
 from slam_py.core.mapper import Mapper
-from slam_py.fileio.posegraph import GraphFileError, read_pose_graph, write_pose_graph
+from slam_py.fileio.posegraph import (
+    GraphFileError, PoseGraphFile, read_pose_graph, write_pose_graph)
 from slam_py.params import SlamParams
 from slam_py.sim.lidar import SCAN_360
 from slam_py.sim.scenarios import building_loop, geometry_of
@@ -101,8 +102,8 @@ def test_a_restored_mapper_gives_back_the_same_record(saved):
     (lambda a: a.update(edge_kinds=a['edge_kinds'][:-1]), 'edge kinds'),
     (lambda a: a.update(params=np.array('{not json')), 'params'),
     (lambda a: a.update(edge_kinds=np.array(['bogus'] * len(a['edge_kinds']))), 'bogus'),
-    (lambda a: a['edge_covariances'].__setitem__(0, 0.0), 'positive definite'),
-    (lambda a: a['edge_covariances'].__setitem__(0, -np.eye(3)), 'positive definite'),
+    (lambda a: a['edge_covariances'].__setitem__(0, 0.0), 'semi-definite'),
+    (lambda a: a['edge_covariances'].__setitem__(0, -np.eye(3)), 'semi-definite'),
     (lambda a: a['poses'].__setitem__((1, 0), 1e12), 'poses reach 1e\\+12 m'),
     (lambda a: a['hits'].__setitem__((0, 1), 1e7), 'scan points further'),
 ])
@@ -114,6 +115,22 @@ def test_a_damaged_file_is_refused(saved, tmp_path, damage, message):
     np.savez_compressed(tmp_path / 'bad.npz', **arrays)
     with pytest.raises(GraphFileError, match=message):
         read_pose_graph(tmp_path / 'bad.npz')
+
+
+def test_maps_far_from_the_origin_and_singular_covariances_save_and_load(saved, tmp_path):
+    """UTM-sized poses and odometry, and Karto's singular positional covariance, are valid."""
+    *_, path = saved
+    arrays = read_pose_graph(path).arrays()
+    arrays['poses'][:, :2] += (4.5e5, 5.2e6)  # UTM easting, northing
+    arrays['odom_poses'][:, 0] += 2e8  # odometry is never solved: any finite value
+    singular = np.array([[1.0, 1.0, 0.0], [1.0, 1.0, 0.0], [0.0, 0.0, 0.1]]) * 1e-4
+    arrays['edge_covariances'][0] = singular  # responses on a diagonal line: rank 2
+    record = PoseGraphFile.from_arrays(arrays)
+    write_pose_graph(tmp_path / 'far.npz', record)
+    back = read_pose_graph(tmp_path / 'far.npz')
+    np.testing.assert_array_equal(back.poses, arrays['poses'])
+    restored = Mapper.from_pose_graph(back, SlamParams())
+    assert np.all(np.isfinite(restored.poses()))
 
 
 @pytest.mark.parametrize('damage', ['truncated', 'flipped bytes'])

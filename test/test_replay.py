@@ -138,6 +138,13 @@ def test_a_clock_restart_in_a_log_restarts_the_filter_with_a_warning(
     assert report['recording_s'] == pytest.approx(
         whole['recording_s'] - (rest[0].stamp - first[-1].stamp))
     assert any('time went backwards' in r.getMessage() for r in caplog.records)
+    # without odometry the tracker starts over too (it compares stamps with the last one)
+    without = SlamParams(use_odometry=False)
+    report, whole = (replay([LaserRecord(r.stamp, r.ranges, r.geometry, r.mount, None)
+                             for r in run], tmp_path / name, progress=False, params=without)
+                     for run, name in ((restarted, 'no_odom'), (records[:60], 'whole_no_odom')))
+    assert report['clock_restarts'] == 1
+    assert report['scans_accepted'] >= whole['scans_accepted'] - 1 >= 8
 
 
 def test_interrupted_replay_still_writes(tmp_path, loop_records):

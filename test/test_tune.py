@@ -246,6 +246,18 @@ def test_explain_reads_the_values_the_gates_read():
                for line in lines), lines
 
 
+def test_explain_says_once_a_value_that_lets_all_through():
+    """One value for all the refused (or one refused): said once, not 'one ... all 1'."""
+    gate = {'accepted': False, 'rejected_by': 'coarse_response', 'node_id': 9, 'chain': [1, 4],
+            'coarse_response': 0.3, 'min_coarse_response': 0.35}
+    lines = explain({'loop_closures': {'candidates': [gate]}})
+    assert any(line.strip() == 'loop_match_minimum_response_coarse below 0.3 lets it through'
+               for line in lines), lines
+    lines = explain({'loop_closures': {'candidates': [gate, dict(gate, node_id=10)]}})
+    assert any(line.strip() == 'loop_match_minimum_response_coarse below 0.3 lets all 2 '
+               'through' for line in lines), lines
+
+
 def test_explain_names_the_window_check_and_what_it_measured():
     """A beyond_window refusal says where the wider view landed and how to switch it off."""
     cand = {'accepted': False, 'rejected_by': 'beyond_window', 'node_id': 7, 'chain': [1, 3],

@@ -216,6 +216,10 @@ class Localizer:
 
     # -- the scan path -----------------------------------------------------------------------
 
+    def restart_clock(self, stamp: float) -> None:
+        """Time went backwards (a recording restarted): the filter measures from stamp."""
+        self.filter.restart_clock(stamp)
+
     def process_ranges(self, ranges, geometry: ScanGeometry, odom_pose: np.ndarray | None,
                        stamp: float, *, mount: LaserMount = LaserMount()) -> LocalizationResult:
         """Convert raw ranges and localize them (Mapper.process_ranges' contract)."""

@@ -409,6 +409,18 @@ class Mapper:
         self.stats['accepted'] += 1
         return node, closures
 
+    def restart_clock(self, stamp: float) -> None:
+        """
+        Time went backwards (a recording restarted): measure from stamp, as the filter does.
+
+        Without odometry the tracker also starts over from the last tracked pose, at rest
+        (a velocity across the restart would be meaningless).
+        """
+        self.filter.restart_clock(stamp)
+        if self.nodes:
+            pose = self._tracked[-1][1] if self._tracked else self.nodes[-1].pose
+            self._tracked = [(stamp - min(self.params.minimum_time_interval, 0.1), pose)]
+
     def _track(self, scan: ScanPoints, stamp: float, threshold: float):
         """Without odometry: predict at constant velocity, match, return the odometry pose."""
         if not self.nodes:
@@ -1056,12 +1068,14 @@ class Mapper:
     # -- restoring a saved graph -----------------------------------------------------------
 
     @classmethod
-    def from_pose_graph(cls, record: PoseGraphFile, params: SlamParams, **options) -> Mapper:
+    def from_pose_graph(cls, record: PoseGraphFile, params: SlamParams, *, source: str = '',
+                        **options) -> Mapper:
         """
         Rebuild a Mapper from a saved pose graph (fileio.posegraph.PoseGraphFile).
 
         Mapping continues from the first node (map_start_at_dock) or from map_start_pose:
         the next scan is placed there and matched against the saved scans nearest to it.
+        A graph GTSAM cannot solve raises GraphFileError, naming source (the file).
         """
         mapper = cls(params, **options)
         for i, stamp in enumerate(record.stamps):
@@ -1082,7 +1096,7 @@ class Mapper:
             mapper.graph.update()
         except (RuntimeError, ValueError) as err:  # GTSAM: a graph that cannot be solved
             mapper.close()
-            msg = f'the saved graph cannot be solved: {err}'
+            msg = f"{source or 'the saved graph'}: cannot be solved: {err}"
             raise GraphFileError(msg) from err
         anchor = (mapper.nodes[0].pose if params.map_start_at_dock and mapper.nodes
                   else np.array(params.map_start_pose))

@@ -15,10 +15,12 @@ read with allow_pickle=False, so nothing is ever unpickled:
   edge_measurements (E, 3) b seen from a; edge_covariances (E, 3, 3) in a's frame
 
 A file is validated entirely before anything uses it: a bad one raises GraphFileError.
-Besides shapes and finite numbers that means poses within MAX_POSITION of the origin, scan
-points within MAX_REACH of their base (no map could hold more; GTSAM cannot solve poses of
-1e12 m), edge kinds that slam_py writes, and covariances that are symmetric and positive
-definite (GTSAM refuses the others only when it solves).
+Besides shapes and finite numbers that means edge kinds that slam_py writes, and, for a
+file read (from_arrays), poses and edges within MAX_POSITION of the origin (GTSAM cannot
+solve poses of 1e12 m; a map in UTM coordinates is at 1e7), scan points within MAX_REACH of
+their base, and covariances that are symmetric and positive semi-definite, not zero (as the
+graph takes them: graph._noise adds 1e-9 to the diagonal; GTSAM refuses the others only
+when it solves).
 """
 
 from __future__ import annotations
@@ -38,7 +40,7 @@ from slam_py.fileio.outputs import write_atomic
 
 GRAPH_FORMAT = 'slam_py.posegraph.v1'
 EDGE_KINDS = ('sequential', 'link', 'loop')  # graph.EDGE_SEQUENTIAL, EDGE_LINK, EDGE_LOOP
-MAX_POSITION = 1e5  # m: poses further from the origin than this are not a map's
+MAX_POSITION = 1e8  # m: poses further from the origin than this are not a map's
 MAX_REACH = 1e4  # m: scan points further than this from their base are not a laser's
 _KEYS = ('format', 'params', 'stamps', 'poses', 'odom_poses', 'origins', 'hit_offsets', 'hits',
          'free_offsets', 'free_ends', 'edge_nodes', 'edge_kinds', 'edge_measurements',
@@ -56,13 +58,20 @@ def _shape_ok(array: np.ndarray, shape: tuple) -> bool:
             and np.issubdtype(array.dtype, np.number) and bool(np.all(np.isfinite(array))))
 
 
-def _positive_definite(covariances: np.ndarray) -> bool:
-    """Return whether every (3, 3) matrix is symmetric (to rounding) and positive definite."""
+def _semi_definite(covariances: np.ndarray) -> bool:
+    """
+    Return whether every (3, 3) matrix is symmetric (to rounding), semi-definite and not 0.
+
+    Karto's positional covariance is singular where the responses near the best lie on a
+    line; the graph adds 1e-9 to the diagonal (graph._noise), so such a matrix is valid.
+    """
     symmetric = 0.5 * (covariances + covariances.transpose(0, 2, 1))
-    scale = np.abs(covariances).max(axis=(1, 2), keepdims=True)
-    if np.any(np.abs(covariances - symmetric) > 1e-6 * scale):
+    scale = np.abs(covariances).max(axis=(1, 2))
+    if np.any(scale <= 0.0):
         return False
-    return bool(np.all(np.linalg.eigvalsh(symmetric) > 0.0))
+    if np.any(np.abs(covariances - symmetric).max(axis=(1, 2)) > 1e-6 * scale):
+        return False
+    return bool(np.all(np.linalg.eigvalsh(symmetric).min(axis=1) >= -1e-9 * scale))
 
 
 def _split(points: np.ndarray, offsets: np.ndarray, n: int, name: str) -> tuple:
@@ -113,6 +122,19 @@ class PoseGraphFile:
     def __len__(self) -> int:
         return len(self.stamps)
 
+    def _implausible(self) -> str | None:
+        """Return what no map slam_py saves holds (a damaged or forged file), or None."""
+        for name, array, limit in (('poses', self.poses, MAX_POSITION),
+                                   ('edge_measurements', self.edge_measurements, MAX_POSITION),
+                                   ('origins', self.origins, MAX_REACH)):
+            if len(array) and np.abs(array[:, :2]).max() > limit:
+                return f'{name} reach {np.abs(array[:, :2]).max():.3g} m (at most {limit:g})'
+        if any(len(p) and np.abs(p).max() > MAX_REACH for p in self.hits + self.free_ends):
+            return f'scan points further than {MAX_REACH:g} m from their base'
+        if len(self.edge_covariances) and not _semi_definite(self.edge_covariances):
+            return 'edge_covariances that are not symmetric positive semi-definite and non-zero'
+        return None
+
     def _problem(self) -> str | None:
         """Return what is wrong with the record, or None."""
         n, e = len(self.stamps), len(self.edge_nodes)
@@ -124,23 +146,12 @@ class PoseGraphFile:
         for name, (array, shape) in arrays.items():
             if not isinstance(array, np.ndarray) or not _shape_ok(array, shape):
                 return f'{name} is not {shape} of finite numbers'
-        for name, array, limit in (('poses', self.poses, MAX_POSITION),
-                                   ('odom_poses', self.odom_poses, MAX_POSITION),
-                                   ('origins', self.origins, MAX_REACH),
-                                   ('edge_measurements', self.edge_measurements,
-                                    2 * MAX_POSITION)):
-            if len(array) and np.abs(array[:, :2]).max() > limit:
-                return f'{name} reach {np.abs(array[:, :2]).max():.3g} m (at most {limit:g})'
-        if e and not _positive_definite(self.edge_covariances):
-            return 'edge_covariances that are not symmetric and positive definite'
         if len(self.hits) != n or len(self.free_ends) != n:
             return f'{len(self.hits)} hit and {len(self.free_ends)} free-end sets for {n} nodes'
         if not all(_shape_ok(h, (None, 2)) and len(h) for h in self.hits):
             return 'a node has no hits, or hits that are not (K, 2) finite numbers'
         if not all(_shape_ok(f, (None, 2)) for f in self.free_ends):
             return 'free ends that are not (K, 2) finite numbers'
-        if any(len(p) and np.abs(p).max() > MAX_REACH for p in self.hits + self.free_ends):
-            return f'scan points further than {MAX_REACH:g} m from their base'
         if not np.issubdtype(self.edge_nodes.dtype, np.integer) or (
                 e and (self.edge_nodes.min() < 0 or self.edge_nodes.max() >= n)):
             return f'edge_nodes name nodes outside 0..{n - 1}'
@@ -187,12 +198,16 @@ class PoseGraphFile:
             msg = f'params are not JSON: {err}'
             raise GraphFileError(msg) from err
         n = len(arrays['stamps'])
-        return cls(
+        record = cls(
             arrays['stamps'], arrays['poses'], arrays['odom_poses'], arrays['origins'],
             _split(arrays['hits'], arrays['hit_offsets'], n, 'hit'),
             _split(arrays['free_ends'], arrays['free_offsets'], n, 'free'),
             arrays['edge_nodes'], tuple(str(k) for k in arrays['edge_kinds']),
             arrays['edge_measurements'], arrays['edge_covariances'], params)
+        problem = record._implausible()
+        if problem is not None:
+            raise GraphFileError(problem)
+        return record
 
     def write(self, path: str | os.PathLike[str]) -> Path:
         """Write the record as an .npz of plain arrays, atomically; return the path."""

@@ -489,7 +489,7 @@ class SlamToolboxNode(LocalizationSupport, LifecycleNode):
         if self._last_scan_stamp is not None and stamp < self._last_scan_stamp - 1e-6:
             self.get_logger().warning('time went backwards on the scans: filter clock restarted')
             with self._mapper_lock:
-                self.mapper.filter.restart_clock(stamp)
+                self.mapper.restart_clock(stamp)
         mount = self._wait_for(
             lambda: self.tf_buffer.mount(msg.header.frame_id, stamp, p.transform_timeout),
             stamp, p.transform_timeout)
@@ -692,7 +692,7 @@ class SlamToolboxNode(LocalizationSupport, LifecycleNode):
             with self._mapper_lock:
                 record = self.mapper.pose_graph_file()
             written = write_pose_graph(path, record)
-        except OSError as err:
+        except (OSError, GraphFileError) as err:  # GraphFileError: a record not fit to save
             self.get_logger().error(f'serialize_map: cannot write {path}: {err}')
             return response
         self.get_logger().info(f'serialize_map: wrote {written.resolve()}')
@@ -701,7 +701,8 @@ class SlamToolboxNode(LocalizationSupport, LifecycleNode):
 
     def _restore(self, path: Path, params) -> None:
         record = read_pose_graph(path)  # refuses a bad file before anything changes
-        mapper = Mapper.from_pose_graph(record, params, **self._mapping(params))
+        mapper = Mapper.from_pose_graph(record, params, source=str(path),
+                                        **self._mapping(params))
         self._replace_mapper(mapper)
 
     @staticmethod
