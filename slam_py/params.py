@@ -156,7 +156,9 @@ class SlamParams:
     map_frame: str = _param('map', NODE, 'Frame of the map; slam_py publishes map -> odom')
     base_frame: str = _param('base_footprint', NODE, 'Frame of the robot base')
     scan_topic: str = _param('/scan', NODE, 'LaserScan topic to subscribe to')
-    scan_queue_size: int = _param(1, NODE, 'Scans kept waiting for their transform', 1, 10000)
+    scan_queue_size: int = _param(1, NODE, 'Async node: scans queued for processing (the '
+                                  'newest kept, drops counted); the sync node queues all',
+                                  1, 10000)
     map_name: str = _param('/map', NODE, 'OccupancyGrid topic; metadata on <map_name>_metadata')
     use_map_saver: bool = _param(True, NODE, 'Offer the save_map service (map_saver format)')
     mode: str = _param('mapping', NODE, 'mapping builds a map; localization uses a saved one',

@@ -37,7 +37,7 @@ from test_node import Session, wait_until
 from tf2_msgs.msg import TFMessage
 
 BIN = Path(sys.prefix) / 'bin'
-NODES = ('async_slam_toolbox_node', 'sync_slam_toolbox_node')
+NODES = ('async_slam_toolbox_node', 'sync_slam_toolbox_node', 'localization_slam_toolbox_node')
 GOOD_PARAMS = 'slam_toolbox:\n  ros__parameters:\n    resolution: 0.05\n'
 
 
@@ -604,7 +604,7 @@ NODE_CASES = {
 @pytest.mark.parametrize('exe', NODES)
 @pytest.mark.parametrize('case', NODE_CASES)
 def test_node_matrix(exe, case, tmp_path):
-    """Both node executables refuse a bad parameter file in one line: no RCLError trace."""
+    """Every node executable refuses a bad parameter file in one line: no RCLError trace."""
     make, words = NODE_CASES[case]
     done = run_exe(exe, '--ros-args', '--params-file', make(tmp_path))
     line = assert_one_line(done.stderr, done.returncode, 2, 'refusing to start', *words)
