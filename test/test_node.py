@@ -14,7 +14,7 @@ from conftest import CONFIG_DIR
 from geometry_msgs.msg import Pose2D, PoseWithCovarianceStamped
 from lifecycle_msgs.msg import Transition
 from lifecycle_msgs.srv import ChangeState, GetState
-from nav_msgs.msg import OccupancyGrid
+from nav_msgs.msg import MapMetaData, OccupancyGrid
 from nav_msgs.srv import GetMap
 import numpy as np
 import pytest
@@ -33,6 +33,7 @@ from slam_toolbox.srv import (
     SerializePoseGraph, ToggleInteractive)
 from std_msgs.msg import String
 from tf2_msgs.msg import TFMessage
+from visualization_msgs.msg import MarkerArray
 
 TIME_SCALE = 5.0  # simulated seconds per wall second
 SYNC_EXE = Path(sys.prefix) / 'lib' / 'slam_py' / 'sync_slam_toolbox_node'
@@ -224,9 +225,12 @@ def test_late_subscriber_receives_the_map(loop_session):
     got = []
     late = session.add(rclpy.create_node('late_map_subscriber', context=session.context))
     late.create_subscription(OccupancyGrid, '/map', got.append, MAP_QOS)
-    assert wait_until(lambda: got, 10.0)
+    meta = []
+    late.create_subscription(MapMetaData, '/map_metadata', meta.append, MAP_QOS)
+    assert wait_until(lambda: got and meta, 10.0)
     grid = got[-1]
     assert grid.info.resolution == pytest.approx(0.05) and grid.header.frame_id == 'map'
+    assert meta[-1].width == grid.info.width and meta[-1].height == grid.info.height
     cells = np.array(grid.data)
     assert (cells == 100).sum() > 300 and (cells == 0).sum() > 3000
 
@@ -246,6 +250,11 @@ def test_serialize_reset_and_deserialize(loop_session, tmp_path):
     reset = session.call(Reset, '/slam_toolbox/reset', Reset.Request(pause_new_measurements=True))
     assert reset.result == Reset.Response.RESULT_SUCCESS
     assert len(slam.mapper.nodes) == 0 and slam._paused  # set, not toggled
+    assert slam.tf_buffer.latest_stamp() is None and not slam._queue  # cleared with the map
+    empty = session.call(SaveMap, '/slam_toolbox/save_map',
+                         SaveMap.Request(name=String(data=str(tmp_path / 'none'))))
+    assert empty.result == SaveMap.Response.RESULT_NO_MAP_RECEIEVD
+    assert not (tmp_path / 'none.pgm').exists()
     deserialize = DeserializePoseGraph.Request
     session.call(DeserializePoseGraph, '/slam_toolbox/deserialize_map', deserialize(
         filename=str(tmp_path / 'graph'), match_type=deserialize.UNSET))
@@ -271,9 +280,16 @@ def test_serialize_reset_and_deserialize(loop_session, tmp_path):
             assert slam.mapper is before  # the running session is untouched
     reset = session.call(Reset, '/slam_toolbox/reset', Reset.Request())
     assert not slam._paused and len(slam.mapper.nodes) == 0
+    markers = []
+    watcher = session.add(rclpy.create_node('graph_watcher', context=session.context))
+    watcher.create_subscription(MarkerArray, '/slam_toolbox/graph_visualization',
+                                markers.append, 1)
     session.call(DeserializePoseGraph, '/slam_toolbox/deserialize_map', deserialize(
         filename=str(tmp_path / 'graph'), match_type=deserialize.START_AT_FIRST_NODE))
     assert len(slam.mapper.nodes) == nodes
+    # the restored map is published with its graph: a marker per node and edge kind
+    assert wait_until(lambda: markers, 15.0)
+    assert markers[-1].markers and all(m.header.frame_id == 'map' for m in markers[-1].markers)
 
 
 def test_save_map_pause_and_the_other_services(loop_session, tmp_path):
@@ -285,6 +301,20 @@ def test_save_map_pause_and_the_other_services(loop_session, tmp_path):
     assert result.result == SaveMap.Response.RESULT_SUCCESS
     assert stem.with_suffix('.pgm').stat().st_size > 0
     assert 'image: saved.pgm' in stem.with_suffix('.yaml').read_text()
+    # an empty name: map_save_path (and posegraph_path for serialize_map), settable live
+    slam.set_parameters([Parameter('map_save_path', value=str(tmp_path / 'live')),
+                         Parameter('posegraph_path', value=str(tmp_path / 'live_graph'))])
+    result = session.call(SaveMap, '/slam_toolbox/save_map', SaveMap.Request())
+    assert result.result == SaveMap.Response.RESULT_SUCCESS
+    assert (tmp_path / 'live.pgm').stat().st_size > 0
+    saved = session.call(SerializePoseGraph, '/slam_toolbox/serialize_map',
+                         SerializePoseGraph.Request())
+    assert saved.result == SerializePoseGraph.Response.RESULT_SUCCESS
+    assert (tmp_path / 'live_graph.npz').stat().st_size > 0
+    (tmp_path / 'a_file').write_text('not a folder')
+    result = session.call(SaveMap, '/slam_toolbox/save_map',
+                          SaveMap.Request(name=String(data=str(tmp_path / 'a_file' / 'm'))))
+    assert result.result == SaveMap.Response.RESULT_UNDEFINED_FAILURE
     grid = session.call(GetMap, '/slam_toolbox/dynamic_map', GetMap.Request()).map
     assert grid.info.width > 0 and len(grid.data) == grid.info.width * grid.info.height
     assert session.call(Pause, '/slam_toolbox/pause_new_measurements', Pause.Request()).status
@@ -337,6 +367,34 @@ def test_scans_go_on_while_a_loop_match_runs(monkeypatch):
         assert pub.index > 0
     finally:
         release.set()
+        session.close()
+
+
+def test_a_busy_async_node_keeps_the_newest_scan_and_counts_the_drops(monkeypatch):
+    """scan_queue_size 1: while a scan is processed, newer ones replace the waiting one."""
+    original = Mapper.process_ranges
+    nodes, stamps = [], []
+
+    def slow_process_ranges(self, ranges, geometry, odom_pose, stamp, **options):
+        if nodes and self is nodes[0].mapper:
+            stamps.append(stamp)
+            time.sleep(0.3)  # several scans arrive meanwhile (10 Hz times TIME_SCALE)
+        return original(self, ranges, geometry, odom_pose, stamp, **options)
+
+    monkeypatch.setattr(Mapper, 'process_ranges', slow_process_ranges)
+    session = Session()
+    try:
+        publisher(session)
+        slam = slam_node(session, 'async', scan_queue_size=1)
+        nodes.append(slam)
+        assert wait_until(lambda: len(stamps) >= 6, 60.0)
+        received, dropped = slam.stats['scans_received'], slam.stats['scans_dropped_busy']
+        assert dropped > 0 and dropped + len(stamps) <= received
+        # what was processed is the newest at each turn: stamps increase, with the drops
+        # between them (each gap spans several scan periods of the publisher)
+        gaps = np.diff(stamps[1:6])
+        assert np.all(gaps > 0) and np.median(gaps) > 0.25
+    finally:
         session.close()
 
 
