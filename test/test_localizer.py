@@ -99,6 +99,19 @@ def test_a_kidnapped_robot_is_lost_and_recovers(saved_map):
     assert any(r.state == LOST for _, r in results)
 
 
+def test_a_wrong_start_pose_is_found_again_after_a_few_scans(saved_map):
+    """Started 3 m and 90 degrees off (a wrong --start-pose): lost, then found, then right."""
+    run = second_run(SCAN_360)
+    start = run.true_poses[0] + np.array([3.0, 0.0, np.pi / 2])
+    localizer = Localizer(read_pose_graph(saved_map), LOCALIZATION, start=start)
+    results = localize(localizer, run)
+    recovered = [e for _, r in results for e in r.events if e['event'] == EVENT_RECOVERED]
+    assert recovered and recovered[0]['stamp'] <= run.stamps[0] + 5.0
+    after = [np.hypot(*(r.pose[:2] - run.true_poses[i][:2])) for i, r in results
+             if run.stamps[i] >= recovered[0]['stamp']]
+    assert len(after) > 50 and max(after) < 0.1
+
+
 def test_without_lost_scans_it_never_searches(saved_map):
     """localization_lost_scans 0 is slam_toolbox's behaviour: it stays wrong, never lost."""
     run, k = kidnapped_run(SCAN_360)

@@ -15,7 +15,7 @@ from slam_py.params import SlamParams
 from slam_py.replay import replay
 from slam_py.sim.lidar import SCAN_360
 from slam_py.sim.metrics import ate_rmse
-from slam_py.sim.scenarios import building_loop, geometry_of
+from slam_py.sim.scenarios import building_loop, featureless_drive, geometry_of
 
 
 @pytest.fixture(scope='module')
@@ -145,6 +145,19 @@ def test_a_clock_restart_in_a_log_restarts_the_filter_with_a_warning(
                      for run, name in ((restarted, 'no_odom'), (records[:60], 'whole_no_odom')))
     assert report['clock_restarts'] == 1
     assert report['scans_accepted'] >= whole['scans_accepted'] - 1 >= 8
+
+
+def test_the_report_counts_the_scans_moved_along_an_unobserved_axis(tmp_path):
+    """A bare corridor: its sequential matches take the odometry along the axis, counted."""
+    seq = featureless_drive()
+    geometry = geometry_of(seq.model)
+    records = [LaserRecord(float(t), r, geometry, LaserMount(), o)
+               for t, r, o in zip(seq.stamps, seq.ranges, seq.odom_poses)]
+    on = replay(records, tmp_path / 'on', progress=False)
+    off = replay(records, tmp_path / 'off', progress=False,
+                 params=SlamParams(scan_refinement_unobserved_from_odometry=False))
+    assert on['scans_unobserved_from_odometry'] > 10
+    assert off['scans_unobserved_from_odometry'] == 0
 
 
 def test_interrupted_replay_still_writes(tmp_path, loop_records):
