@@ -337,6 +337,11 @@ class SlamParams:
     loop_match_wide_view_distance: float = _param(
         20.0, EXTENSION, 'How far back along its own path (m) the wide view of an ambiguous '
         'loop match reaches', 0.0, 1000.0)
+    loop_match_wide_view_slide: float = _param(
+        0.3, EXTENSION, 'How far (m) the scan alone, fine-matched from the pose of the wide '
+        'view that made its loop unique, may land from that pose (with '
+        'loop_match_ambiguity_angle); further, it slid to an alias: refused as ambiguous',
+        0.0, 10.0)
     # From the wide view's pose the scan alone can still slide along the corridor that made
     # it ambiguous; its local map cannot (bench/wide_view_pose.py, docs/results.md). Off by
     # default: no better over whole runs, and the local map's fine match costs tens of ms.

@@ -511,6 +511,23 @@ def test_a_loop_the_wide_view_made_unique_can_lean_on_its_local_map(setting):
     assert wide.scan_pose is None and wide.local_map_pose is None and wide.fused_pose is None
 
 
+def test_a_scan_that_slides_from_its_wide_view_further_than_allowed_is_refused():
+    """loop_match_wide_view_slide: the scan alone may land that far from the wide view."""
+    mapper, current, chain, _ = _corridor_scan_a_metre_off()
+    node = mapper.nodes[current]
+    reference = mapper._reference(chain, node.pose[:2])
+    verdicts = {}
+    for slide in (0.3, 0.01):  # the default; less than this scan slides (test above)
+        mapper.params = mapper.params.replace(do_loop_closing=True,
+                                              loop_match_wide_view_slide=slide)
+        _, fine, rejected, _, wide = mapper.loop_match(
+            node.scan.hits, node.pose, reference, SCAN_360.range_max, current, chain)
+        assert wide is not None and wide.unique and fine is not None
+        verdicts[slide] = (rejected, pose_difference(fine.pose, wide.pose)[0])
+    assert verdicts[0.3][0] is None and verdicts[0.3][1] > 0.01
+    assert verdicts[0.01][0] == REJECT_AMBIGUOUS
+
+
 # -- the window check: drift past the loop window, and an alias inside it --------------------
 
 def _corridor_of_alcoves(length: float = 60.0, at=(20.0, 26.0, 32.0)) -> World:

@@ -577,7 +577,8 @@ class Mapper:
                 hits, start, reference, penalize=False)
             if fine.response < p.loop_match_minimum_response_fine:
                 rejected = REJECT_FINE_RESPONSE
-            elif wide is not None and not _within(fine.pose, wide.pose, distinct):
+            elif wide is not None and not _within(
+                    fine.pose, wide.pose, (p.loop_match_wide_view_slide, distinct[1])):
                 rejected = REJECT_AMBIGUOUS  # the scan alone slid away from the wide match
             elif wide is not None and p.loop_match_local_map_pose != 'off':
                 local = self._local_map_match(wide, threshold)
