@@ -375,23 +375,28 @@ def test_a_busy_async_node_keeps_the_newest_scan_and_counts_the_drops(monkeypatc
     original = Mapper.process_ranges
     nodes, stamps = [], []
 
+    lags = []  # how far each processed scan is behind the newest one received, s
+
     def slow_process_ranges(self, ranges, geometry, odom_pose, stamp, **options):
         if nodes and self is nodes[0].mapper:
             stamps.append(stamp)
+            lags.append(nodes[0]._newest_scan_stamp - stamp)
             time.sleep(0.3)  # several scans arrive meanwhile (10 Hz times TIME_SCALE)
         return original(self, ranges, geometry, odom_pose, stamp, **options)
 
     monkeypatch.setattr(Mapper, 'process_ranges', slow_process_ranges)
     session = Session()
     try:
-        publisher(session)
+        publisher(session, loop=True)
         slam = slam_node(session, 'async', scan_queue_size=1)
         nodes.append(slam)
         assert wait_until(lambda: len(stamps) >= 6, 60.0)
-        received, dropped = slam.stats['scans_received'], slam.stats['scans_dropped_busy']
-        assert dropped > 0 and dropped + len(stamps) <= received
-        # what was processed is the newest at each turn: stamps increase, with the drops
-        # between them (each gap spans several scan periods of the publisher)
+        dropped = slam.stats['scans_dropped_busy']
+        assert dropped > 0
+        # what was processed is the newest at each turn: a scan or two behind the newest
+        # received (a queue keeping the oldest would be a whole 0.3 s wait, 1.5 s of data,
+        # behind), and the drops lie between them (each gap spans several scan periods)
+        assert np.median(lags[1:6]) < 0.5
         gaps = np.diff(stamps[1:6])
         assert np.all(gaps > 0) and np.median(gaps) > 0.25
     finally:

@@ -144,7 +144,7 @@ def test_a_clock_restart_in_a_log_restarts_the_filter_with_a_warning(
                              for r in run], tmp_path / name, progress=False, params=without)
                      for run, name in ((restarted, 'no_odom'), (records[:60], 'whole_no_odom')))
     assert report['clock_restarts'] == 1
-    assert report['scans_accepted'] >= whole['scans_accepted'] - 1 >= 8
+    assert report['scans_accepted'] >= whole['scans_accepted'] >= 8
 
 
 def test_the_report_counts_the_scans_moved_along_an_unobserved_axis(tmp_path):

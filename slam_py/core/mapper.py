@@ -417,9 +417,9 @@ class Mapper:
         (a velocity across the restart would be meaningless).
         """
         self.filter.restart_clock(stamp)
-        if self.nodes:
+        if self.nodes:  # the last tracked pose, long ago: the next scan is tracked from it
             pose = self._tracked[-1][1] if self._tracked else self.nodes[-1].pose
-            self._tracked = [(stamp - min(self.params.minimum_time_interval, 0.1), pose)]
+            self._tracked = [(-math.inf, pose)]
 
     def _track(self, scan: ScanPoints, stamp: float, threshold: float):
         """Without odometry: predict at constant velocity, match, return the odometry pose."""

@@ -17,7 +17,7 @@ read with allow_pickle=False, so nothing is ever unpickled:
 A file is validated entirely before anything uses it: a bad one raises GraphFileError.
 Besides shapes and finite numbers that means edge kinds that slam_py writes, and, for a
 file read (from_arrays), poses and edges within MAX_POSITION of the origin (GTSAM cannot
-solve poses of 1e12 m; a map in UTM coordinates is at 1e7), scan points within MAX_REACH of
+solve poses of 1e12 m; UTM coordinates reach 1e7), scan points within MAX_REACH of
 their base, and covariances that are symmetric and positive semi-definite, not zero (as the
 graph takes them: graph._noise adds 1e-9 to the diagonal; GTSAM refuses the others only
 when it solves).
@@ -71,7 +71,8 @@ def _semi_definite(covariances: np.ndarray) -> bool:
         return False
     if np.any(np.abs(covariances - symmetric).max(axis=(1, 2)) > 1e-6 * scale):
         return False
-    return bool(np.all(np.linalg.eigvalsh(symmetric).min(axis=1) >= -1e-9 * scale))
+    # positive definite as the graph makes it (graph._noise): GTSAM takes nothing less
+    return bool(np.all(np.linalg.eigvalsh(symmetric + 1e-9 * np.eye(3)).min(axis=1) > 0.0))
 
 
 def _split(points: np.ndarray, offsets: np.ndarray, n: int, name: str) -> tuple:

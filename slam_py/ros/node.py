@@ -488,6 +488,8 @@ class SlamToolboxNode(LocalizationSupport, LifecycleNode):
         stamp = conv.stamp_to_seconds(msg.header.stamp)
         if self._last_scan_stamp is not None and stamp < self._last_scan_stamp - 1e-6:
             self.get_logger().warning('time went backwards on the scans: filter clock restarted')
+            self.stats['clock_restarts'] += 1
+            self._last_scan_stamp = stamp  # the new clock: later scans compare with it
             with self._mapper_lock:
                 self.mapper.restart_clock(stamp)
         mount = self._wait_for(
