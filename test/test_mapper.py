@@ -166,6 +166,16 @@ def test_every_scan_is_mapped_or_counted_with_its_reason():
     assert mapper.occupancy_map() is not None
 
 
+def test_a_10_hz_laser_without_odometry_tracks_every_scan():
+    """Stamps 0.1 s apart (to rounding) are not too soon for the 10 Hz tracker."""
+    seq = building_loop(SCAN_360)
+    mapper = Mapper(SlamParams())
+    geometry = geometry_of(seq.model)
+    for i, ranges in enumerate(seq.ranges[:30]):
+        mapper.process_ranges(ranges, geometry, None, 1234.567 + 0.1 * i)
+    assert mapper.stats['skipped_too_soon_to_track'] == 0
+
+
 def test_a_solve_moves_only_the_nodes_it_changed(loop_run):
     """Poses within MOVE_TOLERANCE, or a full turn apart, leave their node where it is."""
     from slam_py.core.mapper import MOVE_TOLERANCE

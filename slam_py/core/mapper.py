@@ -427,7 +427,9 @@ class Mapper:
             return np.zeros(3), None
         last_stamp, last_pose = self._tracked[-1] if self._tracked else (
             self.nodes[-1].stamp, self.nodes[-1].pose)
-        if stamp - last_stamp < min(self.params.minimum_time_interval, 0.1):
+        # at most 10 Hz (or minimum_time_interval); 1 us of slack: a 10 Hz laser's stamps
+        # are 0.1 s apart only to rounding (before, every other one was skipped)
+        if stamp - last_stamp < min(self.params.minimum_time_interval, 0.1) - 1e-6:
             return None, None
         predicted = last_pose
         if len(self._tracked) >= 2:
