@@ -1,6 +1,7 @@
 """Pose-graph files: what a saved map holds, and where continuing it starts."""
 
 import json
+import logging
 
 import numpy as np
 import pytest
@@ -131,6 +132,20 @@ def test_maps_far_from_the_origin_and_singular_covariances_save_and_load(saved, 
     np.testing.assert_array_equal(back.poses, arrays['poses'])
     restored = Mapper.from_pose_graph(back, SlamParams())
     assert np.all(np.isfinite(restored.poses()))
+
+
+def test_a_start_pose_far_from_every_saved_scan_is_warned_about(saved, caplog):
+    """Continuing a map from a pose nowhere near it: said, naming the distance."""
+    *_, path = saved
+    params = SlamParams().replace(map_start_at_dock=False, map_start_pose=(500.0, 0.0, 0.0))
+    with caplog.at_level(logging.WARNING, logger='slam_py'):
+        Mapper.from_pose_graph(read_pose_graph(path), params, source='g.npz')
+    assert any('g.npz: the start pose (500.000, 0.000) is' in r.getMessage()
+               for r in caplog.records)
+    caplog.clear()
+    with caplog.at_level(logging.WARNING, logger='slam_py'):
+        Mapper.from_pose_graph(read_pose_graph(path), SlamParams(), source='g.npz')
+    assert not caplog.records  # at the dock: its own first scan is there
 
 
 @pytest.mark.parametrize('damage', ['truncated', 'flipped bytes'])

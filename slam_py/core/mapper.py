@@ -1108,6 +1108,13 @@ class Mapper:
         near = sorted(near, key=lambda i: np.hypot(*(mapper._positions[i] - anchor[:2])))
         for i in sorted(near[:params.scan_buffer_size]):
             mapper.chain.add(mapper._chain_scan(i))
+        if not near and mapper.nodes:
+            nearest = float(np.min(np.hypot(*(mapper._positions[:len(mapper.nodes)]
+                                              - anchor[:2]).T)))
+            _LOG.warning('%s: the start pose (%.3f, %.3f) is %.1f m from the nearest saved '
+                         'scan: the next scan has none to match against and starts a map '
+                         'apart (set map_start_pose, or map_start_at_dock)',
+                         source or 'the saved graph', anchor[0], anchor[1], nearest)
         return mapper
 
     def pose_graph_file(self) -> PoseGraphFile:
