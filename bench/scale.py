@@ -13,9 +13,12 @@ and max milliseconds per accepted scan and per stage:
 - matching: the sequential match against the running chain;
 - near chains: matching and linking near chains of older passes (Karto's LinkNearChains);
 - loop search: candidate chains and their loop matches, without the solves;
-- optimisation: the iSAM2 update of every node plus the solves (and pruning) of its loops;
-- map: building the occupancy grid, as the node does every map_update_interval of data
-  time (off the scan path there, on a thread of its own; timed here apart from the scan);
+- optimisation: iSAM2's fold of the nodes (with a loop solve, or mapper.FOLD_BATCH at a
+  time) plus the solves (and pruning) of its loops, and the reads of estimates that small
+  solves left unread (mapper.UNREAD_SMALL_SOLVES);
+- map: building the occupancy grid from Mapper.map_snapshot, as the node's map thread does
+  every map_update_interval of data time (off the scan path there, on a thread of its own;
+  timed here apart from the scan);
 
 then nodes, loop edges at the quarter's end, ATE over the whole run and peak RSS.
 
@@ -110,7 +113,7 @@ def map_the_run(seq, params: SlamParams):
             freeze(len(mapper.nodes))
         if stamp >= next_map and mapper.nodes:
             began = time.perf_counter()
-            mapper.occupancy_map()
+            mapper.map_builder.update(*mapper.map_snapshot())  # the node's map thread
             map_seconds.append(time.perf_counter() - began)
             map_at.append(len(mapper.nodes))
             next_map = stamp + params.map_update_interval

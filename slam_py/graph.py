@@ -670,18 +670,22 @@ class PoseGraph:
         """
         return self._poses_of(self._solve(taken, iterations), taken[1])
 
-    def _solve(self, taken: tuple, iterations: int) -> np.ndarray:
+    def _solve(self, taken: tuple, iterations: int, read_small: bool = True
+               ) -> np.ndarray | None:
         """
         Fold taken into iSAM2 and solve as far as its new loop edges need (iSAM2 only).
 
         A small correction (every new loop edge within SMALL_LOOP_RESIDUAL of the current
-        estimate) is one plain update; otherwise (a large loop, or a solve without a new
+        estimate) is one plain update, and with read_small False its estimate is left
+        unread (None is returned); otherwise (a large loop, or a solve without a new
         loop edge: an edge switched off) relinearise on every update until one relinearises
         no variable, at most `iterations` updates past the fold.
         """
         if self._small_correction(taken):
             self.fold(taken)
             self.solve_stats['small'] += 1
+            if not read_small:
+                return None
         else:
             self.fold(taken, relinearize=True)
             self.solve_stats['iterated'] += 1
@@ -716,13 +720,31 @@ class PoseGraph:
                 self._pending_poses[node_id] = np.array(pose, dtype=float)
             self._initial.update(node_id, _pose(pose))
 
-    def optimize(self, *, iterations: int = 3) -> np.ndarray:
-        """Solve the graph (after a loop closure) and return every node's pose (N, 3)."""
+    def optimize(self, *, iterations: int = 3, read_small: bool = True) -> np.ndarray | None:
+        """
+        Solve the graph (after a loop closure) and return every node's pose (N, 3).
+
+        :param read_small: False: a small correction (see _solve) is folded into iSAM2
+            and its estimate left unread (reading it is O(N)): None is returned, and
+            estimate() reads it later. The batch solver always reads.
+        """
         if self.solver == 'batch':
             estimate = self._batch()
         else:
-            estimate = self._solve(self.take_pending(), iterations)
+            estimate = self._solve(self.take_pending(), iterations, read_small)
+            if estimate is None:
+                return None
         return self._poses_of(estimate, self._n_nodes)
+
+    def estimate(self) -> np.ndarray:
+        """Fold what is pending (one plain update) and return every node's pose (N, 3)."""
+        self.update()
+        return self._poses_of(self._isam.estimate(), self._n_nodes)
+
+    @property
+    def pending_nodes(self) -> int:
+        """Return how many nodes wait to be folded into iSAM2."""
+        return len(self._pending_poses)
 
     def _batch(self) -> np.ndarray:
         """Levenberg-Marquardt over the whole graph, then restart iSAM2 from its solution."""

@@ -166,6 +166,27 @@ def test_adaptive_loop_solve_reaches_the_full_solve(monkeypatch, offset):
     np.testing.assert_allclose(wrap_angle(second[:, 2] - want[:, 2]), 0.0, atol=1e-4)
 
 
+def test_a_small_solve_left_unread_is_read_later_as_it_was():
+    """
+    optimize(read_small=False) folds a small loop and returns None; estimate() reads it.
+
+    What it reads is what the solve would have returned; a large loop is always read.
+    """
+    lazy, eager = ring_graph(), ring_graph()
+    first = lazy.optimize()
+    np.testing.assert_array_equal(eager.optimize(), first)
+    for graph in (lazy, eager):
+        confirm(graph, first, 5, 30, 0.005)  # a few millimetres: small
+    assert lazy.optimize(read_small=False) is None
+    assert lazy.pending_nodes == 0 and lazy.solve_stats['small'] == 1
+    want = eager.optimize()
+    assert np.abs(want - first).max() > 1e-4  # the loop moved the ring a little
+    np.testing.assert_allclose(lazy.estimate(), want, atol=1e-9)
+    confirm(lazy, want, 5, 30, 0.3)  # decimetres: large, read whatever read_small says
+    moved = lazy.optimize(read_small=False)
+    assert moved is not None and np.abs(moved - want).max() > 0.03
+
+
 def test_the_estimate_read_as_numbers_is_isam2s_own():
     """
     The estimate read as numbers equals calculateEstimate after every kind of update.

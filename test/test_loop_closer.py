@@ -40,8 +40,8 @@ def scans(seq):
 
 @pytest.fixture(scope='module')
 def inline(drive):
-    """Map the drive offline: loops closed inline, in process()."""
-    mapper = Mapper(SlamParams())
+    """Map the drive offline: loops closed inline, in process(), every solve read."""
+    mapper = Mapper(SlamParams(), unread_small_solves=1)
     taken = [i for i, args in scans(drive) if mapper.process_ranges(*args).accepted]
     return mapper, taken
 
@@ -87,7 +87,7 @@ def test_background_pruning_solves_outside_the_lock_as_inline(drive, graph_proce
 
     The edge is switched off under the lock and every re-solve runs outside it.
     """
-    inline = Mapper(SlamParams())
+    inline = Mapper(SlamParams(), unread_small_solves=1)
     background = Mapper(SlamParams(), background_loops=True, graph_process=graph_process)
     lock = OwnedLock()
     closer = LoopCloser(background, lock)

@@ -190,3 +190,33 @@ def test_a_solve_moves_only_the_nodes_it_changed(loop_run):
     assert moved.ids.tolist() == [2, 3, 4]
     np.testing.assert_array_equal(moved.poses, poses[[2, 3, 4]])
     assert moved.end == len(poses)
+
+
+def test_inline_nodes_join_isam2_in_batches(loop_run):
+    """Without a loop solve, inline nodes are folded into iSAM2 FOLD_BATCH at a time."""
+    from slam_py.core.mapper import FOLD_BATCH
+    _, mapper, _ = loop_run
+    assert len(mapper.nodes) > 2 * FOLD_BATCH
+    assert mapper.graph.pending_nodes == len(mapper.nodes) % FOLD_BATCH
+
+
+def test_small_loop_solves_left_unread_end_where_reading_every_solve_does():
+    """
+    Small inline loop solves whose estimate is left unread end where reading each one does.
+
+    The drive's large loops are read at once; the small ones that confirm them are read
+    with the next large or UNREAD_SMALL_SOLVES-th one, and by any output (settle).
+    """
+    from slam_py.core.se2 import pose_difference
+    seq = building_loop(SCAN_360, error=STRONG_DRIFT, seed=0)
+    lazy, eager = Mapper(SlamParams()), Mapper(SlamParams(), unread_small_solves=1)
+    taken = run(lazy, seq)
+    assert run(eager, seq) == taken
+    assert lazy.stats['loop_solves_unread'] > 0 and not eager.stats['loop_solves_unread']
+    assert lazy.loop_edges() == eager.loop_edges() and lazy.stats['loop_closures'] >= 2
+    assert pose_difference(lazy.poses(), eager.poses()).max() < 0.01
+    # what the outputs saw is iSAM2's estimate, every solve read (within MOVE_TOLERANCE)
+    assert pose_difference(lazy.poses(), lazy.graph.estimate()).max() <= 2e-4
+    assert ate_rmse(lazy.poses(), seq.true_poses[taken]) <= 0.05
+    with pytest.raises(ValueError, match='unread_small_solves'):
+        Mapper(SlamParams(), unread_small_solves=0)

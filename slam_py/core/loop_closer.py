@@ -33,7 +33,7 @@ import threading
 import time
 
 from slam_py.core.loop import LoopRecord
-from slam_py.core.mapper import LoopJob, Mapper
+from slam_py.core.mapper import FOLD_BATCH, LoopJob, Mapper
 
 
 def thread_priority_unsupported() -> str | None:
@@ -134,11 +134,14 @@ class LoopCloser:
             if not m.loop_queue:
                 return None
             node_id, threshold = m.loop_queue.popleft()
-            taken = m.graph.take_pending()
+            # the nodes added since the last fold join iSAM2 in batches, or with a solve,
+            # as inline (mapper.FOLD_BATCH)
+            taken = m.graph.take_pending() if m.graph.pending_nodes >= FOLD_BATCH else None
             records, pruned = len(m.loop_records), len(m.pruned_loops)
         started = time.perf_counter()
         solving = 0.0
-        m.graph.fold(taken)  # the nodes added since the last search join iSAM2
+        if taken is not None:
+            m.graph.fold(taken)
         job = LoopJob(node_id, threshold)
         while True:
             with lock:

@@ -6,9 +6,11 @@ Per scan (Karto's Mapper::Process, as slam_toolbox runs it):
 2. its pose is predicted from odometry (or, without odometry, from constant velocity);
 3. it is matched against the running chain (correlative scan matching);
 4. it is matched against near chains of older passes and linked to them;
-5. the node and its edges join the GTSAM pose graph (iSAM2, incremental);
+5. the node and its edges join the GTSAM pose graph (iSAM2, incremental; folded in with
+   the next loop solve, or FOLD_BATCH nodes at a time);
 6. loop closures are searched among older chains nearby; each candidate leaves a record;
-   an accepted one adds a loop edge, the graph is solved and every pose is updated.
+   an accepted one adds a loop edge, the graph is solved and the poses it moved are
+   updated (a small solve's at the latest with the UNREAD_SMALL_SOLVES-th, see settle).
 The occupancy grid is built on request, off the scan path.
 """
 
@@ -51,6 +53,19 @@ LINK_TOLERANCE = 1e-6
 # corridor it changed which loops closed: one seed of four accepted a 7 m false edge along
 # the corridor that the other settings did not. Kept at 0.1 mm until that is understood.
 MOVE_TOLERANCE = (1e-4, 1e-4)
+# Loops closed inline (the replay, not the node's loop closer): a node joins iSAM2 with the
+# next loop solve, or FOLD_BATCH nodes at a time where no loop closes. Folded one by one,
+# each update re-eliminated the top of the Bayes tree, which grows with the map (0.6 ms a
+# node in bench/scale.py's first quarter, 1.9 in its last); nothing reads iSAM2 between
+# solves (the nodes keep their matched poses), so one fold of many nodes does it once.
+FOLD_BATCH = 50
+# A small loop solve (graph.SMALL_LOOP_RESIDUAL: the loop confirms what the graph holds) is
+# folded into iSAM2 without reading its estimate, which costs O(N) (about 9 ms at 10,000
+# nodes, half of a small solve); the estimate is read with the next large solve, with every
+# UNREAD_SMALL_SOLVES-th small one in a row, or when an output asks (Mapper.settle). Until
+# then the nodes keep the poses of the last read, as the node's scan thread matches against
+# poses its background loop closer has not yet moved.
+UNREAD_SMALL_SOLVES = 8
 WIDE_VIEW_POINTS = 3000  # at most this many points in a wide view's query (Mapper._wide_match)
 # The window check's wide view searches this many times the loop window (each way): twice
 # the window covers the drift of a graph path twice as long as the check's threshold.
@@ -206,6 +221,9 @@ class Mapper:
         (core/loop_closer.py): process() queues each node's loop search in loop_queue and
         does not fold the graph into iSAM2 (the loop closer does); off, process() closes
         loops inline, the same phases in a row (offline replay, benchmarks, tests).
+    :param unread_small_solves: inline, read the estimate of at most every this many small
+        loop solves in a row (UNREAD_SMALL_SOLVES; 1: read every solve). The background
+        loop closer reads every solve (in the node's iSAM2 process, off the scan path).
     :param graph_process: run iSAM2 in a child process (graph.PoseGraph's in_process=False),
         so that a solve on the loop closer's thread does not stall the scan thread (GTSAM
         holds the GIL); the node does. close() ends the child. With background_loops the
@@ -215,8 +233,14 @@ class Mapper:
 
     def __init__(self, params: SlamParams = SlamParams(), *, solver: str = 'isam2',
                  branch_and_bound: bool = True, background_loops: bool = False,
-                 graph_process: bool = False) -> None:
+                 graph_process: bool = False,
+                 unread_small_solves: int = UNREAD_SMALL_SOLVES) -> None:
+        if unread_small_solves < 1:
+            msg = ('unread_small_solves must be at least 1 (1: read every solve), '
+                   f'not {unread_small_solves}')
+            raise ValueError(msg)
         self.params = params
+        self.unread_small_solves = unread_small_solves
         self.branch_and_bound = branch_and_bound
         self.background_loops = background_loops
         self.loop_queue: deque[tuple[int, float]] = deque()  # (node, range threshold)
@@ -239,6 +263,7 @@ class Mapper:
         # graph_update, loop_search (with its solves), loop_solve (solves and pruning)
         self.timing: dict[str, list[float]] = defaultdict(list)
         self._solve_seconds = 0.0
+        self._unread_solves = 0  # small inline loop solves whose estimate is unread
         self.map_to_odom = np.zeros(3)
         self._matchers: dict[tuple[str, float], CorrelativeScanMatcher] = {}
         self._tracked: list[tuple[float, np.ndarray]] = []  # odometry-free: recent matches
@@ -389,7 +414,9 @@ class Mapper:
             self.graph.set_initial(node_id, self.nodes[node_id].pose)
             self._store_position(node_id)
         started = time.perf_counter()
-        if not self._deferred:  # in the background the loop closer folds the graph
+        # in the background the loop closer folds the graph; inline, loop solves do, or
+        # a batch of FOLD_BATCH nodes
+        if not self._deferred and self.graph.pending_nodes >= FOLD_BATCH:
             self.graph.update()
         self.timing['graph_update'].append(time.perf_counter() - started)
         self.chain.add(self._chain_scan(node_id))
@@ -505,10 +532,31 @@ class Mapper:
             self.loop_finish(job, self.loop_match(*snapshot))  # in a row
             if job.solve_due:
                 started = time.perf_counter()
-                self.apply_poses(self.graph.optimize())
-                self.loop_solved(job)
+                poses = self.graph.optimize(
+                    read_small=self._unread_solves + 1 >= self.unread_small_solves)
+                if poses is None:  # small: folded, its estimate left unread
+                    self._unread_solves += 1
+                    self.stats['loop_solves_unread'] += 1
+                    job.solve_due = False
+                else:
+                    self._unread_solves = 0
+                    self.apply_poses(poses)
+                    self.loop_solved(job)
                 self._solve_seconds += time.perf_counter() - started
         return job.accepted
+
+    def settle(self) -> None:
+        """
+        Read the estimate that small inline loop solves left unread (UNREAD_SMALL_SOLVES).
+
+        The outputs (poses, occupancy_map, loop_edges, pose_graph_file) call it, so what
+        leaves the Mapper holds every loop solved; a no-op when nothing is unread.
+        """
+        if not self._unread_solves:
+            return
+        self._unread_solves = 0
+        self.apply_poses(self.graph.estimate())
+        self.loop_solved(LoopJob(len(self.nodes) - 1, 0.0))
 
     def _candidate_chains(self, node_id: int, after: int) -> list[list[int]]:
         """Return the candidate chains of a node that start past node `after`."""
@@ -1119,6 +1167,7 @@ class Mapper:
 
     def pose_graph_file(self) -> PoseGraphFile:
         """Return the graph as the record a pose-graph file holds (fileio.posegraph)."""
+        self.settle()
         nodes, edges = self.nodes, self.graph.edges
         return PoseGraphFile(
             self.stamps(), self.poses(), np.array([n.odom_pose for n in nodes]).reshape(-1, 3),
@@ -1169,6 +1218,7 @@ class Mapper:
 
     def poses(self) -> np.ndarray:
         """Return every node's corrected pose (N, 3), a copy."""
+        self.settle()
         return self._poses[:len(self.nodes)].copy()
 
     def stamps(self) -> np.ndarray:
@@ -1177,10 +1227,17 @@ class Mapper:
 
     def loop_edges(self) -> list[tuple[int, int]]:
         """Return the (from, to) node ids of every accepted loop edge."""
+        self.settle()  # its prune may switch one off
         return [(e.a, e.b) for e in self.graph.loop_edges()]
 
     def map_snapshot(self) -> tuple[int, np.ndarray, list[ScanPoints]]:
-        """Return (generation, poses, scans): what a map builder on another thread needs."""
+        """
+        Return (generation, poses, scans): what a map builder on another thread needs.
+
+        The poses as they stand: inline, the last few small loop solves may be unread
+        (UNREAD_SMALL_SOLVES), as a map the node builds may lack its loop closer's latest
+        solve; occupancy_map reads them first.
+        """
         nodes = list(self.nodes)
         return self.generation, self._poses[:len(nodes)].copy(), [n.scan for n in nodes]
 
@@ -1191,4 +1248,5 @@ class Mapper:
         Built on request, off the scan path: new nodes are traced in incrementally; after
         poses moved (a loop closure) the grid is rebuilt.
         """
+        self.settle()
         return self.map_builder.update(*self.map_snapshot())
