@@ -117,6 +117,7 @@ def map_the_run(seq, params: SlamParams):
             map_seconds.append(time.perf_counter() - began)
             map_at.append(len(mapper.nodes))
             next_map = stamp + params.map_update_interval
+    mapper.settle()  # the last small loop solves' estimate, as the replay reads it
     t = mapper.timing
     n = len(taken)
     loops = np.concatenate([[0.0], t['loop_search']])[:n]  # with its solves

@@ -61,6 +61,7 @@ def run_slam_py(records, params, **options):
         if result.accepted:
             seconds.append(time.perf_counter() - began)
             taken.append(i)
+    mapper.settle()  # the last small loop solves' estimate, as the replay reads it
     return np.array(seconds), taken, mapper, time.perf_counter() - start
 
 

@@ -670,8 +670,8 @@ class PoseGraph:
         """
         return self._poses_of(self._solve(taken, iterations), taken[1])
 
-    def _solve(self, taken: tuple, iterations: int, read_small: bool = True
-               ) -> np.ndarray | None:
+    def _solve(self, taken: tuple, iterations: int, read_small: bool = True,
+               poses: np.ndarray | None = None) -> np.ndarray | None:
         """
         Fold taken into iSAM2 and solve as far as its new loop edges need (iSAM2 only).
 
@@ -680,8 +680,11 @@ class PoseGraph:
         unread (None is returned); otherwise (a large loop, or a solve without a new
         loop edge: an edge switched off) relinearise on every update until one relinearises
         no variable, at most `iterations` updates past the fold.
+
+        :param poses: judge small or large against these poses (every node's), not against
+            iSAM2's estimate (see optimize).
         """
-        if self._small_correction(taken):
+        if self._small_correction(taken, poses):
             self.fold(taken)
             self.solve_stats['small'] += 1
             if not read_small:
@@ -695,13 +698,22 @@ class PoseGraph:
                     break
         return self._isam.estimate()
 
-    def _small_correction(self, taken: tuple) -> bool:
-        """Return whether taken has loop edges and all agree with the current estimate."""
+    def _small_correction(self, taken: tuple, known: np.ndarray | None = None) -> bool:
+        """
+        Return whether taken has loop edges and all agree with the current estimate.
+
+        :param known: every node's pose to judge against instead of iSAM2's estimate.
+        """
         poses = taken[0].poses
         loops = [edge for edge in taken[0].edges if edge.kind == EDGE_LOOP]
         if not loops or taken[0].removals:  # an edge switched off moves what it held
             return False
         keys = np.array([e.a for e in loops] + [e.b for e in loops], dtype=np.int64)
+        if known is not None:
+            a, b = known[keys[:len(loops)]], known[keys[len(loops):]]
+            measured = np.array([e.measurement for e in loops])
+            residual = pose_difference(measured, relative(a, b))
+            return bool((residual <= np.array(SMALL_LOOP_RESIDUAL)).all())
         pending = np.array([int(k) in poses for k in keys], dtype=bool)
         current = np.zeros((len(keys), 3))
         if (~pending).any():
@@ -720,18 +732,23 @@ class PoseGraph:
                 self._pending_poses[node_id] = np.array(pose, dtype=float)
             self._initial.update(node_id, _pose(pose))
 
-    def optimize(self, *, iterations: int = 3, read_small: bool = True) -> np.ndarray | None:
+    def optimize(self, *, iterations: int = 3, read_small: bool = True,
+                 poses: np.ndarray | None = None) -> np.ndarray | None:
         """
         Solve the graph (after a loop closure) and return every node's pose (N, 3).
 
         :param read_small: False: a small correction (see _solve) is folded into iSAM2
             and its estimate left unread (reading it is O(N)): None is returned, and
             estimate() reads it later. The batch solver always reads.
+        :param poses: every node's pose as the caller holds it, to judge the new loop
+            edges small or large against (their measurements were matched from these
+            poses); None: against iSAM2's estimate. After solves left unread, the
+            estimate has moved by what they moved, which is no disagreement of the loop.
         """
         if self.solver == 'batch':
             estimate = self._batch()
         else:
-            estimate = self._solve(self.take_pending(), iterations, read_small)
+            estimate = self._solve(self.take_pending(), iterations, read_small, poses)
             if estimate is None:
                 return None
         return self._poses_of(estimate, self._n_nodes)

@@ -106,6 +106,7 @@ def replay(records: Iterable[LaserRecord], out_dir: str | os.PathLike[str], *,
             bar.close()
     if interrupted and not mapper.stats['scans']:  # keep the previous set: nothing to add
         raise Interrupted(out, 'interrupted before the first scan: nothing written')
+    mapper.settle()  # the last small loop solves' estimate (mapper.UNREAD_SMALL_SOLVES)
     processing = time.perf_counter() - started
     for reason, n in sorted((reader_skips or {}).items()):
         if n:

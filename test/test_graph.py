@@ -178,7 +178,7 @@ def test_a_small_solve_left_unread_is_read_later_as_it_was():
     for graph in (lazy, eager):
         confirm(graph, first, 5, 30, 0.005)  # a few millimetres: small
     assert lazy.optimize(read_small=False) is None
-    assert lazy.pending_nodes == 0 and lazy.solve_stats['small'] == 1
+    assert lazy._pending_graph.size() == 0 and lazy.solve_stats['small'] == 1  # folded
     want = eager.optimize()
     assert np.abs(want - first).max() > 1e-4  # the loop moved the ring a little
     np.testing.assert_allclose(lazy.estimate(), want, atol=1e-9)

@@ -205,18 +205,33 @@ def test_small_loop_solves_left_unread_end_where_reading_every_solve_does():
     Small inline loop solves whose estimate is left unread end where reading each one does.
 
     The drive's large loops are read at once; the small ones that confirm them are read
-    with the next large or UNREAD_SMALL_SOLVES-th one, and by any output (settle).
+    with the next large or UNREAD_SMALL_SOLVES-th one, and by any output (settle): checked
+    where a solve is still unread, and at the end.
     """
     from slam_py.core.se2 import pose_difference
     seq = building_loop(SCAN_360, error=STRONG_DRIFT, seed=0)
+    geometry = geometry_of(seq.model)
     lazy, eager = Mapper(SlamParams()), Mapper(SlamParams(), unread_small_solves=1)
-    taken = run(lazy, seq)
-    assert run(eager, seq) == taken
-    assert lazy.stats['loop_solves_unread'] > 0 and not eager.stats['loop_solves_unread']
+    settled = 0
+    for stamp, odom, ranges in zip(seq.stamps, seq.odom_poses, seq.ranges):
+        for mapper in (lazy, eager):
+            mapper.process_ranges(ranges, geometry, odom, stamp)
+        if lazy._unread_solves and not settled:  # the first unread solve: read it now
+            lagging = pose_difference(lazy._poses[:len(lazy.nodes)], eager.poses()).max()
+            lazy.settle()
+            settled = lazy.stats['loop_solves_unread']
+            assert not lazy._unread_solves
+            assert lagging > 5e-3  # the unread solve moved nodes by millimetres
+            assert pose_difference(lazy.poses(), eager.poses()).max() <= 2e-4
+            assert pose_difference(lazy.map_to_odom, eager.map_to_odom).max() < 1e-3
+    assert settled and lazy.stats['loop_solves_unread'] > settled  # more left unread later
+    assert not eager.stats['loop_solves_unread']
     assert lazy.loop_edges() == eager.loop_edges() and lazy.stats['loop_closures'] >= 2
     assert pose_difference(lazy.poses(), eager.poses()).max() < 0.01
     # what the outputs saw is iSAM2's estimate, every solve read (within MOVE_TOLERANCE)
     assert pose_difference(lazy.poses(), lazy.graph.estimate()).max() <= 2e-4
-    assert ate_rmse(lazy.poses(), seq.true_poses[taken]) <= 0.05
+    taken = [n.stamp for n in lazy.nodes]
+    truth = seq.true_poses[np.searchsorted(seq.stamps, taken)]
+    assert ate_rmse(lazy.poses(), truth) <= 0.05
     with pytest.raises(ValueError, match='unread_small_solves'):
         Mapper(SlamParams(), unread_small_solves=0)

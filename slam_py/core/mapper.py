@@ -10,7 +10,8 @@ Per scan (Karto's Mapper::Process, as slam_toolbox runs it):
    the next loop solve, or FOLD_BATCH nodes at a time);
 6. loop closures are searched among older chains nearby; each candidate leaves a record;
    an accepted one adds a loop edge, the graph is solved and the poses it moved are
-   updated (a small solve's at the latest with the UNREAD_SMALL_SOLVES-th, see settle).
+   updated (a small solve's with the next large one, the UNREAD_SMALL_SOLVES-th small one
+   in a row, or the next output: see settle).
 The occupancy grid is built on request, off the scan path.
 """
 
@@ -53,18 +54,24 @@ LINK_TOLERANCE = 1e-6
 # corridor it changed which loops closed: one seed of four accepted a 7 m false edge along
 # the corridor that the other settings did not. Kept at 0.1 mm until that is understood.
 MOVE_TOLERANCE = (1e-4, 1e-4)
-# Loops closed inline (the replay, not the node's loop closer): a node joins iSAM2 with the
-# next loop solve, or FOLD_BATCH nodes at a time where no loop closes. Folded one by one,
-# each update re-eliminated the top of the Bayes tree, which grows with the map (0.6 ms a
-# node in bench/scale.py's first quarter, 1.9 in its last); nothing reads iSAM2 between
-# solves (the nodes keep their matched poses), so one fold of many nodes does it once.
+# A node joins iSAM2 with the next loop solve, or FOLD_BATCH nodes at a time where no loop
+# closes (inline and in the background loop closer alike). Folded one by one, each update
+# re-eliminated the top of the Bayes tree, which grows with the map (0.6 ms a node in
+# bench/scale.py's first quarter, 1.9 in its last); nothing reads iSAM2 between solves (the
+# nodes keep their matched poses), so one fold of many nodes does it once. The graph is the
+# same; iSAM2's estimate differs by millimetres, as its linearisation points differ.
 FOLD_BATCH = 50
 # A small loop solve (graph.SMALL_LOOP_RESIDUAL: the loop confirms what the graph holds) is
 # folded into iSAM2 without reading its estimate, which costs O(N) (about 9 ms at 10,000
 # nodes, half of a small solve); the estimate is read with the next large solve, with every
 # UNREAD_SMALL_SOLVES-th small one in a row, or when an output asks (Mapper.settle). Until
-# then the nodes keep the poses of the last read, as the node's scan thread matches against
-# poses its background loop closer has not yet moved.
+# then the nodes (and map_to_odom) keep the poses of the last read, as the node's scan thread
+# matches against poses its background loop closer has not yet moved; the next loop is
+# judged small or large (graph.SMALL_LOOP_RESIDUAL) against them, the poses it was matched
+# from (against iSAM2's moved estimate the lag read as disagreement: 282 of 1132 solves were
+# large on bench/scale.py's walk instead of 239). So an output read in the
+# middle of an inline run changes what follows by fractions of a millimetre; the replay and
+# the benches read at the end only. The node's background loop closer reads every solve.
 UNREAD_SMALL_SOLVES = 8
 WIDE_VIEW_POINTS = 3000  # at most this many points in a wide view's query (Mapper._wide_match)
 # The window check's wide view searches this many times the loop window (each way): twice
@@ -532,8 +539,11 @@ class Mapper:
             self.loop_finish(job, self.loop_match(*snapshot))  # in a row
             if job.solve_due:
                 started = time.perf_counter()
+                # after unread solves the loop was matched from poses iSAM2 has moved
+                # since: judged small or large against those (graph.optimize)
                 poses = self.graph.optimize(
-                    read_small=self._unread_solves + 1 >= self.unread_small_solves)
+                    read_small=self._unread_solves + 1 >= self.unread_small_solves,
+                    poses=self._poses[:len(self.nodes)] if self._unread_solves else None)
                 if poses is None:  # small: folded, its estimate left unread
                     self._unread_solves += 1
                     self.stats['loop_solves_unread'] += 1
@@ -549,8 +559,11 @@ class Mapper:
         """
         Read the estimate that small inline loop solves left unread (UNREAD_SMALL_SOLVES).
 
-        The outputs (poses, occupancy_map, loop_edges, pose_graph_file) call it, so what
-        leaves the Mapper holds every loop solved; a no-op when nothing is unread.
+        Then prune as after any solve (a loop edge switched off here is recorded at the
+        newest node). poses, occupancy_map, loop_edges and pose_graph_file call it, so
+        they hold every loop solved; the nodes, positions, map_to_odom and the
+        ProcessResults before it may lag by the unread solves. A no-op when nothing is
+        unread (always in the node, whose loop closer reads every solve).
         """
         if not self._unread_solves:
             return
