@@ -56,8 +56,8 @@ LINK_TOLERANCE = 1e-6
 MOVE_TOLERANCE = (1e-4, 1e-4)
 # A node joins iSAM2 with the next loop solve, or FOLD_BATCH nodes at a time where no loop
 # closes (inline and in the background loop closer alike). Folded one by one, each update
-# re-eliminated the top of the Bayes tree, which grows with the map (0.6 ms a node in
-# bench/scale.py's first quarter, 1.9 in its last); nothing reads iSAM2 between solves (the
+# re-eliminated the top of the Bayes tree, which grows with the map (0.5 to 0.6 ms a node in
+# bench/scale.py's first quarter, 1.5 to 1.9 in its last); nothing reads iSAM2 between solves (the
 # nodes keep their matched poses), so one fold of many nodes does it once. The graph is the
 # same; iSAM2's estimate differs by millimetres, as its linearisation points differ.
 FOLD_BATCH = 50
