@@ -710,16 +710,14 @@ class PoseGraph:
             return False
         keys = np.array([e.a for e in loops] + [e.b for e in loops], dtype=np.int64)
         if known is not None:
-            a, b = known[keys[:len(loops)]], known[keys[len(loops):]]
-            measured = np.array([e.measurement for e in loops])
-            residual = pose_difference(measured, relative(a, b))
-            return bool((residual <= np.array(SMALL_LOOP_RESIDUAL)).all())
-        pending = np.array([int(k) in poses for k in keys], dtype=bool)
-        current = np.zeros((len(keys), 3))
-        if (~pending).any():
-            current[~pending] = self._isam.estimate_of(keys[~pending])
-        for row in np.nonzero(pending)[0].tolist():
-            current[row] = poses[int(keys[row])]
+            current = known[keys]
+        else:  # iSAM2's estimate; a node still pending has its initial pose
+            pending = np.array([int(k) in poses for k in keys], dtype=bool)
+            current = np.zeros((len(keys), 3))
+            if (~pending).any():
+                current[~pending] = self._isam.estimate_of(keys[~pending])
+            for row in np.nonzero(pending)[0].tolist():
+                current[row] = poses[int(keys[row])]
         a, b = current[:len(loops)], current[len(loops):]
         measured = np.array([e.measurement for e in loops])
         residual = pose_difference(measured, relative(a, b))
