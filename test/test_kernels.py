@@ -562,6 +562,38 @@ def _brute_window(grid, rows, cols, row0, col0, step, n_pos):
     return sums
 
 
+def _pooled_levels_twin(grid, step, levels):
+    """
+    Return matcher.pooled_levels from its definition.
+
+    Level h's cell (r, c) is the grid's largest value over the 2^h x 2^h positions
+    (r + step i, c + step j), cells past the grid empty.
+    """
+    height, width = grid.shape
+    pyramid = np.zeros((levels, height, width), dtype=grid.dtype)
+    padded = np.zeros((height + step * 2 ** levels, width + step * 2 ** levels), grid.dtype)
+    padded[:height, :width] = grid
+    for h in range(levels):
+        n = 2 ** h
+        for i in range(n):
+            for j in range(n):
+                block = padded[step * i:step * i + height, step * j:step * j + width]
+                pyramid[h] = np.maximum(pyramid[h], block)
+    return pyramid
+
+
+@pytest.mark.parametrize('shape, step, levels', [((60, 70), 2, 5), ((9, 31), 1, 4),
+                                                 ((17, 5), 2, 6), ((1, 1), 2, 3)])
+def test_pooled_levels_follow_their_definition(shape, step, levels):
+    from slam_py.core.matcher import pooled_levels
+
+    rng = np.random.default_rng(sum(shape) + step + levels)
+    grid = (rng.random(shape) ** 4 * 100).astype(np.uint8)
+    got = pooled_levels(grid, step, levels)
+    assert got.dtype == np.uint8 and got.shape == (levels,) + shape
+    np.testing.assert_array_equal(got, _pooled_levels_twin(grid, step, levels))
+
+
 @pytest.mark.parametrize('seed', [0, 1, 2])
 def test_branch_and_bound_returns_the_band_in_nonzero_order(seed):
     from slam_py.core.matcher import pooled_levels

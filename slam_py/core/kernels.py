@@ -332,6 +332,31 @@ def _four_sums(level, a, y0, x0, half, offset_rows, offset_cols, row0, col0, ste
 
 
 @numba.njit(cache=True, nogil=True)
+def _four_sums_inside(level, a, r_base, c_base, d, offsets):
+    """
+    _four_sums for a node whose four children read inside the level: no bounds checks.
+
+    offsets[a, i] is angle a's point i as a flat index (row * width + col) into the level;
+    one index per point and no branch (most nodes of a loop search lie inside the grid).
+    """
+    width = level.shape[1]
+    flat = level.reshape(level.size)
+    base = r_base * width + c_base
+    down = d * width
+    s00 = 0
+    s01 = 0
+    s10 = 0
+    s11 = 0
+    for i in range(offsets.shape[1]):
+        k = base + offsets[a, i]
+        s00 += flat[k]
+        s01 += flat[k + d]
+        s10 += flat[k + down]
+        s11 += flat[k + down + d]
+    return s00, s01, s10, s11
+
+
+@numba.njit(cache=True, nogil=True)
 def branch_and_bound(pooled, offset_rows, offset_cols, row0, col0, step, n_pos, band, budget):
     """
     Exact search of a window of n_pos x n_pos positions and every angle (Hess et al. 2016).
@@ -360,8 +385,22 @@ def branch_and_bound(pooled, offset_rows, offset_cols, row0, col0, step, n_pos, 
     """
     top = pooled.shape[0] - 1
     n_angles = offset_rows.shape[0]
-    # heap entries: (-bound, level, angle, y, x)
-    heap = [(np.int64(0), np.int64(0), np.int64(0), np.int64(0), np.int64(0))]
+    height, width = pooled.shape[1], pooled.shape[2]
+    # each angle's points as flat indices, and their extent, for the unchecked node sums
+    flat_offsets = offset_rows * width + offset_cols
+    row_low = np.zeros(n_angles, dtype=np.int64)
+    row_high = np.zeros(n_angles, dtype=np.int64)
+    col_low = np.zeros(n_angles, dtype=np.int64)
+    col_high = np.zeros(n_angles, dtype=np.int64)
+    if offset_rows.shape[1] > 0:
+        for a in range(n_angles):
+            row_low[a] = offset_rows[a].min()
+            row_high[a] = offset_rows[a].max()
+            col_low[a] = offset_cols[a].min()
+            col_high[a] = offset_cols[a].max()
+    # heap entries: (-bound, node), node = ((level * n_angles + angle) * n_pos + y) * n_pos
+    # + x: ordered as (-bound, level, angle, y, x) tuples are, and cheaper to move
+    heap = [(np.int64(0), np.int64(0))]
     heap.pop()
     scored = np.int64(0)
     out_a = [np.int64(0)]
@@ -386,19 +425,30 @@ def branch_and_bound(pooled, offset_rows, offset_cols, row0, col0, step, n_pos, 
             out_s.append(np.int64(bound))
             best = max(best, np.int64(bound))
         else:
-            heapq.heappush(heap, (np.int64(-bound), np.int64(top), np.int64(a), np.int64(0),
-                                  np.int64(0)))
+            root = (top * n_angles + a) * n_pos * n_pos
+            heapq.heappush(heap, (np.int64(-bound), np.int64(root)))
     if budget > 0 and top > 0 and highest <= band:
         return empty, empty, empty, empty, scored, False  # the whole window is in the band
     while len(heap) > 0:
-        neg, h, a, y0, x0 = heapq.heappop(heap)
+        neg, node = heapq.heappop(heap)
+        x0 = node % n_pos
+        y0 = (node // n_pos) % n_pos
+        a = (node // (n_pos * n_pos)) % n_angles
+        h = node // (n_pos * n_pos * n_angles)
         if best >= 0 and -neg < best - band:
             break  # every remaining node is bounded lower still
         if 0 < budget <= scored:
             return empty, empty, empty, empty, scored, False
         half = np.int64(1) << (h - 1)
-        sums = _four_sums(pooled[h - 1], a, y0, x0, half, offset_rows, offset_cols, row0,
-                          col0, step)
+        r_base = row0 + step * y0
+        c_base = col0 + step * x0
+        d = step * half
+        if (r_base + row_low[a] >= 0 and r_base + d + row_high[a] < height
+                and c_base + col_low[a] >= 0 and c_base + d + col_high[a] < width):
+            sums = _four_sums_inside(pooled[h - 1], a, r_base, c_base, d, flat_offsets)
+        else:
+            sums = _four_sums(pooled[h - 1], a, y0, x0, half, offset_rows, offset_cols, row0,
+                              col0, step)
         for k in range(4):
             cy = y0 + (k >> 1) * half
             cx = x0 + (k & 1) * half
@@ -416,8 +466,8 @@ def branch_and_bound(pooled, offset_rows, offset_cols, row0, col0, step, n_pos, 
                 if child > best:
                     best = child
             else:
-                heapq.heappush(heap, (-child, np.int64(h - 1), np.int64(a), np.int64(cy),
-                                      np.int64(cx)))
+                node = (((h - 1) * n_angles + a) * n_pos + cy) * n_pos + cx
+                heapq.heappush(heap, (-child, np.int64(node)))
     keep_a = np.array(out_a, dtype=np.int64)
     keep_y = np.array(out_y, dtype=np.int64)
     keep_x = np.array(out_x, dtype=np.int64)

@@ -494,19 +494,19 @@ def pooled_levels(grid: np.ndarray, step: int, levels: int) -> np.ndarray:
     Level h holds at (r, c) the largest grid value over the 2^h x 2^h window positions
     starting there, positions being step cells apart; cells past the grid count as empty.
     """
-    pyramid = np.zeros((levels,) + grid.shape, dtype=grid.dtype)
-    pyramid[0] = grid
     height, width = grid.shape
+    pyramid = np.empty((levels, height, width), dtype=grid.dtype)
+    pyramid[0] = grid
+    wide = np.empty_like(grid)
     for h in range(1, levels):
         shift = step * (1 << (h - 1))
-        wide = pyramid[h - 1].copy()
-        if shift < width:
-            np.maximum(wide[:, :width - shift], pyramid[h - 1][:, shift:],
-                       out=wide[:, :width - shift])
-        level = wide.copy()
-        if shift < height:
-            np.maximum(level[:height - shift], wide[shift:], out=level[:height - shift])
-        pyramid[h] = level
+        below, level = pyramid[h - 1], pyramid[h]
+        cut = max(width - shift, 0)  # columns with a partner shift cells on
+        np.maximum(below[:, :cut], below[:, shift:], out=wide[:, :cut])
+        wide[:, cut:] = below[:, cut:]
+        cut = max(height - shift, 0)
+        np.maximum(wide[:cut], wide[shift:], out=level[:cut])
+        level[cut:] = wide[cut:]
     return pyramid
 
 
