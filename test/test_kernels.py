@@ -623,6 +623,38 @@ def test_branch_and_bound_returns_the_band_in_nonzero_order(seed):
     assert not finished and all(len(k) == 0 for k in kept) and scored <= 6 + 4
 
 
+@pytest.mark.parametrize('edge', ['top', 'bottom', 'left', 'right', 'corner'])
+def test_branch_and_bound_is_exact_where_the_window_meets_the_grid_edge(edge):
+    # nodes near an edge take the checked node sums, the rest the unchecked ones: the
+    # choice must never read a wrong cell. The window may run past the far edges (cells
+    # there count as empty) but starts inside the grid: a bound is read at a node's first
+    # position (the matcher's lookup grid covers every cell the window reaches)
+    from slam_py.core.matcher import pooled_levels
+
+    height, width, n_pos, step = 40, 50, 11, 2
+    reach = step * (n_pos - 1)  # the window's extent in cells
+    low = 4  # the offsets below reach 4 cells up and left of a position
+    origins = {'top': (low, 20), 'bottom': (height - reach // 2, 20),
+               'left': (15, low), 'right': (15, width - reach // 2),
+               'corner': (height - reach // 2, width - reach // 2)}
+    row0, col0 = origins[edge]
+    for seed in range(12):
+        rng = np.random.default_rng(seed)
+        grid = (rng.random((height, width)) ** 3 * 100).astype(np.uint8)
+        rows = rng.integers(-low, low + 1, (3, 25))
+        cols = rng.integers(-low, low + 1, (3, 25))
+        rows[:, 0] = cols[:, 0] = -low  # the window's first reads on the grid's first cells
+        band = int(rng.integers(0, 400))
+        pooled = pooled_levels(grid, step, int(np.ceil(np.log2(n_pos))) + 1)
+        a, y, x, s, _, finished = kernels.branch_and_bound(pooled, rows, cols, row0, col0,
+                                                           step, n_pos, band, 10 ** 9)
+        brute = _brute_window(grid, rows, cols, row0, col0, step, n_pos)
+        ea, ey, ex = np.nonzero(brute >= brute.max() - band)
+        assert finished
+        np.testing.assert_array_equal(np.stack([a, y, x]), np.stack([ea, ey, ex]))
+        np.testing.assert_array_equal(s, brute[ea, ey, ex])
+
+
 def test_branch_and_bound_gives_up_at_once_on_a_band_wider_than_any_bound():
     from slam_py.core.matcher import pooled_levels
 

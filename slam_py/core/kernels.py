@@ -370,6 +370,12 @@ def branch_and_bound(pooled, offset_rows, offset_cols, row0, col0, step, n_pos, 
     covariance and runner-up use. Each kept position's ancestors bound it from above and so
     are never pruned, which makes the result exact.
 
+    The window's first position reads inside the grid (a node's bound is read at its first
+    position; past the far edges cells count as empty, as the pyramid has them), pooled is
+    C-contiguous (the unchecked node sums index each level flat), step >= 1 and n_pos >= 1;
+    the packed heap key needs levels * angles * n_pos^2 < 2^63, far beyond any grid that
+    fits in memory. The matcher's lookup grid covers every cell the window reaches.
+
     A node sum is a scattered read per offset, many times the cost of a position of the
     exhaustive search (correlate_sliced's strided vector loads). When the band is wide (a
     flat or weak response: below band, every position is in it) the tree cannot prune, so
