@@ -20,7 +20,8 @@ and max milliseconds per accepted scan and per stage:
   every map_update_interval of data time (off the scan path there, on a thread of its own;
   timed here apart from the scan);
 
-then nodes, loop edges at the quarter's end, ATE over the whole run and peak RSS.
+then nodes, loop edges at the quarter's end, ATE over the whole run, peak RSS, and the
+final graph's false loop edges (as bench/loops.py counts them, against the exact truth).
 
 The background part maps the same run with the node's split, in this process and without
 ROS: the Mapper made with background_loops, a LoopCloser stepping on a thread of its own and
@@ -76,7 +77,7 @@ from slam_py.core.mapper import Mapper
 from slam_py.core.warmup import warm_up_kernels
 from slam_py.gcpolicy import LongLivedFreezer
 from slam_py.params import make_params, SlamParams
-from slam_py.sim.metrics import ate_rmse
+from slam_py.sim.metrics import ate_rmse, edge_errors, false_edges
 from slam_py.sim.scenarios import geometry_of, street_walk
 
 STAGES = ('scan', 'scan path', 'matching', 'near chains', 'loop search', 'optimisation', 'map')
@@ -188,6 +189,7 @@ def background(seq, rate: float, niceness: int) -> None:
         closer.run_all()  # the searches still queued, to the end
         wall = time.perf_counter() - began
         ate = ate_rmse(mapper.poses(), seq.true_poses[taken])
+        false = false_loop_edges(mapper, seq.true_poses[taken])
         child = process_peak_mb(mapper.graph.isam_pid)
     finally:
         stop.set()
@@ -208,9 +210,24 @@ def background(seq, rate: float, niceness: int) -> None:
         print(f'# loop closer, {label}: ms median / p95 / max '
               f'{_stats(np.array(mapper.timing.get(key, [])) * 1e3)}')
     print(f'# fed in {fed:.0f} s, queue run out at {wall:.0f} s; then ATE {ate:.3f} m, loop '
-          f'closures {mapper.stats["loop_closures"]}, pruned {mapper.stats["loop_pruned"]}; '
-          f'peak RSS {peak_rss_mb():.0f} MB (this process, every part run so far) + '
+          f'closures {mapper.stats["loop_closures"]}, pruned {mapper.stats["loop_pruned"]}, '
+          f'{false}; peak RSS {peak_rss_mb():.0f} MB (this process, every part run so far) + '
           f'{child:.0f} MB (its iSAM2 process)')
+
+
+def false_loop_edges(mapper, truth: np.ndarray) -> str:
+    """
+    Say how many of the final graph's loop edges are false against the true poses.
+
+    False as bench/loops.py counts them (sim.metrics.false_edges: the edge's measurement
+    more than 0.3 m or 5 degrees from the true relative pose of its two nodes); the street
+    walk's truth is exact, so no false edge here can be the reference's fault.
+    """
+    loops = mapper.graph.loop_edges()
+    errors = edge_errors([(e.a, e.b) for e in loops], [e.measurement for e in loops], truth)
+    false = false_edges(errors)
+    worst = f'; the largest {errors[false, 0].max():.2f} m' if false.any() else ''
+    return f'false loop edges {int(false.sum())} of {len(loops)}{worst}'
 
 
 def _quarters(n: int):
@@ -306,7 +323,8 @@ def offline(seq) -> None:
         _stats(stages[s] * 1e3) for s in STAGES[1:-1]) + f' | {_stats(map_s * 1e3)} | '
         f'{loop_edges} |')
     print(f'# ATE {ate:.3f} m; peak RSS {peak_rss_mb():.0f} MB; mapping wall {wall:.0f} s; '
-          f'loop closures {mapper.stats["loop_closures"]}, pruned {mapper.stats["loop_pruned"]}')
+          f'loop closures {mapper.stats["loop_closures"]}, pruned {mapper.stats["loop_pruned"]}; '
+          f'{false_loop_edges(mapper, truth)}')
 
 
 @dataclass
