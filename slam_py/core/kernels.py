@@ -300,17 +300,15 @@ def _block_sum(level, a, y0, x0, offset_rows, offset_cols, row0, col0, step):
 
 
 @numba.njit(cache=True, nogil=True)
-def _four_sums(level, a, y0, x0, half, offset_rows, offset_cols, row0, col0, step):
+def _four_sums(level, a, r_base, c_base, d, offset_rows, offset_cols):
     """
-    Sum one level under angle a's points at (y0, x0) and the three positions half further.
+    Sum one level under angle a's points at a node's first cell and three cells further.
 
-    One pass over the points for the four children of a node: (y0, x0), (y0, x0 + half),
-    (y0 + half, x0), (y0 + half, x0 + half), each as _block_sum would give it.
+    One pass over the points for the four children of a node whose first position reads
+    from cell (r_base, c_base), the others d cells right, down, and both: each as
+    _block_sum would give it, cells past the level empty (_four_sums_inside without them).
     """
     height, width = level.shape
-    r_base = row0 + step * y0
-    c_base = col0 + step * x0
-    d = step * half
     s00 = 0
     s01 = 0
     s10 = 0
@@ -453,8 +451,7 @@ def branch_and_bound(pooled, offset_rows, offset_cols, row0, col0, step, n_pos, 
                 and c_base + col_low[a] >= 0 and c_base + d + col_high[a] < width):
             sums = _four_sums_inside(pooled[h - 1], a, r_base, c_base, d, flat_offsets)
         else:
-            sums = _four_sums(pooled[h - 1], a, y0, x0, half, offset_rows, offset_cols, row0,
-                              col0, step)
+            sums = _four_sums(pooled[h - 1], a, r_base, c_base, d, offset_rows, offset_cols)
         for k in range(4):
             cy = y0 + (k >> 1) * half
             cx = x0 + (k & 1) * half
