@@ -54,13 +54,25 @@ SOLVERS = ('isam2', 'batch')
 # a multiple of it: a schedule of the graph's content, not of how the nodes were batched
 # into updates, so the inline Mapper and the background loop closer solve alike.
 RELINEARIZE_SKIP = 10
+# iSAM2 relinearises a variable when its delta passes this in any component (x and y m,
+# heading rad). A Pose2 between factor's error is affine in the translation increments at
+# fixed headings: the relative translation R_a^T (t_b - t_a) is linear in them, and gtsam's
+# retraction moves a translation by R v (test_graph checks both). A move in translation alone
+# leaves the linear system exact but through the heading Jacobians, which hold the relative
+# translation: its error is about the translation change times the heading's increment
+# (0.1 m x 0.01 rad = 1 mm). The heading keeps 0.01 rad (its error grows with the square of
+# the increment). At 0.01 m for the translation too, a large loop on a graph of 10,000
+# nodes, which moves most of it by centimetres and turns it by less than 0.01 rad,
+# relinearised 5,000 to 7,000 variables (re-eliminating most of the Bayes tree): the bulk
+# of bench/scale.py's slowest scans (docs/results.md).
+RELINEARIZE_THRESHOLD = (0.1, 0.1, 0.01)
 # A loop solve whose new loop edges disagree with the current estimate by less than this
-# (m, rad: iSAM2's relinearisation threshold, so such a loop alone moves no variable past
-# it) is one plain iSAM2 update: a revisit confirming what the graph holds, where forced
-# relinearisation (the bulk of a solve on a large graph) buys nothing that the regular
-# RELINEARIZE_SKIP turn does not (2 cm had the demo close 36 loops instead of 40). A larger
-# one relinearises until an update relinearises nothing (converged), at most the solve's
-# iterations.
+# (m, rad: within iSAM2's relinearisation thresholds, so such a loop alone moves no
+# variable past them) is one plain iSAM2 update: a revisit confirming what the graph
+# holds, where forced relinearisation (the bulk of a solve on a large graph) buys nothing
+# that the regular RELINEARIZE_SKIP turn does not (2 cm had the demo close 36 loops instead
+# of 40). A larger one relinearises until an update relinearises nothing (converged), at
+# most the solve's iterations.
 SMALL_LOOP_RESIDUAL = (0.01, 0.01)
 
 
@@ -125,7 +137,9 @@ def _prior_factor(pose: np.ndarray) -> gtsam.PriorFactorPose2:
 
 def _new_isam() -> gtsam.ISAM2:
     params = gtsam.ISAM2Params()
-    params.setRelinearizeThreshold(0.01)
+    thresholds = gtsam.ISAM2ThresholdMap()  # by the key's Symbol character: ours are 0
+    thresholds.insert(('\x00', np.array(RELINEARIZE_THRESHOLD)))
+    params.setRelinearizeThreshold(thresholds)
     params.relinearizeSkip = 1 << 30  # never on iSAM2's own count: fold() decides
     return gtsam.ISAM2(params)
 

@@ -166,6 +166,65 @@ def test_adaptive_loop_solve_reaches_the_full_solve(monkeypatch, offset):
     np.testing.assert_allclose(wrap_angle(second[:, 2] - want[:, 2]), 0.0, atol=1e-4)
 
 
+def test_a_between_factor_is_linear_in_translation_moves():
+    """
+    Why RELINEARIZE_THRESHOLD lets translations move ten times further than headings.
+
+    gtsam's Pose2 retraction moves a translation by R v, and a between factor's error is
+    affine in translation increments at fixed headings: its linear model is exact for them
+    (to rounding), and off by millimetres once a heading turns by 0.01 rad.
+    """
+    import gtsam
+    rng = np.random.default_rng(3)
+    a, b = gtsam.Pose2(1.0, 2.0, 0.7), gtsam.Pose2(4.0, -1.0, 2.1)
+    factor = gtsam.BetweenFactorPose2(0, 1, gtsam.Pose2(3.0, -3.5, 1.3),
+                                      gtsam.noiseModel.Unit.Create(3))
+    values = gtsam.Values()
+    values.insert(0, a)
+    values.insert(1, b)
+    jacobian, _ = factor.linearize(values).jacobian()
+    at = factor.unwhitenedError(values)
+    move = np.array([0.3, -0.2, 0.0])
+    np.testing.assert_allclose(a.retract(move).translation(),
+                               a.translation() + a.rotation().matrix() @ move[:2], atol=1e-12)
+    worst = {}
+    for turn in (0.0, 0.01):
+        errors = []
+        for _ in range(20):
+            da = np.r_[0.1 * rng.normal(size=2), turn]
+            db = np.r_[0.1 * rng.normal(size=2), 0.0]
+            moved = gtsam.Values()
+            moved.insert(0, a.retract(da))
+            moved.insert(1, b.retract(db))
+            errors.append(np.abs(factor.unwhitenedError(moved) - at
+                                 - jacobian @ np.r_[da, db]).max())
+        worst[turn] = max(errors)
+    assert worst[0.0] < 1e-9
+    assert 1e-4 < worst[0.01] < 1e-2
+
+
+def test_a_loop_that_moves_the_graph_without_turning_it_needs_no_relinearising():
+    """
+    A loop 5 cm off on a ring with no heading drift converges in the solve's fold alone.
+
+    The fold moves every node by up to 5 cm and turns none past 0.01 rad: below
+    RELINEARIZE_THRESHOLD, so the update after it relinearises nothing (with 0.01 m for the
+    translation it relinearised most of the ring), and the solve lands on the batch one.
+    """
+    graph, batch = ring_graph(bias=0.0), ring_graph(bias=0.0)
+    batch.solver = 'batch'
+    poses, want = graph.optimize(), batch.optimize()
+    confirm(graph, poses, 5, 30, 0.05)
+    confirm(batch, want, 5, 30, 0.05)
+    before = dict(graph.solve_stats)
+    solved, want = graph.optimize(), batch.optimize()
+    assert graph.solve_stats['iterated'] == before['iterated'] + 1  # a large loop
+    assert graph.solve_stats['iterations'] == before['iterations'] + 1  # converged at once
+    assert np.abs(solved - poses)[:, :2].max() > 0.01  # the loop moved the ring
+    np.testing.assert_allclose(solved[:, :2], want[:, :2], atol=1e-4)
+    np.testing.assert_allclose(wrap_angle(solved[:, 2] - want[:, 2]), 0.0, atol=1e-5)
+
+
 def test_a_small_solve_left_unread_is_read_later_as_it_was():
     """
     optimize(read_small=False) folds a small loop and returns None; estimate() reads it.
