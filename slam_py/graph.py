@@ -58,10 +58,13 @@ RELINEARIZE_SKIP = 10
 # heading rad). A Pose2 between factor's error is affine in the translation increments at
 # fixed headings: the relative translation R_a^T (t_b - t_a) is linear in them, and gtsam's
 # retraction moves a translation by R v (test_graph checks both). A move in translation alone
-# leaves the linear system exact but through the heading Jacobians, which hold the relative
-# translation: its error is about the translation change times the heading's increment
-# (0.1 m x 0.01 rad = 1 mm). The heading keeps 0.01 rad (its error grows with the square of
-# the increment). At 0.01 m for the translation too, a large loop on a graph of 10,000
+# leaves the linear system of Gaussian edges exact but through the heading Jacobians, which
+# hold the relative translation: its error is about the relative translation's change times
+# the heading's increment (each end may move up to 0.14 m: a few mm at 0.01 rad). The
+# heading keeps 0.01 rad (its error grows with the square of the increment, times the
+# edge's length). A robust kernel's weight (loop_robust_kernel, none by default) is also
+# taken at the linearisation point, and now stays there until the pose moves 0.1 m. At
+# 0.01 m for the translation too, a large loop on a graph of 10,000
 # nodes, which moves most of it by centimetres and turns it by less than 0.01 rad,
 # relinearised 5,000 to 7,000 variables (re-eliminating most of the Bayes tree): the bulk
 # of bench/scale.py's slowest scans (docs/results.md).
@@ -137,7 +140,9 @@ def _prior_factor(pose: np.ndarray) -> gtsam.PriorFactorPose2:
 
 def _new_isam() -> gtsam.ISAM2:
     params = gtsam.ISAM2Params()
-    thresholds = gtsam.ISAM2ThresholdMap()  # by the key's Symbol character: ours are 0
+    # by the key's Symbol character: a node id's is 0 (ids below 2**56); a key of another
+    # character would find no threshold, and gtsam raises or worse on the update
+    thresholds = gtsam.ISAM2ThresholdMap()
     thresholds.insert(('\x00', np.array(RELINEARIZE_THRESHOLD)))
     params.setRelinearizeThreshold(thresholds)
     params.relinearizeSkip = 1 << 30  # never on iSAM2's own count: fold() decides

@@ -203,11 +203,35 @@ def test_a_between_factor_is_linear_in_translation_moves():
     assert 1e-4 < worst[0.01] < 1e-2
 
 
+THRESHOLD_CASES = [((0.05, 0.0, 0.0), False), ((0.15, 0.0, 0.0), True),
+                   ((0.0, 0.05, 0.0), False), ((0.0, 0.15, 0.0), True),
+                   ((0.0, 0.0, 0.005), False), ((0.0, 0.0, 0.02), True)]
+
+
+@pytest.mark.parametrize('offset, relinearised', THRESHOLD_CASES)
+def test_isam2_relinearises_past_0_1_m_or_0_01_rad(offset, relinearised):
+    """iSAM2 (graph._new_isam) relinearises a pose past 0.1 m in x or y or 0.01 rad of heading."""
+    import gtsam
+    from slam_py.graph import _new_isam
+    isam = _new_isam()
+    graph = gtsam.NonlinearFactorGraph()
+    noise = gtsam.noiseModel.Diagonal.Sigmas(np.array([0.01, 0.01, 0.001]))
+    graph.add(gtsam.PriorFactorPose2(0, gtsam.Pose2(), noise))
+    graph.add(gtsam.BetweenFactorPose2(0, 1, gtsam.Pose2(1.0, 0.0, 0.0), noise))
+    guess = gtsam.Values()
+    guess.insert(0, gtsam.Pose2())
+    guess.insert(1, gtsam.Pose2(1.0, 0.0, 0.0).compose(gtsam.Pose2(*offset)))
+    isam.update(graph, guess)  # the delta now takes node 1 back by the offset
+    result = isam.update(gtsam.NonlinearFactorGraph(), gtsam.Values(), [], None, None, None,
+                         True)
+    assert (result.getVariablesRelinearized() > 0) == relinearised
+
+
 def test_a_loop_that_moves_the_graph_without_turning_it_needs_no_relinearising():
     """
     A loop 5 cm off on a ring with no heading drift converges in the solve's fold alone.
 
-    The fold moves every node by up to 5 cm and turns none past 0.01 rad: below
+    The fold moves the nodes by up to 1.6 cm and turns none past 0.003 rad: below
     RELINEARIZE_THRESHOLD, so the update after it relinearises nothing (with 0.01 m for the
     translation it relinearised most of the ring), and the solve lands on the batch one.
     """
