@@ -62,12 +62,12 @@ RELINEARIZE_SKIP = 10
 # hold the relative translation: its error is about the relative translation's change times
 # the heading's increment (each end may move up to 0.14 m: a few mm at 0.01 rad). The
 # heading keeps 0.01 rad (its error grows with the square of the increment, times the
-# edge's length). A robust kernel's weight (loop_robust_kernel, none by default) is also
-# taken at the linearisation point, and now stays there until the pose moves 0.1 m. At
-# 0.01 m for the translation too, a large loop on a graph of 10,000
-# nodes, which moves most of it by centimetres and turns it by less than 0.01 rad,
-# relinearised 5,000 to 7,000 variables (re-eliminating most of the Bayes tree): the bulk
-# of bench/scale.py's slowest scans (docs/results.md).
+# edge's length). A robust kernel's weight on loop edges (ceres_loss_function, none by
+# default) is also taken at the linearisation point, and now stays there until the pose
+# moves 0.1 m. At 0.01 m for the translation too, a large loop on a graph of 10,000 nodes,
+# which moves most of it by centimetres and turns it by less than 0.01 rad, relinearised
+# 5,000 to 7,000 variables (re-eliminating most of the Bayes tree): the bulk of
+# bench/scale.py's slowest scans (docs/results.md).
 RELINEARIZE_THRESHOLD = (0.1, 0.1, 0.01)
 # A loop solve whose new loop edges disagree with the current estimate by less than this
 # (m, rad: within iSAM2's relinearisation thresholds, so such a loop alone moves no
