@@ -36,7 +36,7 @@ import numpy as np
 from slam import run_slam_py
 from slam_py.core.se2 import compose, inverse, pose_difference, relative, transform_points
 from slam_py.params import SlamParams
-from slam_py.sim.metrics import (_near_fraction, _scans_prefer, edge_errors, false_edges,
+from slam_py.sim.metrics import (_near_fraction, _scans_prefer, false_edges, graph_edge_errors,
                                  reference_disagrees)
 
 NEIGHBOURS = 3
@@ -67,7 +67,7 @@ def describe(mapper, truth: np.ndarray) -> list[dict]:
     loops = mapper.graph.loop_edges()
     if not loops:
         return []
-    errors = edge_errors([(e.a, e.b) for e in loops], [e.measurement for e in loops], truth)
+    errors = graph_edge_errors(loops, truth)
     hits = [n.scan.hits for n in mapper.nodes]
     graph = mapper.poses()
     out = []

@@ -77,7 +77,7 @@ from slam_py.core.mapper import Mapper
 from slam_py.core.warmup import warm_up_kernels
 from slam_py.gcpolicy import LongLivedFreezer
 from slam_py.params import make_params, SlamParams
-from slam_py.sim.metrics import ate_rmse, edge_errors, false_edges
+from slam_py.sim.metrics import ate_rmse, false_edges, graph_edge_errors
 from slam_py.sim.scenarios import geometry_of, street_walk
 
 STAGES = ('scan', 'scan path', 'matching', 'near chains', 'loop search', 'optimisation', 'map')
@@ -224,7 +224,7 @@ def false_loop_edges(mapper, truth: np.ndarray) -> str:
     walk's truth is exact, so no false edge here can be the reference's fault.
     """
     loops = mapper.graph.loop_edges()
-    errors = edge_errors([(e.a, e.b) for e in loops], [e.measurement for e in loops], truth)
+    errors = graph_edge_errors(loops, truth)
     false = false_edges(errors)
     worst = f'; the largest {errors[false, 0].max():.2f} m' if false.any() else ''
     return f'false loop edges {int(false.sum())} of {len(loops)}{worst}'

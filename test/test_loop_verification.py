@@ -17,7 +17,7 @@ from slam_py.params import SlamParams
 from slam_py.sim.faults import force_false_loop
 from slam_py.sim.lidar import cast, SCAN_360
 from slam_py.sim.metrics import (ate_rmse, edge_disputed, edge_errors, false_edges,
-                                 reference_disagrees, revisits, unclosed)
+                                 graph_edge_errors, reference_disagrees, revisits, unclosed)
 from slam_py.sim.scenarios import aliasing_runs, building_loop, geometry_of, STRONG_DRIFT
 from slam_py.sim.trajectory import simulate
 from slam_py.sim.world import (_furnish, featureless_corridor, periodic_corridor, polyline,
@@ -32,8 +32,7 @@ DISTINCT = (0.3, math.radians(5.0))
 def false_loop_count(mapper, truth) -> int:
     """Return how many loop edges of the mapper's graph disagree with the truth."""
     loops = [e for e in mapper.graph.edges if e.kind == EDGE_LOOP]
-    errors = edge_errors([(e.a, e.b) for e in loops], [e.measurement for e in loops], truth)
-    return int(false_edges(errors).sum())
+    return int(false_edges(graph_edge_errors(loops, truth)).sum())
 
 
 # -- the runner-up: the second peak of the loop search ---------------------------------------

@@ -48,6 +48,11 @@ def edge_errors(edges, measurements, truth: np.ndarray) -> np.ndarray:
     return pose_difference(true_rel, np.asarray(measurements, dtype=float).reshape(-1, 3))
 
 
+def graph_edge_errors(edges, truth: np.ndarray) -> np.ndarray:
+    """Return edge_errors of pose-graph edges (objects with a, b and measurement)."""
+    return edge_errors([(e.a, e.b) for e in edges], [e.measurement for e in edges], truth)
+
+
 def false_edges(errors: np.ndarray) -> np.ndarray:
     """Return which edges are false: off by more than 0.3 m or 5 degrees (a boolean mask)."""
     errors = np.asarray(errors).reshape(-1, 2)
