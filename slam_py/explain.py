@@ -24,7 +24,7 @@ import numpy as np
 
 from slam_py.core.loop import (
     REJECT_AMBIGUOUS, REJECT_BEYOND_WINDOW, REJECT_COARSE_RESPONSE, REJECT_COARSE_VARIANCE,
-    REJECT_FINE_RESPONSE, REJECT_INCONSISTENT, REJECT_PAIR, REJECT_TOO_FAR)
+    REJECT_FINE_RESPONSE, REJECT_FINE_VARIANCE, REJECT_INCONSISTENT, REJECT_PAIR, REJECT_TOO_FAR)
 from slam_py.errors import InputError, os_problem
 
 MAX_REPORT_BYTES = 512 << 20
@@ -42,6 +42,9 @@ GATE_PARAMETERS = {
                        'loop_match_peak_response) must stay below it'),
     REJECT_FINE_RESPONSE: ('loop_match_minimum_response_fine',
                            'fine response must reach it'),
+    REJECT_FINE_VARIANCE: ('loop_match_maximum_deviation_fine',
+                           "the fine match's positional standard deviation (m) along its "
+                           'weakest axis must not exceed it'),
     REJECT_INCONSISTENT: ('loop_consistency_distance',
                           'the correction must be one drift along the graph path explains '
                           '(and loop_consistency_angle for the rotation)'),
@@ -58,8 +61,8 @@ GATE_PARAMETERS = {
                   'loop_match_ambiguity_angle) of the chain match'),
 }
 GATE_ORDER = (REJECT_COARSE_RESPONSE, REJECT_COARSE_VARIANCE, REJECT_AMBIGUOUS,
-              REJECT_FINE_RESPONSE, REJECT_INCONSISTENT, REJECT_BEYOND_WINDOW, REJECT_TOO_FAR,
-              REJECT_PAIR)
+              REJECT_FINE_RESPONSE, REJECT_FINE_VARIANCE, REJECT_INCONSISTENT,
+              REJECT_BEYOND_WINDOW, REJECT_TOO_FAR, REJECT_PAIR)
 
 
 def read_report(path: str | os.PathLike[str]) -> tuple[dict, Path]:
@@ -149,6 +152,12 @@ def _needed(gate: str, cand: dict, link: float | None) -> tuple[str, float | Non
         value = _number(cand.get('fine_response'))
         threshold = _number(cand.get('min_fine_response'))
         return (f'fine response {value:.3f} < {threshold:.3f}', value, 'at most')
+    if gate == REJECT_FINE_VARIANCE:
+        value = _number(cand.get('fine_deviation'))
+        threshold = _number(cand.get('max_fine_deviation'))
+        if value is None or threshold is None:
+            return 'fine deviation not recorded', None, 'above'
+        return (f'fine deviation {value:.3f} m > {threshold:.3f} m', value, 'at least')
     if gate == REJECT_INCONSISTENT:
         correction = cand.get('correction') or [math.nan, math.nan]
         allowed = cand.get('allowed_correction') or [math.nan, math.nan]

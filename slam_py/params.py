@@ -342,6 +342,11 @@ class SlamParams:
         'view that made its loop unique, may land from that pose (with '
         'loop_match_ambiguity_angle); further, it slid to an alias: refused as ambiguous',
         0.0, 10.0)
+    # A loop edge whose own covariance admits a false edge's error (core/loop.py).
+    loop_match_maximum_deviation_fine: float = _param(
+        0.28, EXTENSION, "With loop_verification: a loop whose fine match (the edge's pose and "
+        "covariance, Karto's response covariance) has a positional standard deviation above "
+        'this (m) along its weakest axis is refused (gate fine_variance)', 0.01, 100.0)
     # From the wide view's pose the scan alone can still slide along the corridor that made
     # it ambiguous; its local map cannot (bench/wide_view_pose.py, docs/results.md). Off by
     # default: no better over whole runs, and the local map's fine match costs tens of ms.

@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 from slam_py.core.loop import (
     beyond_window_path, consistency_limit, graph_path_at_least, path_needed, REJECT_AMBIGUOUS,
-    REJECT_BEYOND_WINDOW, REJECT_INCONSISTENT, REJECT_PAIR)
+    REJECT_BEYOND_WINDOW, REJECT_FINE_VARIANCE, REJECT_INCONSISTENT, REJECT_PAIR,
+    weakest_deviation)
 from slam_py.core.mapper import LoopJob, Mapper, thin_points, WideMatch, WINDOW_CHECK_SCALE
 from slam_py.core.matcher import CorrelativeScanMatcher, MatcherConfig, MatchResult, runner_up
 from slam_py.core.scan import scan_to_points
@@ -525,6 +526,47 @@ def test_a_scan_that_slides_from_its_wide_view_further_than_allowed_is_refused()
         verdicts[slide] = (rejected, pose_difference(fine.pose, wide.pose)[0])
     assert verdicts[0.3][0] is None and verdicts[0.3][1] > 0.01
     assert verdicts[0.01][0] == REJECT_AMBIGUOUS
+
+
+def test_weakest_deviation_is_the_largest_positional_axis():
+    """The positional block's largest eigenvalue, rotated or not; the heading is left out."""
+    assert weakest_deviation(np.diag([0.01, 0.09, 5.0])) == pytest.approx(0.3)
+    turn = np.array([[math.cos(0.5), -math.sin(0.5)], [math.sin(0.5), math.cos(0.5)]])
+    rotated = np.eye(3)
+    rotated[:2, :2] = turn @ np.diag([0.0004, 0.0625]) @ turn.T
+    assert weakest_deviation(rotated) == pytest.approx(0.25)
+    assert weakest_deviation(np.diag([0.04, 0.04, 0.0])) == pytest.approx(0.2)
+
+
+def test_a_loop_whose_fine_match_is_too_uncertain_along_the_corridor_is_refused():
+    """
+    loop_match_maximum_deviation_fine: the edge's own deviation along its weakest axis.
+
+    Down a plain corridor the wide view makes the match unique, and the scan alone,
+    fine-matched from it, is uncertain along the corridor (its response near-flat there):
+    above the limit set the loop is refused as fine_variance, and the record says by how
+    much; at the default (0.28 m) this scan (0.18 m) passes.
+    """
+    mapper, current, chain, _ = _corridor_scan_a_metre_off()
+    node = mapper.nodes[current]
+    reference = mapper._reference(chain, node.pose[:2])
+    verdicts = {}
+    for limit in (0.28, 0.1):
+        mapper.params = mapper.params.replace(do_loop_closing=True,
+                                              loop_match_maximum_deviation_fine=limit)
+        _, fine, rejected, _, wide = mapper.loop_match(
+            node.scan.hits, node.pose, reference, SCAN_360.range_max, current, chain)
+        assert wide is not None and wide.unique and fine is not None
+        verdicts[limit] = (rejected, weakest_deviation(fine.covariance))
+    deviation = verdicts[0.28][1]
+    assert 0.1 < deviation < 0.28
+    # the axis it is uncertain along is the corridor's (x)
+    assert math.sqrt(fine.covariance[0, 0]) == pytest.approx(deviation, rel=0.05)
+    assert verdicts[0.28][0] is None and verdicts[0.1] == (REJECT_FINE_VARIANCE, deviation)
+    record = mapper._try_chain(current, chain, SCAN_360.range_max)
+    assert not record.accepted and record.rejected_by == REJECT_FINE_VARIANCE
+    assert record.fine_deviation == pytest.approx(deviation) and record.max_fine_deviation == 0.1
+    assert all(current not in mapper.adjacency[c] for c in chain)  # nothing linked
 
 
 # -- the window check: drift past the loop window, and an alias inside it --------------------

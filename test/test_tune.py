@@ -272,6 +272,19 @@ def test_explain_names_the_window_check_and_what_it_measured():
     assert any('loop_match_window_check: false' in line for line in lines), lines
 
 
+def test_explain_names_the_fine_deviation_and_the_value_that_passes():
+    """A fine_variance refusal says the deviation measured and the limit that lets it pass."""
+    cand = {'accepted': False, 'rejected_by': 'fine_variance', 'node_id': 7, 'chain': [1, 3],
+            'fine_deviation': 0.3142, 'max_fine_deviation': 0.28}
+    lines = explain({'loop_closures': {'candidates': [cand, dict(cand, fine_deviation=0.29)]}})
+    assert any(line.startswith('fine_variance: refused 2; parameter '
+                               'loop_match_maximum_deviation_fine') for line in lines), lines
+    assert any('fine deviation 0.314 m > 0.280 m; passes with loop_match_maximum_deviation_fine '
+               'at least 0.3142' in line for line in lines), lines
+    assert any(line.strip() == 'loop_match_maximum_deviation_fine above 0.29 lets one through, '
+               'above 0.314 all 2' for line in lines), lines
+
+
 def test_explain_refuses_what_is_not_a_report(tmp_path, capsys):
     """A file that is not a replay report is named in one line."""
     (tmp_path / 'r.json').write_text('[1, 2]')

@@ -22,6 +22,16 @@ on by default) more gates follow, and a back-end check in the Mapper:
   with loop_match_peak_response it compares the two peaks' heights, each read by Karto's
   fine pass on the search's own grid, and the coarse response gate reads the best's height
   too (matcher._peak: the lattice's sample of a peak depends on its phase);
+- a loop edge too uncertain along an axis: Karto's loop edge takes the pose and
+  covariance of the fine match (the scan alone over the sequential window), and that
+  covariance is the spread of the poses within 0.1 of the best response, divided by the
+  response. Along a corridor's axis the near-best poses cover the window and the response
+  is weak, so the edge's own standard deviation there reaches 0.3 m: the loop closes with
+  its value along the axis wherever the lattice's near-best poses happened to average,
+  even where the wide view made the coarse match unique. Past
+  loop_match_maximum_deviation_fine along the weakest axis the loop is refused. The
+  covariance "degenerate along one axis" test of place recognition, on the match that
+  becomes the edge;
 - graph consistency: the correction the loop applies to its scan must be one that drift
   could have built up along the graph between the two scans (a chi-like bound that grows
   with the shortest graph path, graph_path_at_least): odometry and scan matching cannot
@@ -61,6 +71,7 @@ import numpy as np
 REJECT_COARSE_RESPONSE = 'coarse_response'
 REJECT_COARSE_VARIANCE = 'coarse_variance'
 REJECT_FINE_RESPONSE = 'fine_response'
+REJECT_FINE_VARIANCE = 'fine_variance'
 REJECT_TOO_FAR = 'link_distance'
 REJECT_AMBIGUOUS = 'ambiguous'
 REJECT_INCONSISTENT = 'graph_consistency'
@@ -102,6 +113,10 @@ class LoopRecord:
     wide_runner_up: float | None = None
     # coarse poses the loop search scored (MatchResult.scored_poses), as search_ms times it
     scored_poses: int = 0
+    # the fine match's positional standard deviation along its weakest axis (m) and the
+    # limit (loop_match_maximum_deviation_fine), with loop verification
+    fine_deviation: float | None = None
+    max_fine_deviation: float | None = None
     # the window check (loop_match_window_check), None when it did not run: the wider wide
     # view's response and runner-up (their peaks, with loop_match_peak_response), and how
     # far its pose lies from the match (m, rad)
@@ -118,6 +133,12 @@ class LoopRecord:
     def as_dict(self) -> dict:
         """Return the record as plain JSON-ready values."""
         return {k: (list(v) if isinstance(v, tuple) else v) for k, v in self.__dict__.items()}
+
+
+def weakest_deviation(covariance: np.ndarray) -> float:
+    """Return the positional standard deviation (m) along a covariance's weakest axis."""
+    block = np.asarray(covariance, dtype=float)[:2, :2]
+    return math.sqrt(max(float(np.linalg.eigvalsh(0.5 * (block + block.T))[1]), 0.0))
 
 
 def gate_coarse(response: float, covariance: np.ndarray, min_response: float,
