@@ -268,6 +268,11 @@ def _suggestion(gate: str, parameter: str, values: list[float], count: int) -> s
                 f'{them} through' if one else
                 f'raising loop_consistency_distance (or _angle) by {values[0]:.3g} lets one '
                 f'through, by {values[-1]:.3g} all {len(values)}')
+    elif gate == REJECT_FINE_VARIANCE:
+        # refused above the limit: a limit at the deviation, rounded up, lets it through
+        low, high = (math.ceil(v * 1000.0) / 1000.0 for v in (values[0], values[-1]))
+        text = (f'{parameter} at {low:.3f} lets {them} through' if low == high else
+                f'{parameter} at {low:.3f} lets one through, at {high:.3f} all {len(values)}')
     else:
         text = (f'{parameter} above {values[0]:.3g} lets {them} through' if one else
                 f'{parameter} above {values[0]:.3g} lets one through, above '

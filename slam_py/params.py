@@ -346,7 +346,8 @@ class SlamParams:
     loop_match_maximum_deviation_fine: float = _param(
         0.28, EXTENSION, "With loop_verification: a loop whose fine match (the edge's pose and "
         "covariance, Karto's response covariance) has a positional standard deviation above "
-        'this (m) along its weakest axis is refused (gate fine_variance)', 0.01, 100.0)
+        'this (m) along its weakest axis is refused (gate fine_variance); 100 switches it off',
+        0.01, 100.0)
     # From the wide view's pose the scan alone can still slide along the corridor that made
     # it ambiguous; its local map cannot (bench/wide_view_pose.py, docs/results.md). Off by
     # default: no better over whole runs, and the local map's fine match costs tens of ms.

@@ -350,10 +350,16 @@ def test_records_carry_the_verification_values():
         assert (values['runner_up_peak'] is None) == (values['runner_up'] == 0.0)
         if record.accepted:
             assert values['path_length'] > 0 and len(values['allowed_correction']) == 2
-    off = Mapper(SlamParams().replace(loop_verification=False))
+            assert 0 < values['fine_deviation'] <= values['max_fine_deviation'] == 0.28
+    off = Mapper(SlamParams().replace(loop_verification=False,
+                                      loop_match_maximum_deviation_fine=0.01))
     run(off, seq)
     assert all(r.runner_up is None and r.path_length is None and r.coarse_peak is None
+               and r.fine_deviation is None and r.max_fine_deviation is None
                for r in off.loop_records)
+    # without verification the deviation gate does not run, however low its limit
+    assert any(r.accepted for r in off.loop_records)
+    assert all(r.rejected_by != REJECT_FINE_VARIANCE for r in off.loop_records)
 
 
 @pytest.mark.parametrize('peaks', [True, False])
@@ -536,6 +542,33 @@ def test_weakest_deviation_is_the_largest_positional_axis():
     rotated[:2, :2] = turn @ np.diag([0.0004, 0.0625]) @ turn.T
     assert weakest_deviation(rotated) == pytest.approx(0.25)
     assert weakest_deviation(np.diag([0.04, 0.04, 0.0])) == pytest.approx(0.2)
+    # a covariance that is not finite is refused, not passed
+    assert weakest_deviation(np.diag([0.01, np.nan, 0.01])) == math.inf
+
+
+def test_the_deviation_gate_reads_kartos_covariance_under_a_hessian_one():
+    """
+    scan_refinement_covariance 'hessian': the gate and the record read Karto's covariance.
+
+    On the building loop the fit's Hessian gives the loop edges millimetres, Karto's
+    response covariance 6 to 10 cm: a 3 cm limit refuses both loops, a 0.28 m one keeps them.
+    """
+    seq = building_loop(SCAN_360)
+    verdicts = {}
+    for limit in (0.28, 0.03):
+        mapper = Mapper(SlamParams().replace(scan_refinement_covariance='hessian',
+                                             loop_match_maximum_deviation_fine=limit))
+        run(mapper, seq)
+        verdicts[limit] = mapper
+    kept = verdicts[0.28]
+    loops = [e for e in kept.graph.edges if e.kind == EDGE_LOOP]
+    assert loops and all(weakest_deviation(e.covariance) < 0.01 for e in loops)  # Hessian
+    accepted = [r for r in kept.loop_records if r.accepted]
+    assert len(accepted) == len(loops) and all(0.03 < r.fine_deviation for r in accepted)
+    refused = verdicts[0.03]
+    assert not [e for e in refused.graph.edges if e.kind == EDGE_LOOP]
+    assert {r.rejected_by for r in refused.loop_records if r.fine_response is not None
+            and r.fine_response >= r.min_fine_response} == {REJECT_FINE_VARIANCE}
 
 
 def test_a_loop_whose_fine_match_is_too_uncertain_along_the_corridor_is_refused():

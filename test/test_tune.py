@@ -281,8 +281,11 @@ def test_explain_names_the_fine_deviation_and_the_value_that_passes():
                                'loop_match_maximum_deviation_fine') for line in lines), lines
     assert any('fine deviation 0.314 m > 0.280 m; passes with loop_match_maximum_deviation_fine '
                'at least 0.3142' in line for line in lines), lines
-    assert any(line.strip() == 'loop_match_maximum_deviation_fine above 0.29 lets one through, '
-               'above 0.314 all 2' for line in lines), lines
+    assert any(line.strip() == 'loop_match_maximum_deviation_fine at 0.290 lets one through, '
+               'at 0.315 all 2' for line in lines), lines
+    lines = explain({'loop_closures': {'candidates': [dict(cand, fine_deviation=None)]}})
+    assert any('fine deviation not recorded; passes with no value of it' in line
+               for line in lines), lines
 
 
 def test_explain_refuses_what_is_not_a_report(tmp_path, capsys):

@@ -24,14 +24,15 @@ on by default) more gates follow, and a back-end check in the Mapper:
   too (matcher._peak: the lattice's sample of a peak depends on its phase);
 - a loop edge too uncertain along an axis: Karto's loop edge takes the pose and
   covariance of the fine match (the scan alone over the sequential window), and that
-  covariance is the spread of the poses within 0.1 of the best response, divided by the
-  response. Along a corridor's axis the near-best poses cover the window and the response
-  is weak, so the edge's own standard deviation there reaches 0.3 m: the loop closes with
-  its value along the axis wherever the lattice's near-best poses happened to average,
-  even where the wide view made the coarse match unique. Past
-  loop_match_maximum_deviation_fine along the weakest axis the loop is refused. The
-  covariance "degenerate along one axis" test of place recognition, on the match that
-  becomes the edge;
+  covariance is the response-weighted spread of the coarse pass's poses within 0.1 of
+  the best response, divided by the response. Along a corridor's axis the near-best poses
+  cover the window and the response is weak, so the edge's own standard deviation there
+  reached 0.30 to 0.315 m on real logs (docs/results.md): the loop closes with its value
+  along the axis wherever the poses tied for the best response averaged, even where the
+  wide view made the coarse match unique. Past loop_match_maximum_deviation_fine along the
+  weakest axis (of Karto's covariance, also with scan_refinement_covariance 'hessian') the
+  loop is refused. The covariance "degenerate along one axis" test of place recognition,
+  on the match that becomes the edge;
 - graph consistency: the correction the loop applies to its scan must be one that drift
   could have built up along the graph between the two scans (a chi-like bound that grows
   with the shortest graph path, graph_path_at_least): odometry and scan matching cannot
@@ -136,9 +137,16 @@ class LoopRecord:
 
 
 def weakest_deviation(covariance: np.ndarray) -> float:
-    """Return the positional standard deviation (m) along a covariance's weakest axis."""
+    """Return the positional standard deviation (m) along a covariance's weakest axis, or inf."""
     block = np.asarray(covariance, dtype=float)[:2, :2]
+    if not np.all(np.isfinite(block)):
+        return math.inf
     return math.sqrt(max(float(np.linalg.eigvalsh(0.5 * (block + block.T))[1]), 0.0))
+
+
+def karto_covariance(match) -> np.ndarray:
+    """Return a match's Karto response covariance (the lattice's, under a Hessian one)."""
+    return match.covariance if match.lattice_covariance is None else match.lattice_covariance
 
 
 def gate_coarse(response: float, covariance: np.ndarray, min_response: float,
