@@ -246,6 +246,35 @@ def test_a_loop_links_past_a_node_the_graph_holds_turned(closed_loop):
         mapper.nodes[a] = original
 
 
+def test_a_pair_that_hardly_overlaps_confirms_nothing(closed_loop):
+    """
+    A node whose scan the scan does not see fits it below link_match_minimum_response_fine.
+
+    Its pair match then stays near the pose it started from and would agree with any loop;
+    it does not, and with the limit at 0 (no response asked) it would.
+    """
+    seq, mapper, taken = closed_loop
+    edge = next(e for e in mapper.graph.edges if e.kind == EDGE_LOOP)
+    a, b = edge.a, edge.b
+    pose_b = mapper.nodes[b].pose
+    threshold = SlamParams().max_laser_range
+    assert mapper._pair_agrees(b, a, pose_b, threshold)  # the loop's own pair fits
+    # the node furthest from b along the loop: its scan shares nothing with b's
+    far = max(range(len(mapper.nodes)),
+              key=lambda i: np.hypot(*(mapper.nodes[i].pose[:2] - pose_b[:2])))
+    reference = mapper._reference([far], pose_b[:2])
+    pair = mapper._matcher('sequential', threshold).match(
+        mapper.nodes[b].scan.hits, pose_b, reference, penalize=False)
+    assert pair.response < 0.1 and pose_difference(pair.pose, pose_b)[0] < 0.3
+    assert not mapper._pair_agrees(b, far, pose_b, threshold)
+    params = mapper.params
+    mapper.params = params.replace(link_match_minimum_response_fine=0.0)
+    try:
+        assert mapper._pair_agrees(b, far, pose_b, threshold)
+    finally:
+        mapper.params = params
+
+
 def test_reference_glitch_and_edge_dispute_are_found_by_the_scans(closed_loop):
     """A reference pose turned 20 degrees is caught; an edge the scans support is disputed."""
     seq, mapper, taken = closed_loop

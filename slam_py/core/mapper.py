@@ -1000,13 +1000,19 @@ class Mapper:
         """
         Return whether the scan matched against one node's scan alone lands at pose.
 
-        A loop the wide view made unique is checked with the wide view too (the scan alone
-        slides along the corridor that made it ambiguous), on the loop lattice.
+        The pair is a link of the scan to one node, so it must fit as Karto's links to near
+        chains must (link_match_minimum_response_fine): two scans that hardly overlap land
+        anywhere near the pose they started from and confirm nothing. A loop the wide view
+        made unique is checked with the wide view too (the scan alone slides along the
+        corridor that made it ambiguous), on the loop lattice; its composite reaches past
+        what one node saw, so no response gate applies to it (as to the wide view itself).
         """
         reference = self._reference([other], pose[:2])
         if wide_query is None:
             pair = self._matcher('sequential', threshold).match(
                 self.nodes[node_id].scan.hits, pose, reference, penalize=False)
+            if not pair.response > self.params.link_match_minimum_response_fine - LINK_TOLERANCE:
+                return False
         else:
             pair = self._wide_matcher(threshold).match(
                 wide_query, pose, reference, penalize=False, refine=False,
