@@ -7,8 +7,10 @@ governed by one parameter (two for graph consistency); this module reads the rec
 back, says per gate how many candidates it refused, the measured values against the
 threshold, and the value of the parameter that would have let each candidate through
 that gate. The gates run in order (coarse response, coarse variance, ambiguity, fine
-response, graph consistency, link distance, pair agreement), so a candidate let through
-one still meets the ones after it. The link-distance gate's distances are not in the
+response, fine deviation, graph consistency, the window check, link distance, pair
+agreement; a loop the wide view made unique meets ambiguity again after the fine
+deviation, where its scan alone slid from the wide view), so a candidate let through one
+still meets the ones after it. The link-distance gate's distances are not in the
 records; they are measured again from posegraph.npz beside the report (at the final
 graph poses) when it is there.
 """
@@ -238,8 +240,10 @@ def explain(report: dict, folder: Path | None = None, *, shown: int = SHOWN_PER_
                          f'{residual[0]:.3f} m, {residual[1]:.3f} rad')
     if refused:
         lines.append('')
-        lines.append('gates run in order (' + ', '.join(GATE_ORDER) + '): a candidate '
-                     'let through one still meets those after it')
+        lines.append('gates run in order (' + ', '.join(GATE_ORDER) + '; a loop the wide '
+                     'view made unique meets ambiguous again after fine_variance, where its '
+                     'scan alone slid from the wide view): a candidate let through one still '
+                     'meets those after it')
     return lines
 
 
