@@ -144,11 +144,6 @@ def weakest_deviation(covariance: np.ndarray) -> float:
     return math.sqrt(max(float(np.linalg.eigvalsh(0.5 * (block + block.T))[1]), 0.0))
 
 
-def karto_covariance(match) -> np.ndarray:
-    """Return a match's Karto response covariance (the lattice's, under a Hessian one)."""
-    return match.covariance if match.lattice_covariance is None else match.lattice_covariance
-
-
 def gate_coarse(response: float, covariance: np.ndarray, min_response: float,
                 max_variance: float) -> str | None:
     """Return the coarse gate that rejects a loop match, or None (Karto's conditions)."""

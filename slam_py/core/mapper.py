@@ -31,9 +31,9 @@ from slam_py.core.grid import GridMap, MapBuilder, OccupancyGrid
 from slam_py.core.kernels import facing_points_mask
 from slam_py.core.loop import (
     beyond_window_path, candidate_chains, consistency_limit, gate_coarse, graph_path_at_least,
-    karto_covariance, LoopRecord, near_chains, path_needed, REJECT_AMBIGUOUS,
-    REJECT_BEYOND_WINDOW, REJECT_FINE_RESPONSE, REJECT_FINE_VARIANCE, REJECT_INCONSISTENT,
-    REJECT_PAIR, REJECT_TOO_FAR, SpatialIndex, weakest_deviation)
+    LoopRecord, near_chains, path_needed, REJECT_AMBIGUOUS, REJECT_BEYOND_WINDOW,
+    REJECT_FINE_RESPONSE, REJECT_FINE_VARIANCE, REJECT_INCONSISTENT, REJECT_PAIR,
+    REJECT_TOO_FAR, SpatialIndex, weakest_deviation)
 from slam_py.core.matcher import CorrelativeScanMatcher, MatcherConfig, MatchResult
 from slam_py.core.scan import (
     convert_ranges, LaserMount, ScanGeometry, ScanPoints)
@@ -641,7 +641,7 @@ class Mapper:
                 hits, start, reference, penalize=False)
             if fine.response < p.loop_match_minimum_response_fine:
                 rejected = REJECT_FINE_RESPONSE
-            elif verify and not (weakest_deviation(karto_covariance(fine))
+            elif verify and not (weakest_deviation(fine.karto_covariance)
                                  <= p.loop_match_maximum_deviation_fine):
                 rejected = REJECT_FINE_VARIANCE  # too uncertain along an axis
             elif wide is not None and not _within(
@@ -885,7 +885,7 @@ class Mapper:
             pose=None if fine is None else _floats(fine.pose),
             search_ms=search_ms, scored_poses=int(coarse.scored_poses),
             runner_up=float(coarse.runner_up) if verify else None,
-            fine_deviation=(weakest_deviation(karto_covariance(fine))
+            fine_deviation=(weakest_deviation(fine.karto_covariance)
                             if verify and fine is not None else None),
             max_fine_deviation=p.loop_match_maximum_deviation_fine if verify else None,
             coarse_peak=coarse.peak_response,

@@ -154,6 +154,11 @@ class MatchResult:
     peak_response: float | None = None
     runner_up_peak: float | None = None
 
+    @property
+    def karto_covariance(self) -> np.ndarray:
+        """Return Karto's response covariance: the lattice's where a Hessian one replaced it."""
+        return self.covariance if self.lattice_covariance is None else self.lattice_covariance
+
 
 def smear_kernel(smear_deviation: float, resolution: float) -> np.ndarray:
     """Karto's CorrelationGrid kernel: a Gaussian out to 2 deviations, scaled to 0..100."""
