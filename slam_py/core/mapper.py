@@ -510,6 +510,10 @@ class Mapper:
             return True
         return False
 
+    def _fits_as_link(self, match: MatchResult) -> bool:
+        """Return whether a match fits well enough to link two scans (Karto's LinkNearChains)."""
+        return match.response > self.params.link_match_minimum_response_fine - LINK_TOLERANCE
+
     def _link_near_chains(self, node_id: int, threshold: float):
         """Match near chains of older passes and link those that match (LinkNearChains)."""
         positions = self.positions()
@@ -521,7 +525,7 @@ class Mapper:
             reference = self._reference(chain, node.pose[:2])
             result = self._matcher('sequential', threshold).match(
                 node.scan.hits, node.pose, reference, penalize=False)
-            if result.response > self.params.link_match_minimum_response_fine - LINK_TOLERANCE:
+            if self._fits_as_link(result):
                 if self._link_chain(chain, node_id, result.pose, result.covariance, EDGE_LINK):
                     found.append((result.pose, result.covariance))
         return found
@@ -1011,7 +1015,7 @@ class Mapper:
         if wide_query is None:
             pair = self._matcher('sequential', threshold).match(
                 self.nodes[node_id].scan.hits, pose, reference, penalize=False)
-            if not pair.response > self.params.link_match_minimum_response_fine - LINK_TOLERANCE:
+            if not self._fits_as_link(pair):
                 return False
         else:
             pair = self._wide_matcher(threshold).match(
